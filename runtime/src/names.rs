@@ -1,0 +1,81 @@
+//! Service names per plant instance, so two runs on one machine never collide.
+
+/// The iceoryx2 service names of one plant instance: `hil/<instance>/...`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InstanceNames {
+    /// The instance name itself.
+    pub instance: String,
+    /// Samples, plant to controllers.
+    pub sample: String,
+    /// Commands, controllers to plant.
+    pub command: String,
+    /// Ground truth and timing, plant to recorders.
+    pub telemetry: String,
+    /// Event: a sample was published.
+    pub sample_ready: String,
+    /// Event: a command was published.
+    pub command_ready: String,
+}
+
+impl InstanceNames {
+    /// Names for `instance`.
+    pub fn new(instance: &str) -> Self {
+        let base = format!("hil/{instance}");
+        Self {
+            instance: instance.to_string(),
+            sample: format!("{base}/sample"),
+            command: format!("{base}/command"),
+            telemetry: format!("{base}/telemetry"),
+            sample_ready: format!("{base}/sample_ready"),
+            command_ready: format!("{base}/command_ready"),
+        }
+    }
+}
+
+/// Checks an instance name: it becomes part of file names in /dev/shm.
+pub fn validate_instance(instance: &str) -> Result<(), String> {
+    if instance.is_empty() || instance.len() > 64 {
+        return Err(format!(
+            "instance name must be 1 to 64 characters long (got {} characters)",
+            instance.len()
+        ));
+    }
+    if let Some(bad) = instance
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || *c == '-' || *c == '_'))
+    {
+        return Err(format!(
+            "instance name {instance:?} contains {bad:?}; use letters, digits, '-' and '_'"
+        ));
+    }
+    Ok(())
+}
+
+/// A fresh instance name unique on this machine: role, process id and time.
+pub fn unique_instance(prefix: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    format!("{prefix}-{}-{:x}", std::process::id(), nanos & 0xffff_ffff)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_scoped_by_instance() {
+        let a = InstanceNames::new("a");
+        let b = InstanceNames::new("b");
+        assert_eq!(a.sample, "hil/a/sample");
+        assert_ne!(a.command, b.command);
+    }
+
+    #[test]
+    fn instance_names_with_path_characters_are_rejected() {
+        assert!(validate_instance("run-1_x").is_ok());
+        assert!(validate_instance("../x").unwrap_err().contains("'.'"));
+        assert!(validate_instance("").is_err());
+    }
+}

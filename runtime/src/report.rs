@@ -1,0 +1,129 @@
+//! The run report: tracking accuracy, synchronization, latency and deadline misses.
+//!
+//! The plant-server fills it (it alone knows the true state and every timestamp) and writes
+//! it as JSON; the launcher prints it as text or passes the JSON on. The JSON keys are stable
+//! and documented in the README.
+
+use serde::{Deserialize, Serialize};
+
+use crate::stats::Percentiles;
+
+/// Everything `hil run` reports about one run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunReport {
+    /// Plant instance name.
+    pub instance: String,
+    /// Plant model.
+    pub model: String,
+    /// Law of each controller, in scenario order.
+    pub laws: Vec<String>,
+    /// `realtime` or `lockstep`.
+    pub mode: String,
+    /// Cycle rate [Hz].
+    pub rate_hz: f64,
+    /// Cycles run.
+    pub cycles: u64,
+    /// Simulated time covered [s].
+    pub simulated_s: f64,
+    /// Wall-clock time of the cycle loop [s].
+    pub wall_s: f64,
+    /// Cycles per wall-clock second.
+    pub cycles_per_s: f64,
+    /// Names of the encoder axes, in the order of the per-axis arrays.
+    pub axes: Vec<String>,
+    /// Maximum |position - reference| per axis [m].
+    pub max_tracking_error_m: Vec<f64>,
+    /// RMS of position - reference per axis [m].
+    pub rms_tracking_error_m: Vec<f64>,
+    /// Maximum |y1 - y2| over the run [mm] (dual-drive plants; null otherwise).
+    pub max_sync_error_mm: Option<f64>,
+    /// Final true position per axis [m].
+    pub final_position_m: Vec<f64>,
+    /// Cycles whose command did not arrive before the deadline.
+    pub deadline_misses: u64,
+    /// Commands that arrived after their cycle was over (counted, then held as "last").
+    pub late_commands: u64,
+    /// Commands rejected (drive not owned, non-finite voltage).
+    pub rejected_commands: u64,
+    /// Cycles in which a voltage was clipped at the bus voltage.
+    pub saturated_cycles: u64,
+    /// Publishes that did not reach every subscriber (a full buffer).
+    pub undelivered_messages: u64,
+    /// Why the run stopped early, if it did.
+    pub fault: Option<String>,
+    /// Sample publish -> plant receives the command answering it.
+    pub round_trip_ns: Percentiles,
+    /// Sample publish -> controller receive.
+    pub sample_latency_ns: Percentiles,
+    /// Controller compute time (receive -> send).
+    pub compute_ns: Percentiles,
+    /// Controller send -> plant receive.
+    pub command_latency_ns: Percentiles,
+    /// Tick lateness (realtime mode).
+    pub tick_lateness_ns: Percentiles,
+}
+
+impl RunReport {
+    /// Human-readable rendering.
+    pub fn render_text(&self) -> String {
+        let mut out = String::new();
+        let mut line = |s: String| {
+            out.push_str(&s);
+            out.push('\n');
+        };
+        line(format!(
+            "gantry-hil run {}: {} with {} | {} at {} Hz",
+            self.instance,
+            self.model,
+            self.laws.join(", "),
+            self.mode,
+            self.rate_hz
+        ));
+        line(format!(
+            "cycles {}  simulated {:.3} s  wall {:.3} s  ({:.0} cycles/s)",
+            self.cycles, self.simulated_s, self.wall_s, self.cycles_per_s
+        ));
+        line("tracking error per axis:".to_string());
+        for (idx, axis) in self.axes.iter().enumerate() {
+            line(format!(
+                "  {:<10} max {:>12.3} um   rms {:>12.3} um   final position {:.6} m",
+                axis,
+                self.max_tracking_error_m[idx] * 1e6,
+                self.rms_tracking_error_m[idx] * 1e6,
+                self.final_position_m[idx]
+            ));
+        }
+        if let Some(sync) = self.max_sync_error_mm {
+            line(format!("max |y1 - y2| synchronization error: {sync:.6} mm"));
+        }
+        line(format!(
+            "deadline misses {}  late commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
+            self.deadline_misses,
+            self.late_commands,
+            self.rejected_commands,
+            self.saturated_cycles,
+            self.undelivered_messages
+        ));
+        line(format!(
+            "samples {}/{}, lost {}",
+            self.round_trip_ns.count,
+            self.cycles,
+            self.cycles.saturating_sub(self.round_trip_ns.count)
+        ));
+        for (name, p) in [
+            ("round trip", &self.round_trip_ns),
+            ("sample latency", &self.sample_latency_ns),
+            ("compute", &self.compute_ns),
+            ("command latency", &self.command_latency_ns),
+            ("tick lateness", &self.tick_lateness_ns),
+        ] {
+            if p.count > 0 {
+                line(format!("  {:<16} {}", name, p.line_us()));
+            }
+        }
+        if let Some(fault) = &self.fault {
+            line(format!("FAULT: {fault}"));
+        }
+        out
+    }
+}

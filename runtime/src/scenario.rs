@@ -1,0 +1,473 @@
+//! Scenario files: what to simulate, how to control it and how to run it.
+//!
+//! The launcher loads one TOML file (or the built-in default), applies command-line
+//! overrides, validates everything, and hands the resolved scenario to each child process.
+//! Sections that only a model or a law understands (`[reference]`, law parameters in
+//! `[[controller]]`) are kept as TOML tables here and validated by the crate that owns them,
+//! so this crate needs to know no model and no law.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::wait::WaitStrategy;
+use crate::wire::MAX_DRIVES;
+
+/// The built-in default scenario (`scenarios/default.toml`).
+pub const DEFAULT_SCENARIO_TOML: &str = include_str!("../../scenarios/default.toml");
+
+/// A scenario, as read from TOML.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// How the run is executed.
+    pub run: RunConfig,
+    /// The simulated plant.
+    pub plant: PlantConfig,
+    /// The reference trajectory (validated by `controllers`).
+    #[serde(default)]
+    pub reference: toml::Table,
+    /// Controller processes, at least one.
+    #[serde(rename = "controller", default)]
+    pub controllers: Vec<ControllerConfig>,
+}
+
+/// Run mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Wall-clock paced; late commands count as deadline misses.
+    Realtime,
+    /// No wall clock: the plant waits for every command; deterministic.
+    Lockstep,
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "realtime" => Ok(Self::Realtime),
+            "lockstep" => Ok(Self::Lockstep),
+            other => Err(format!(
+                "unknown mode {other:?}; expected realtime or lockstep"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Realtime => "realtime",
+            Self::Lockstep => "lockstep",
+        })
+    }
+}
+
+/// What the plant applies after a missed deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MissPolicy {
+    /// Keep the last command's voltages.
+    HoldLast,
+    /// Apply zero voltage until a command arrives.
+    ZeroVoltage,
+}
+
+/// `[run]`: how the run is executed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Plant instance name (service prefix); the launcher makes a unique one if absent.
+    #[serde(default)]
+    pub instance: Option<String>,
+    /// Realtime or lockstep.
+    pub mode: Mode,
+    /// Cycle rate [Hz].
+    pub rate_hz: f64,
+    /// Simulated duration [s].
+    pub duration_s: f64,
+    /// Seed of the measurement-noise generator.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Lockstep: delay between a sample and the moment its command takes effect [us].
+    #[serde(default = "default_virtual_latency_us")]
+    pub virtual_latency_us: f64,
+    /// Realtime: the command must arrive within this fraction of the period.
+    #[serde(default = "default_deadline_fraction")]
+    pub deadline_fraction: f64,
+    /// What to apply after a miss.
+    #[serde(default = "default_miss_policy")]
+    pub miss_policy: MissPolicy,
+    /// Fault stop after this many consecutive misses; 0 never stops.
+    #[serde(default = "default_fault_after_misses")]
+    pub fault_after_misses: u64,
+    /// How the plant waits for commands (see `WaitStrategy::parse`).
+    #[serde(default = "default_plant_wait")]
+    pub plant_wait: String,
+    /// How controllers wait for samples, unless a controller sets its own.
+    #[serde(default = "default_controller_wait")]
+    pub controller_wait: String,
+    /// Realtime pacing: spin this long before each tick instead of sleeping [us].
+    #[serde(default = "default_spin_tail_us")]
+    pub spin_tail_us: u64,
+    /// How long the plant waits for all controllers to connect [s].
+    #[serde(default = "default_startup_timeout_s")]
+    pub startup_timeout_s: f64,
+    /// Real-time settings applied to every process.
+    #[serde(default)]
+    pub rt: crate::clock::RtConfig,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+fn default_virtual_latency_us() -> f64 {
+    20.0
+}
+fn default_deadline_fraction() -> f64 {
+    0.8
+}
+fn default_miss_policy() -> MissPolicy {
+    MissPolicy::HoldLast
+}
+fn default_fault_after_misses() -> u64 {
+    1000
+}
+fn default_plant_wait() -> String {
+    "spin-then-block:200".to_string()
+}
+fn default_controller_wait() -> String {
+    "predictive:40:80".to_string()
+}
+fn default_spin_tail_us() -> u64 {
+    40
+}
+fn default_startup_timeout_s() -> f64 {
+    20.0
+}
+
+/// `[plant]`: the simulated plant and its sensors and actuators.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantConfig {
+    /// Model name (`gantry6`, `hgantry12`, `stage3`).
+    pub model: String,
+    /// RK4 substeps per cycle.
+    #[serde(default = "default_substeps")]
+    pub substeps: u32,
+    /// Parameter file of the model; the seed's parameters if absent.
+    #[serde(default)]
+    pub params_file: Option<PathBuf>,
+    /// Load position along the beam (gantry6: l1, distance from Y1) [m].
+    #[serde(default)]
+    pub load_position_m: Option<f64>,
+    /// Length of one encoder count [m].
+    #[serde(default = "default_encoder_resolution_m")]
+    pub encoder_resolution_m: f64,
+    /// Standard deviation of the current measurement noise [A].
+    #[serde(default)]
+    pub current_noise_a: f64,
+    /// Measurement delay in whole cycles (0: the sample shows the state at its tick).
+    #[serde(default)]
+    pub measurement_delay_cycles: u32,
+    /// Drive bus voltage: commands are clipped to +-this [V].
+    #[serde(default = "default_bus_voltage_v")]
+    pub bus_voltage_v: f64,
+    /// Model-specific extras (e.g. a load trajectory), validated by the model.
+    #[serde(default)]
+    pub load_trajectory: Option<toml::Table>,
+}
+
+fn default_substeps() -> u32 {
+    4
+}
+fn default_encoder_resolution_m() -> f64 {
+    1e-7
+}
+fn default_bus_voltage_v() -> f64 {
+    300.0
+}
+
+/// `[[controller]]`: one controller process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllerConfig {
+    /// Identifier carried in each Command; unique within the scenario.
+    pub id: u32,
+    /// Law name (`gslqr`, ...).
+    pub law: String,
+    /// Drives this controller owns (indices into the plant's drives).
+    pub drives: Vec<usize>,
+    /// Wait strategy of this controller; `run.controller_wait` if absent.
+    #[serde(default)]
+    pub wait: Option<String>,
+    /// Law parameters, validated by the law.
+    #[serde(flatten)]
+    pub params: toml::Table,
+}
+
+impl ControllerConfig {
+    /// Bit mask of the owned drives.
+    pub fn drive_mask(&self) -> u32 {
+        self.drives.iter().fold(0, |mask, d| mask | (1 << d))
+    }
+}
+
+/// A scenario error, naming where it came from and the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("cannot read scenario {path}: {source}")]
+    Read {
+        /// File.
+        path: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// The TOML does not parse or has wrong or unknown fields.
+    #[error("{origin}: {message}")]
+    Parse {
+        /// File name or `built-in default scenario`.
+        origin: String,
+        /// The parser's message (names the field and line).
+        message: String,
+    },
+    /// A field has an invalid value.
+    #[error("{origin}: {field} {message}")]
+    Invalid {
+        /// File name or `built-in default scenario`.
+        origin: String,
+        /// Dotted field name, e.g. `run.rate_hz`.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl Scenario {
+    /// The built-in default scenario.
+    pub fn default_scenario() -> Self {
+        Self::parse(DEFAULT_SCENARIO_TOML, "built-in default scenario")
+            .expect("the built-in default scenario is valid (tested)")
+    }
+
+    /// Reads and validates a scenario file.
+    pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates scenario text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ScenarioError> {
+        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        scenario.validate(origin)?;
+        Ok(scenario)
+    }
+
+    /// Serializes the resolved scenario (for handing it to child processes).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a validated scenario serializes")
+    }
+
+    /// Checks every field this crate understands; `origin` names the source in errors.
+    pub fn validate(&self, origin: &str) -> Result<(), ScenarioError> {
+        let invalid = |field: &str, message: String| ScenarioError::Invalid {
+            origin: origin.to_string(),
+            field: field.to_string(),
+            message,
+        };
+        let run = &self.run;
+        let positive = |field: &str, value: f64| -> Result<(), ScenarioError> {
+            if value.is_finite() && value > 0.0 {
+                Ok(())
+            } else {
+                Err(invalid(field, format!("must be a finite number > 0 (got {value})")))
+            }
+        };
+        positive("run.rate_hz", run.rate_hz)?;
+        if run.rate_hz > 100_000.0 {
+            return Err(invalid(
+                "run.rate_hz",
+                format!("must be at most 100000 Hz (got {})", run.rate_hz),
+            ));
+        }
+        positive("run.duration_s", run.duration_s)?;
+        if run.duration_s * run.rate_hz > 1e9 {
+            return Err(invalid(
+                "run.duration_s",
+                format!(
+                    "gives {:.0} cycles at {} Hz; at most 1e9 cycles per run",
+                    run.duration_s * run.rate_hz,
+                    run.rate_hz
+                ),
+            ));
+        }
+        if !(run.deadline_fraction > 0.0 && run.deadline_fraction <= 1.0) {
+            return Err(invalid(
+                "run.deadline_fraction",
+                format!("must be in (0, 1] (got {})", run.deadline_fraction),
+            ));
+        }
+        let period_us = 1e6 / run.rate_hz;
+        if !(run.virtual_latency_us >= 0.0 && run.virtual_latency_us <= period_us) {
+            return Err(invalid(
+                "run.virtual_latency_us",
+                format!(
+                    "must be between 0 and one period ({period_us} us) (got {})",
+                    run.virtual_latency_us
+                ),
+            ));
+        }
+        positive("run.startup_timeout_s", run.startup_timeout_s)?;
+        if let Some(instance) = &run.instance {
+            crate::names::validate_instance(instance).map_err(|m| invalid("run.instance", m))?;
+        }
+        WaitStrategy::parse(&run.plant_wait).map_err(|m| invalid("run.plant_wait", m))?;
+        WaitStrategy::parse(&run.controller_wait)
+            .map_err(|m| invalid("run.controller_wait", m))?;
+        if let Some(p) = run.rt.fifo_priority {
+            if !(1..=99).contains(&p) {
+                return Err(invalid(
+                    "run.rt.fifo_priority",
+                    format!("must be 1..=99 (got {p})"),
+                ));
+            }
+        }
+
+        let plant = &self.plant;
+        if !(1..=1000).contains(&plant.substeps) {
+            return Err(invalid(
+                "plant.substeps",
+                format!("must be 1..=1000 (got {})", plant.substeps),
+            ));
+        }
+        positive("plant.encoder_resolution_m", plant.encoder_resolution_m)?;
+        positive("plant.bus_voltage_v", plant.bus_voltage_v)?;
+        if !(plant.current_noise_a.is_finite() && plant.current_noise_a >= 0.0) {
+            return Err(invalid(
+                "plant.current_noise_a",
+                format!("must be a finite number >= 0 (got {})", plant.current_noise_a),
+            ));
+        }
+        if plant.measurement_delay_cycles > 1000 {
+            return Err(invalid(
+                "plant.measurement_delay_cycles",
+                format!("must be at most 1000 (got {})", plant.measurement_delay_cycles),
+            ));
+        }
+        if let Some(pos) = plant.load_position_m {
+            if !pos.is_finite() {
+                return Err(invalid(
+                    "plant.load_position_m",
+                    format!("must be finite (got {pos})"),
+                ));
+            }
+        }
+
+        if self.controllers.is_empty() {
+            return Err(invalid(
+                "controller",
+                "is missing: a scenario needs at least one [[controller]]".to_string(),
+            ));
+        }
+        let mut owned = 0u32;
+        let mut ids = Vec::new();
+        for (idx, c) in self.controllers.iter().enumerate() {
+            let field = |name: &str| format!("controller[{idx}].{name}");
+            if ids.contains(&c.id) {
+                return Err(invalid(
+                    &field("id"),
+                    format!("{} is used by another controller", c.id),
+                ));
+            }
+            ids.push(c.id);
+            if c.drives.is_empty() {
+                return Err(invalid(&field("drives"), "must name at least one drive".into()));
+            }
+            for &d in &c.drives {
+                if d >= MAX_DRIVES {
+                    return Err(invalid(
+                        &field("drives"),
+                        format!("names drive {d}; drives are 0..{MAX_DRIVES}"),
+                    ));
+                }
+                if owned & (1 << d) != 0 {
+                    return Err(invalid(
+                        &field("drives"),
+                        format!("names drive {d}, which another controller already owns"),
+                    ));
+                }
+                owned |= 1 << d;
+            }
+            if let Some(wait) = &c.wait {
+                WaitStrategy::parse(wait).map_err(|m| invalid(&field("wait"), m))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Number of cycles of the run.
+    pub fn n_cycles(&self) -> u64 {
+        (self.run.duration_s * self.run.rate_hz).round() as u64
+    }
+
+    /// Mask of all drives owned by some controller.
+    pub fn owned_drives_mask(&self) -> u32 {
+        self.controllers.iter().fold(0, |m, c| m | c.drive_mask())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_scenario_is_valid_and_round_trips_through_toml() {
+        let s = Scenario::default_scenario();
+        assert_eq!(s.plant.model, "gantry6");
+        assert_eq!(s.n_cycles(), 30_000);
+        let again = Scenario::parse(&s.to_toml(), "round trip").unwrap();
+        assert_eq!(again, s);
+        assert_eq!(again.controllers[0].params["r"].as_float(), Some(0.02));
+    }
+
+    fn with(replace: &str, by: &str) -> String {
+        assert!(DEFAULT_SCENARIO_TOML.contains(replace), "{replace}");
+        DEFAULT_SCENARIO_TOML.replacen(replace, by, 1)
+    }
+
+    #[test]
+    fn bad_values_are_reported_with_file_and_field() {
+        let cases = [
+            ("rate_hz = 10000.0", "rate_hz = -5.0", "run.rate_hz"),
+            ("duration_s = 3.0", "duration_s = nan", "run.duration_s"),
+            ("deadline_fraction = 0.8", "deadline_fraction = 1.5", "run.deadline_fraction"),
+            ("substeps = 4", "substeps = 0", "plant.substeps"),
+            ("drives = [0, 1]", "drives = [0, 7]", "controller[0].drives"),
+            ("miss_policy = \"hold-last\"", "miss_policy = \"pray\"", "miss_policy"),
+            ("mode = \"lockstep\"", "mode = \"fast\"", "mode"),
+            ("seed = 1", "seed = 1\nspeed = 2", "speed"),
+        ];
+        for (from, to, field) in cases {
+            let err = Scenario::parse(&with(from, to), "my.toml").unwrap_err().to_string();
+            assert!(err.starts_with("my.toml"), "{err}");
+            assert!(err.contains(field), "{field} not in: {err}");
+        }
+    }
+
+    #[test]
+    fn two_controllers_may_not_own_the_same_drive() {
+        let text = format!(
+            "{DEFAULT_SCENARIO_TOML}\n[[controller]]\nid = 2\nlaw = \"pid\"\ndrives = [1]\n"
+        );
+        let err = Scenario::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(err.contains("controller[1].drives"), "{err}");
+        assert!(err.contains("already owns"), "{err}");
+    }
+}

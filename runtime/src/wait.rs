@@ -1,0 +1,187 @@
+//! Wait strategies for "the next message arrived": spin, spin-then-block, block, and
+//! predictive (sleep until shortly before the expected arrival, then spin, then block).
+//!
+//! Why several: on a 2-core machine two busy-polling processes give a fast median but
+//! millisecond tails (each steals the other's core); blocking on an iceoryx2 event costs a
+//! wake-up (about 20 us here). The predictive strategy uses the fact that samples arrive on a
+//! known period: it sleeps through most of the period and spins only around the arrival.
+
+use std::time::Duration;
+
+use iceoryx2::prelude::{Service, ZeroCopySend};
+
+use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::ipc::{IpcError, Receiver};
+
+/// How a process waits for its next message.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub enum WaitStrategy {
+    /// Busy-poll until the message or the deadline.
+    Spin,
+    /// Busy-poll for `spin_us`, then block on the event.
+    SpinThenBlock {
+        /// Spin budget [us].
+        spin_us: u64,
+    },
+    /// Block on the event.
+    Block,
+    /// Sleep until `guard_us` before the expected arrival, spin up to `spin_us` past it,
+    /// then block. Without an expected arrival it behaves as spin-then-block.
+    Predictive {
+        /// How long before the expected arrival to wake [us].
+        guard_us: u64,
+        /// Spin budget once awake [us].
+        spin_us: u64,
+    },
+}
+
+impl WaitStrategy {
+    /// Parses the command-line form: `spin`, `block`, `spin-then-block[:SPIN_US]`,
+    /// `predictive[:GUARD_US[:SPIN_US]]`.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let mut parts = text.split(':');
+        let kind = parts.next().unwrap_or_default();
+        let mut number = |name: &str, default: u64| -> Result<u64, String> {
+            match parts.next() {
+                None => Ok(default),
+                Some(v) => v
+                    .parse::<u64>()
+                    .map_err(|_| format!("wait strategy {text:?}: {name} must be a whole number of microseconds, got {v:?}")),
+            }
+        };
+        let strategy = match kind {
+            "spin" => Self::Spin,
+            "block" => Self::Block,
+            "spin-then-block" => Self::SpinThenBlock {
+                spin_us: number("spin_us", 50)?,
+            },
+            "predictive" => Self::Predictive {
+                guard_us: number("guard_us", 30)?,
+                spin_us: number("spin_us", 60)?,
+            },
+            other => {
+                return Err(format!(
+                "unknown wait strategy {other:?}; expected spin, block, spin-then-block[:SPIN_US] or predictive[:GUARD_US[:SPIN_US]]"
+            ))
+            }
+        };
+        if parts.next().is_some() {
+            return Err(format!("wait strategy {text:?} has too many ':' fields"));
+        }
+        Ok(strategy)
+    }
+
+    /// Whether the strategy may block on an event (then the receiver needs a listener).
+    pub fn blocks(&self) -> bool {
+        !matches!(self, Self::Spin)
+    }
+}
+
+impl std::fmt::Display for WaitStrategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Spin => write!(f, "spin"),
+            Self::Block => write!(f, "block"),
+            Self::SpinThenBlock { spin_us } => write!(f, "spin-then-block:{spin_us}"),
+            Self::Predictive { guard_us, spin_us } => {
+                write!(f, "predictive:{guard_us}:{spin_us}")
+            }
+        }
+    }
+}
+
+/// Longest single block; bounded so that a stop request is noticed promptly.
+const MAX_BLOCK: Duration = Duration::from_millis(20);
+
+/// Receives the next message with `strategy`, giving up at `deadline_ns` (CLOCK_MONOTONIC;
+/// `u64::MAX` waits forever). `expected_ns` is when the message is expected (predictive only).
+pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    rx: &Receiver<S, T>,
+    strategy: WaitStrategy,
+    expected_ns: Option<u64>,
+    deadline_ns: u64,
+) -> Result<Option<T>, IpcError> {
+    if let Some(msg) = rx.try_receive()? {
+        return Ok(Some(msg));
+    }
+    let spin_until = match strategy {
+        WaitStrategy::Spin => deadline_ns,
+        WaitStrategy::Block => 0,
+        WaitStrategy::SpinThenBlock { spin_us } => monotonic_ns().saturating_add(spin_us * 1000),
+        WaitStrategy::Predictive { guard_us, spin_us } => {
+            let now = monotonic_ns();
+            match expected_ns {
+                Some(expected) if expected > now + guard_us * 1000 => {
+                    let wake = (expected - guard_us * 1000).min(deadline_ns);
+                    rx.drain_notifications()?;
+                    sleep_until_ns(wake);
+                    if let Some(msg) = rx.try_receive()? {
+                        return Ok(Some(msg));
+                    }
+                    expected.saturating_add(spin_us * 1000)
+                }
+                _ => now.saturating_add(spin_us * 1000),
+            }
+        }
+    }
+    .min(deadline_ns);
+    while monotonic_ns() < spin_until {
+        if let Some(msg) = rx.try_receive()? {
+            return Ok(Some(msg));
+        }
+        std::hint::spin_loop();
+    }
+    if matches!(strategy, WaitStrategy::Spin) || !rx.has_listener() {
+        // Spin to the deadline (a receiver without listener cannot block).
+        loop {
+            if let Some(msg) = rx.try_receive()? {
+                return Ok(Some(msg));
+            }
+            if monotonic_ns() >= deadline_ns {
+                return Ok(None);
+            }
+            std::hint::spin_loop();
+        }
+    }
+    loop {
+        if let Some(msg) = rx.try_receive()? {
+            return Ok(Some(msg));
+        }
+        let now = monotonic_ns();
+        if now >= deadline_ns {
+            return Ok(None);
+        }
+        let remaining = Duration::from_nanos(deadline_ns - now).min(MAX_BLOCK);
+        rx.block(remaining)?;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wait_strategies_parse_from_the_command_line_form() {
+        assert_eq!(WaitStrategy::parse("spin"), Ok(WaitStrategy::Spin));
+        assert_eq!(
+            WaitStrategy::parse("spin-then-block:80"),
+            Ok(WaitStrategy::SpinThenBlock { spin_us: 80 })
+        );
+        assert_eq!(
+            WaitStrategy::parse("predictive:20:40"),
+            Ok(WaitStrategy::Predictive {
+                guard_us: 20,
+                spin_us: 40
+            })
+        );
+        for strategy in ["spin", "block", "spin-then-block:5", "predictive:1:2"] {
+            let parsed = WaitStrategy::parse(strategy).unwrap();
+            assert_eq!(parsed.to_string(), strategy);
+        }
+        assert!(WaitStrategy::parse("poll").unwrap_err().contains("poll"));
+        assert!(WaitStrategy::parse("spin-then-block:x")
+            .unwrap_err()
+            .contains("spin_us"));
+    }
+}

@@ -1,0 +1,314 @@
+//! Wire types exchanged over shared memory, defined once for every process.
+//!
+//! Architecture invariant: only this module defines types that cross a process boundary.
+//! All are `#[repr(C)]`, plain old data, fixed size, and carry a `#[type_name]` so that
+//! iceoryx2 refuses to connect processes that disagree about a layout.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Most drives (motors) a plant may have: 3 for the H-gantry and the 3-DoF stage, one spare.
+pub const MAX_DRIVES: usize = 4;
+/// Most encoder (position) channels.
+pub const MAX_ENCODERS: usize = 4;
+/// Most plant states carried in telemetry (hgantry12 has 12).
+pub const MAX_STATES: usize = 16;
+
+/// Sample status flag: the plant is in a fault stop (too many consecutive deadline misses).
+pub const SAMPLE_FAULT: u32 = 1 << 0;
+/// Sample status flag: a drive voltage was clipped at the bus voltage in the last interval.
+pub const SAMPLE_SATURATED: u32 = 1 << 1;
+/// Sample status flag: the previous cycle missed its command deadline.
+pub const SAMPLE_PREV_DEADLINE_MISSED: u32 = 1 << 2;
+/// Sample status flag: this is the last sample of the run; controllers should exit after it.
+pub const SAMPLE_END_OF_RUN: u32 = 1 << 3;
+
+/// What the plant-server publishes every cycle: what a drive's sensors give a controller.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gantry_hil::Sample")]
+pub struct Sample {
+    /// Cycle sequence number, starting at 0 and increasing by one per cycle.
+    pub seq: u64,
+    /// Simulated time of the sample [ns since the start of the run].
+    pub sim_time_ns: u64,
+    /// CLOCK_MONOTONIC when the sample was published [ns].
+    pub publish_ns: u64,
+    /// Encoder positions as integer counts, `n_encoders` valid entries.
+    pub encoder_counts: [i64; MAX_ENCODERS],
+    /// Measured d-axis current per drive [A].
+    pub current_d_a: [f64; MAX_DRIVES],
+    /// Measured q-axis current per drive [A] (coil current of a DC-model motor).
+    pub current_q_a: [f64; MAX_DRIVES],
+    /// Status flags, `SAMPLE_*`.
+    pub status: u32,
+    /// Number of valid encoder channels.
+    pub n_encoders: u16,
+    /// Number of valid drives.
+    pub n_drives: u16,
+}
+
+/// What a controller returns for one Sample.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gantry_hil::Command")]
+pub struct Command {
+    /// `Sample::seq` of the sample this command answers.
+    pub sample_seq: u64,
+    /// CLOCK_MONOTONIC when the controller received the sample [ns].
+    pub rx_ns: u64,
+    /// CLOCK_MONOTONIC just before the controller published this command [ns].
+    pub tx_ns: u64,
+    /// d-axis voltage per drive [V]; only drives in `drive_mask` are meaningful.
+    pub ud_v: [f64; MAX_DRIVES],
+    /// q-axis voltage per drive [V]; only drives in `drive_mask` are meaningful.
+    pub uq_v: [f64; MAX_DRIVES],
+    /// The reference the controller tracked, per encoder channel [m or rad].
+    pub reference_m: [f64; MAX_ENCODERS],
+    /// Identifier of the sending controller (from the scenario).
+    pub controller_id: u32,
+    /// Bit i set: this command sets the voltages of drive i.
+    pub drive_mask: u32,
+}
+
+/// Telemetry flag: the command for this cycle missed its deadline.
+pub const TELEMETRY_DEADLINE_MISS: u32 = 1 << 0;
+/// Telemetry flag: a voltage was clipped at the bus voltage.
+pub const TELEMETRY_SATURATED: u32 = 1 << 1;
+/// Telemetry flag: the plant is in fault stop.
+pub const TELEMETRY_FAULT: u32 = 1 << 2;
+/// Telemetry flag: a command was rejected (drive not owned by its sender, or not finite).
+pub const TELEMETRY_REJECTED: u32 = 1 << 3;
+
+/// Per-cycle record the plant-server publishes for recorders and reports: ground truth
+/// and timing. Controllers never read it (a real drive has no such channel).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gantry_hil::Telemetry")]
+pub struct Telemetry {
+    /// Cycle sequence number (equals the Sample's).
+    pub seq: u64,
+    /// Simulated time at the start of the cycle [ns].
+    pub sim_time_ns: u64,
+    /// CLOCK_MONOTONIC when the sample was published [ns].
+    pub sample_publish_ns: u64,
+    /// CLOCK_MONOTONIC when the last command needed for this cycle arrived [ns], 0 if none.
+    pub command_arrival_ns: u64,
+    /// Receive timestamp of that command in the controller [ns], 0 if none.
+    pub controller_rx_ns: u64,
+    /// Send timestamp of that command in the controller [ns], 0 if none.
+    pub controller_tx_ns: u64,
+    /// How late the cycle started relative to its absolute deadline [ns] (0 in lockstep).
+    pub tick_lateness_ns: i64,
+    /// True plant state at the start of the cycle, `n_states` entries (SI units).
+    pub state: [f64; MAX_STATES],
+    /// True positions at the encoders at the start of the cycle [m or rad].
+    pub position_m: [f64; MAX_ENCODERS],
+    /// Reference echoed by the controllers for this cycle.
+    pub reference_m: [f64; MAX_ENCODERS],
+    /// d-axis voltage applied after this cycle's command (after saturation) [V].
+    pub applied_ud_v: [f64; MAX_DRIVES],
+    /// q-axis voltage applied after this cycle's command (after saturation) [V].
+    pub applied_uq_v: [f64; MAX_DRIVES],
+    /// Flags, `TELEMETRY_*`.
+    pub flags: u32,
+    /// Number of valid states.
+    pub n_states: u16,
+    /// Number of valid encoder channels.
+    pub n_encoders: u16,
+    /// Number of valid drives.
+    pub n_drives: u16,
+    /// Padding, always zero.
+    pub reserved: [u16; 3],
+}
+
+// Layout is part of the protocol: changing it must be a deliberate act.
+const _: () = assert!(core::mem::size_of::<Sample>() == 128);
+const _: () = assert!(core::mem::align_of::<Sample>() == 8);
+const _: () = assert!(core::mem::size_of::<Command>() == 128);
+const _: () = assert!(core::mem::align_of::<Command>() == 8);
+const _: () = assert!(core::mem::size_of::<Telemetry>() == 328);
+const _: () = assert!(core::mem::align_of::<Telemetry>() == 8);
+
+impl Default for Sample {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            sim_time_ns: 0,
+            publish_ns: 0,
+            encoder_counts: [0; MAX_ENCODERS],
+            current_d_a: [0.0; MAX_DRIVES],
+            current_q_a: [0.0; MAX_DRIVES],
+            status: 0,
+            n_encoders: 0,
+            n_drives: 0,
+        }
+    }
+}
+
+impl Default for Command {
+    fn default() -> Self {
+        Self {
+            sample_seq: 0,
+            rx_ns: 0,
+            tx_ns: 0,
+            ud_v: [0.0; MAX_DRIVES],
+            uq_v: [0.0; MAX_DRIVES],
+            reference_m: [0.0; MAX_ENCODERS],
+            controller_id: 0,
+            drive_mask: 0,
+        }
+    }
+}
+
+impl Default for Telemetry {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            sim_time_ns: 0,
+            sample_publish_ns: 0,
+            command_arrival_ns: 0,
+            controller_rx_ns: 0,
+            controller_tx_ns: 0,
+            tick_lateness_ns: 0,
+            state: [0.0; MAX_STATES],
+            position_m: [0.0; MAX_ENCODERS],
+            reference_m: [0.0; MAX_ENCODERS],
+            applied_ud_v: [0.0; MAX_DRIVES],
+            applied_uq_v: [0.0; MAX_DRIVES],
+            flags: 0,
+            n_states: 0,
+            n_encoders: 0,
+            n_drives: 0,
+            reserved: [0; 3],
+        }
+    }
+}
+
+/// Why a received command is not applied.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum CommandError {
+    /// The command sets a drive its sender does not own.
+    #[error("controller {controller_id} sent a command for drive {drive_idx}, which it does not own (owned mask {owned_mask:#b})")]
+    DriveNotOwned {
+        /// Sender.
+        controller_id: u32,
+        /// First offending drive.
+        drive_idx: usize,
+        /// Drives the sender owns.
+        owned_mask: u32,
+    },
+    /// The command names a drive the plant does not have.
+    #[error("controller {controller_id} sent a command for drive {drive_idx}, but the plant has {n_drives} drives")]
+    NoSuchDrive {
+        /// Sender.
+        controller_id: u32,
+        /// Offending drive.
+        drive_idx: usize,
+        /// Drives the plant has.
+        n_drives: usize,
+    },
+    /// A voltage is NaN or infinite.
+    #[error("controller {controller_id} sent a non-finite voltage for drive {drive_idx} ({axis} = {value})")]
+    NonFinite {
+        /// Sender.
+        controller_id: u32,
+        /// Offending drive.
+        drive_idx: usize,
+        /// `ud_v` or `uq_v`.
+        axis: &'static str,
+        /// The value.
+        value: f64,
+    },
+}
+
+impl Command {
+    /// Checks the command against the drives its sender owns and the plant's drive count.
+    pub fn validate(&self, owned_mask: u32, n_drives: usize) -> Result<(), CommandError> {
+        for drive_idx in 0..MAX_DRIVES {
+            if self.drive_mask & (1 << drive_idx) == 0 {
+                continue;
+            }
+            if drive_idx >= n_drives {
+                return Err(CommandError::NoSuchDrive {
+                    controller_id: self.controller_id,
+                    drive_idx,
+                    n_drives,
+                });
+            }
+            if owned_mask & (1 << drive_idx) == 0 {
+                return Err(CommandError::DriveNotOwned {
+                    controller_id: self.controller_id,
+                    drive_idx,
+                    owned_mask,
+                });
+            }
+            for (axis, value) in [("ud_v", self.ud_v[drive_idx]), ("uq_v", self.uq_v[drive_idx])] {
+                if !value.is_finite() {
+                    return Err(CommandError::NonFinite {
+                        controller_id: self.controller_id,
+                        drive_idx,
+                        axis,
+                        value,
+                    });
+                }
+            }
+        }
+        if self.drive_mask >> MAX_DRIVES != 0 {
+            return Err(CommandError::NoSuchDrive {
+                controller_id: self.controller_id,
+                drive_idx: (self.drive_mask >> MAX_DRIVES).trailing_zeros() as usize + MAX_DRIVES,
+                n_drives,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn command(mask: u32) -> Command {
+        Command {
+            controller_id: 7,
+            drive_mask: mask,
+            ..Command::default()
+        }
+    }
+
+    #[test]
+    fn command_for_unowned_drive_is_rejected_naming_controller_and_drive() {
+        let err = command(0b110).validate(0b011, 3).unwrap_err();
+        assert_eq!(
+            err,
+            CommandError::DriveNotOwned {
+                controller_id: 7,
+                drive_idx: 2,
+                owned_mask: 0b011
+            }
+        );
+        assert!(err.to_string().contains("drive 2"));
+    }
+
+    #[test]
+    fn command_for_missing_drive_and_nan_voltage_are_rejected() {
+        assert!(matches!(
+            command(0b100).validate(0b111, 2),
+            Err(CommandError::NoSuchDrive { drive_idx: 2, .. })
+        ));
+        assert!(matches!(
+            command(1 << 9).validate(u32::MAX, 2),
+            Err(CommandError::NoSuchDrive { drive_idx: 9, .. })
+        ));
+        let mut nan = command(0b1);
+        nan.uq_v[0] = f64::NAN;
+        assert!(matches!(
+            nan.validate(0b1, 2),
+            Err(CommandError::NonFinite { axis: "uq_v", .. })
+        ));
+        // A NaN in a drive the command does not set is ignored: it is not applied.
+        let mut masked = command(0b1);
+        masked.uq_v[1] = f64::NAN;
+        assert!(masked.validate(0b11, 2).is_ok());
+    }
+}
