@@ -1,1 +1,151 @@
-fn main() {}
+//! `hil`: the gantry-hil launcher. A thin main over the launcher module and the crates'
+//! command-line entry points.
+
+mod launcher;
+
+use clap::{Parser, Subcommand};
+
+/// gantry-hil: shared-memory hardware-in-the-loop runtime for dual-drive gantry stages.
+#[derive(Debug, Parser)]
+#[command(name = "hil", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Commands,
+}
+
+#[derive(Debug, Subcommand)]
+enum Commands {
+    /// Run a scenario: plant-server and controller processes, then print the report.
+    Run(launcher::RunArgs),
+    /// Design a controller and print its gains.
+    Design {
+        #[command(subcommand)]
+        law: DesignCommand,
+    },
+    /// The plant-server process (started by `hil run`).
+    #[command(name = "plant-server")]
+    PlantServer(plant_server::cli::Args),
+    /// A controller process (started by `hil run`).
+    Controller(controllers::cli::Args),
+}
+
+#[derive(Debug, Subcommand)]
+enum DesignCommand {
+    /// Seed 000 GSLQR: LQR on the synchronization error state of the gantry6 model.
+    Gslqr(DesignGslqrArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct DesignGslqrArgs {
+    /// Distance of the load centroid from the Y1 motor [m].
+    #[arg(long, default_value_t = 0.2)]
+    l1: f64,
+    /// Distance of the load centroid from the Y2 motor [m]; if given, l1 + l2 must equal the
+    /// beam length (0.8 m).
+    #[arg(long)]
+    l2: Option<f64>,
+    /// Diagonal of Q, six comma-separated weights.
+    #[arg(long, default_value = "500,500,1,1,0.1,0.1")]
+    q: String,
+    /// Input weight r (R = r I).
+    #[arg(long, default_value_t = 0.02)]
+    r: f64,
+    /// Print JSON (`k`: the 2x6 gain matrix as row-major rows).
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let code = match cli.command {
+        Commands::Run(args) => run(args),
+        Commands::Design { law } => design(law),
+        Commands::PlantServer(args) => exit_code("plant-server", plant_server::cli::main_with(args)),
+        Commands::Controller(args) => exit_code("controller", controllers::cli::main_with(args)),
+    };
+    std::process::exit(code);
+}
+
+fn exit_code(role: &str, result: anyhow::Result<i32>) -> i32 {
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("{role}: error: {e:#}");
+            2
+        }
+    }
+}
+
+fn run(args: launcher::RunArgs) -> i32 {
+    let result = launcher::resolve_scenario(&args)
+        .and_then(|scenario| launcher::run_scenario(&scenario, args.timeout_s, args.keep_workdir));
+    match result {
+        Ok(outcome) => {
+            if args.json {
+                match serde_json::to_string_pretty(&outcome.report) {
+                    Ok(json) => println!("{json}"),
+                    Err(e) => {
+                        eprintln!("hil: error: {e}");
+                        return 1;
+                    }
+                }
+            } else {
+                print!("{}", outcome.report.render_text());
+            }
+            if args.keep_workdir {
+                eprintln!("hil: working directory kept at {}", outcome.workdir.display());
+            }
+            if outcome.report.fault.is_some() {
+                3
+            } else {
+                0
+            }
+        }
+        Err(e) => {
+            eprintln!("hil: error: {e:#}");
+            1
+        }
+    }
+}
+
+fn design(law: DesignCommand) -> i32 {
+    match law {
+        DesignCommand::Gslqr(args) => match design_gslqr(&args) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("hil design gslqr: error: {e:#}");
+                1
+            }
+        },
+    }
+}
+
+fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
+    let q_diag = controllers::gslqr::parse_q_diag(&args.q)?;
+    let request = controllers::gslqr::GslqrDesignRequest {
+        l1_m: args.l1,
+        l2_m: args.l2,
+        q_diag,
+        r: args.r,
+    };
+    let design = controllers::gslqr::design_gslqr_report(&models::gantry6::Gantry6Params::table1(), &request)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&design)?);
+    } else {
+        println!(
+            "GSLQR gain K (u = -K eps), gantry6, l1 = {} m, l2 = {} m, Q = diag({:?}), R = {} I",
+            design.l1_m, design.l2_m, design.q_diag, design.r
+        );
+        println!("state order: {}", design.state.join(", "));
+        for (drive_idx, row) in design.k.iter().enumerate() {
+            let cells: Vec<String> = row.iter().map(|v| format!("{v:>12.4}")).collect();
+            println!("  u{} : {}", drive_idx + 1, cells.join(" "));
+        }
+        println!("closed-loop poles (1/s):");
+        for [re, im] in &design.closed_loop_poles {
+            println!("  {re:>12.3} {im:+12.3}i");
+        }
+        println!("relative CARE residual: {:.2e}", design.care_relative_residual);
+    }
+    Ok(())
+}

@@ -1,1 +1,12 @@
-//! plant-server library.
+//! plant-server: steps a plant model at a configured rate and exchanges Samples and Commands
+//! with controller processes over iceoryx2 shared memory.
+//!
+//! - [`io`]: encoder quantization, current noise, measurement delay, voltage saturation.
+//! - [`server`]: the cycle loop (realtime and lockstep).
+//! - [`cli`]: the `plant-server` command line, shared by the `plant-server` binary and
+//!   `hil plant-server`.
+#![deny(missing_docs)]
+
+pub mod cli;
+pub mod io;
+pub mod server;

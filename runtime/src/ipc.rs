@@ -79,19 +79,54 @@ fn service_name(name: &str) -> Result<ServiceName, IpcError> {
     })
 }
 
-/// Creates an iceoryx2 node named after the process role. Signal handling is left to the
-/// process (the launcher forwards Ctrl-C as SIGTERM and children exit through their loops).
-pub fn create_node<S: Service>(node_name: &str) -> Result<Node<S>, IpcError> {
+/// The iceoryx2 file prefix of an instance: every shared-memory and socket file of a run
+/// starts with it, so runs are isolated and a test can check that none is left behind.
+pub fn instance_prefix(instance: &str) -> String {
+    format!("iox2_hil_{instance}_")
+}
+
+/// The iceoryx2 configuration every process of `instance` uses.
+pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
+    let prefix = instance_prefix(instance);
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| IpcError::Node {
+        node: instance.to_string(),
+        reason: format!("instance name gives an invalid file prefix {prefix:?}: {e:?}"),
+    })?;
+    Ok(config)
+}
+
+/// Creates an iceoryx2 node for `instance`, named after the process role. Signal handling is
+/// left to the process (children exit through their loops on SIGINT/SIGTERM).
+pub fn create_node<S: Service>(instance: &str, node_name: &str) -> Result<Node<S>, IpcError> {
     let err = |reason: String| IpcError::Node {
         node: node_name.to_string(),
         reason,
     };
+    let config = instance_config(instance)?;
     let name = NodeName::new(node_name).map_err(|e| err(format!("{e:?}")))?;
     NodeBuilder::new()
         .name(&name)
+        .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<S>()
         .map_err(|e| err(e.to_string()))
+}
+
+/// Removes the resources that crashed processes of `instance` left behind (shared memory,
+/// sockets). Call after all children are gone.
+pub fn cleanup_dead_nodes(instance: &str) -> Result<(), IpcError> {
+    let config = instance_config(instance)?;
+    let result = Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            let _ = view.try_remove_stale_resources();
+        }
+        CallbackProgression::Continue
+    });
+    result.map_err(|e| IpcError::Node {
+        node: instance.to_string(),
+        reason: format!("cannot list nodes for cleanup: {e:?}"),
+    })
 }
 
 /// The services of one plant instance.
@@ -228,6 +263,16 @@ impl<S: Service> HilServices<S> {
     /// Number of subscribers currently connected to the command topic.
     pub fn command_subscriber_count(&self) -> usize {
         self.command.dynamic_config().number_of_subscribers()
+    }
+
+    /// Number of publishers currently connected to the command topic.
+    pub fn command_publisher_count(&self) -> usize {
+        self.command.dynamic_config().number_of_publishers()
+    }
+
+    /// Number of publishers currently connected to the sample topic.
+    pub fn sample_publisher_count(&self) -> usize {
+        self.sample.dynamic_config().number_of_publishers()
     }
 
     /// Number of subscribers currently connected to the sample topic.

@@ -15,6 +15,7 @@ pub mod ipc;
 pub mod names;
 pub mod report;
 pub mod scenario;
+pub mod signals;
 pub mod stats;
 pub mod wait;
 pub mod wire;

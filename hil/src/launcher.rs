@@ -1,0 +1,384 @@
+//! `hil run`: validates a scenario, starts plant-server and controller processes, supervises
+//! them, and prints the run report.
+//!
+//! Children are this same executable started with the hidden `plant-server` / `controller`
+//! subcommands, so `cargo run --bin hil` is all a user builds. Each child gets
+//! PR_SET_PDEATHSIG so it dies with the launcher; on Ctrl-C, a crashed child or a timeout the
+//! launcher stops the rest (SIGTERM, then SIGKILL) and removes what dead processes left in
+//! shared memory.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, ExitStatus, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use runtime::report::RunReport;
+use runtime::scenario::{Mode, Scenario};
+
+/// `hil run` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Scenario file (TOML); the built-in default scenario if absent.
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Plant model, overriding the scenario (gantry6, ...).
+    #[arg(long)]
+    pub plant: Option<String>,
+    /// Control law of every controller, overriding the scenario (gslqr, ...).
+    #[arg(long)]
+    pub controller: Option<String>,
+    /// Cycle rate [Hz], overriding the scenario.
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// Simulated duration [s], overriding the scenario.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// realtime or lockstep, overriding the scenario.
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Load position along the beam [m], overriding the scenario.
+    #[arg(long)]
+    pub load_position_m: Option<f64>,
+    /// Instance name (service prefix); unique by default.
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Give up after this many wall-clock seconds (default: from the scenario).
+    #[arg(long)]
+    pub timeout_s: Option<f64>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Keep the working directory (scenario, report) and print its path.
+    #[arg(long)]
+    pub keep_workdir: bool,
+}
+
+/// Loads the scenario and applies the command-line overrides, then validates everything,
+/// including the model and the laws, before any process starts.
+pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
+    let (mut scenario, origin) = match &args.scenario {
+        Some(path) => (Scenario::from_file(path)?, path.display().to_string()),
+        None => (
+            Scenario::default_scenario(),
+            "built-in default scenario".to_string(),
+        ),
+    };
+    if let Some(plant) = &args.plant {
+        scenario.plant.model = plant.clone();
+    }
+    if let Some(law) = &args.controller {
+        for c in &mut scenario.controllers {
+            c.law = law.clone();
+        }
+    }
+    if let Some(rate) = args.rate_hz {
+        scenario.run.rate_hz = rate;
+    }
+    if let Some(duration) = args.duration_s {
+        scenario.run.duration_s = duration;
+    }
+    if let Some(mode) = args.mode {
+        scenario.run.mode = mode;
+    }
+    if let Some(pos) = args.load_position_m {
+        scenario.plant.load_position_m = Some(pos);
+    }
+    if let Some(instance) = &args.instance {
+        scenario.run.instance = Some(instance.clone());
+    }
+    let origin = if args_override_anything(args) {
+        format!("{origin} with command-line overrides")
+    } else {
+        origin
+    };
+    scenario.validate(&origin)?;
+    plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
+    for (idx, c) in scenario.controllers.iter().enumerate() {
+        controllers::process::build_for_scenario(&scenario, idx)
+            .with_context(|| format!("{origin}: controller[{idx}] (law {})", c.law))?;
+    }
+    Ok(scenario)
+}
+
+fn args_override_anything(args: &RunArgs) -> bool {
+    args.plant.is_some()
+        || args.controller.is_some()
+        || args.rate_hz.is_some()
+        || args.duration_s.is_some()
+        || args.mode.is_some()
+        || args.load_position_m.is_some()
+}
+
+/// A supervised child process.
+struct Supervised {
+    role: String,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+impl Supervised {
+    fn poll(&mut self) -> anyhow::Result<Option<ExitStatus>> {
+        if self.status.is_none() {
+            self.status = self
+                .child
+                .try_wait()
+                .with_context(|| format!("cannot wait for {}", self.role))?;
+        }
+        Ok(self.status)
+    }
+
+    fn signal(&self, signal: libc::c_int) {
+        if self.status.is_none() {
+            // SAFETY: kill with a pid we spawned and have not reaped yet.
+            unsafe { libc::kill(self.child.id() as libc::pid_t, signal) };
+        }
+    }
+}
+
+fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exit code {code}"),
+        (None, Some(sig)) => format!("signal {sig} ({})", signal_name(sig)),
+        _ => "unknown status".to_string(),
+    }
+}
+
+fn signal_name(sig: i32) -> &'static str {
+    match sig {
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGINT => "SIGINT",
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGFPE => "SIGFPE",
+        _ => "other",
+    }
+}
+
+fn spawn(role: &str, args: &[String]) -> anyhow::Result<Supervised> {
+    use std::os::unix::process::CommandExt;
+    let exe = std::env::current_exe().context("cannot find the hil executable")?;
+    let mut command = std::process::Command::new(&exe);
+    command
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit());
+    // SAFETY: prctl is async-signal-safe; the closure allocates nothing.
+    unsafe {
+        command.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    let child = command
+        .spawn()
+        .with_context(|| format!("cannot start {role} ({})", exe.display()))?;
+    Ok(Supervised {
+        role: role.to_string(),
+        child,
+        status: None,
+    })
+}
+
+/// The outcome of `hil run`.
+pub struct RunOutcome {
+    /// The plant-server's report.
+    pub report: RunReport,
+    /// The working directory (scenario and report files).
+    pub workdir: PathBuf,
+}
+
+/// Default supervision timeout: startup plus the expected wall time with a wide margin.
+fn default_timeout_s(scenario: &Scenario) -> f64 {
+    let startup = scenario.run.startup_timeout_s;
+    match scenario.run.mode {
+        Mode::Realtime => startup + 30.0 + 2.0 * scenario.run.duration_s,
+        // Lockstep runs far above 1000 cycles/s even under emulation.
+        Mode::Lockstep => startup + 60.0 + scenario.n_cycles() as f64 / 1000.0,
+    }
+}
+
+/// Runs a resolved scenario: starts, supervises and stops the processes.
+pub fn run_scenario(
+    scenario: &Scenario,
+    timeout_s: Option<f64>,
+    keep_workdir: bool,
+) -> anyhow::Result<RunOutcome> {
+    let stop = runtime::signals::install_stop_flag();
+    let instance = scenario
+        .run
+        .instance
+        .clone()
+        .unwrap_or_else(|| runtime::names::unique_instance("run"));
+    let workdir = std::env::temp_dir().join(format!("gantry-hil-{instance}"));
+    std::fs::create_dir_all(&workdir)
+        .with_context(|| format!("cannot create {}", workdir.display()))?;
+    let scenario_path = workdir.join("scenario.toml");
+    let report_path = workdir.join("report.json");
+    let _ = std::fs::remove_file(&report_path);
+    std::fs::write(&scenario_path, scenario.to_toml())
+        .with_context(|| format!("cannot write {}", scenario_path.display()))?;
+
+    let result = supervise(scenario, &instance, &scenario_path, &report_path, timeout_s, stop);
+    // Whatever happened, remove what dead processes of this instance left in shared memory.
+    if let Err(e) = runtime::ipc::cleanup_dead_nodes(&instance) {
+        eprintln!("hil: warning: {e}");
+    }
+    let report = result.and_then(|()| {
+        let text = std::fs::read_to_string(&report_path).with_context(|| {
+            format!(
+                "plant-server finished without writing its report {}",
+                report_path.display()
+            )
+        })?;
+        serde_json::from_str::<RunReport>(&text).context("cannot parse the plant-server report")
+    });
+    if !keep_workdir {
+        let _ = std::fs::remove_dir_all(&workdir);
+    }
+    Ok(RunOutcome {
+        report: report?,
+        workdir,
+    })
+}
+
+fn supervise(
+    scenario: &Scenario,
+    instance: &str,
+    scenario_path: &Path,
+    report_path: &Path,
+    timeout_s: Option<f64>,
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<()> {
+    let scenario_arg = scenario_path.display().to_string();
+    let mut children = vec![spawn(
+        "plant-server",
+        &[
+            "plant-server".into(),
+            "--scenario".into(),
+            scenario_arg.clone(),
+            "--instance".into(),
+            instance.to_string(),
+            "--report-json".into(),
+            report_path.display().to_string(),
+        ],
+    )?];
+    for (idx, c) in scenario.controllers.iter().enumerate() {
+        let role = format!("controller {} (law {})", c.id, c.law);
+        match spawn(
+            &role,
+            &[
+                "controller".into(),
+                "--scenario".into(),
+                scenario_arg.clone(),
+                "--instance".into(),
+                instance.to_string(),
+                "--index".into(),
+                idx.to_string(),
+            ],
+        ) {
+            Ok(child) => children.push(child),
+            Err(e) => {
+                stop_all(&mut children);
+                return Err(e);
+            }
+        }
+    }
+
+    let timeout = Duration::from_secs_f64(timeout_s.unwrap_or_else(|| default_timeout_s(scenario)));
+    let started = Instant::now();
+    let outcome = loop {
+        if stop.load(Ordering::Relaxed) {
+            break Err(anyhow::anyhow!("interrupted: stopped all processes"));
+        }
+        if started.elapsed() > timeout {
+            break Err(anyhow::anyhow!(
+                "timeout: the run did not finish within {:.1} s; stopped all processes",
+                timeout.as_secs_f64()
+            ));
+        }
+        let plant_status = children[0].poll()?;
+        let mut crashed = None;
+        for child in children.iter_mut().skip(1) {
+            if let Some(status) = child.poll()? {
+                if plant_status.is_none() {
+                    crashed = Some(format!(
+                        "{} exited before the run ended ({})",
+                        child.role,
+                        describe(status)
+                    ));
+                    break;
+                }
+            }
+        }
+        if let Some(message) = crashed {
+            break Err(anyhow::anyhow!("{message}; stopped all processes"));
+        }
+        if let Some(status) = plant_status {
+            // 0: run complete; 3: the plant ended the run with a fault (reported).
+            if status.code() == Some(0) || status.code() == Some(3) {
+                break Ok(());
+            }
+            break Err(anyhow::anyhow!(
+                "plant-server failed ({}); stopped all processes",
+                describe(status)
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+
+    // Controllers leave on the end-of-run sample; give them a moment, then stop them.
+    let grace = Instant::now();
+    while grace.elapsed() < Duration::from_secs(3) {
+        let mut all_done = true;
+        for child in children.iter_mut() {
+            all_done &= child.poll()?.is_some();
+        }
+        if all_done {
+            break;
+        }
+        if outcome.is_err() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    stop_all(&mut children);
+    if outcome.is_ok() {
+        for child in &children[1..] {
+            if let Some(status) = child.status {
+                if !status.success() {
+                    bail!("{} failed at the end of the run ({})", child.role, describe(status));
+                }
+            }
+        }
+    }
+    outcome
+}
+
+/// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
+fn stop_all(children: &mut [Supervised]) {
+    for child in children.iter() {
+        child.signal(libc::SIGTERM);
+    }
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(2) {
+        let running = children
+            .iter_mut()
+            .filter(|c| matches!(c.poll(), Ok(None)))
+            .count();
+        if running == 0 {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    for child in children.iter_mut() {
+        if child.status.is_none() {
+            let _ = child.child.kill();
+            child.status = child.child.wait().ok();
+        }
+    }
+}
