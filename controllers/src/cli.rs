@@ -33,10 +33,9 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     };
     if let Some(law) = &args.law {
         let n = scenario.controllers.len();
-        let c = scenario
-            .controllers
-            .get_mut(args.index)
-            .ok_or_else(|| anyhow::anyhow!("--index {}: the scenario has {n} controller(s)", args.index))?;
+        let c = scenario.controllers.get_mut(args.index).ok_or_else(|| {
+            anyhow::anyhow!("--index {}: the scenario has {n} controller(s)", args.index)
+        })?;
         c.law = law.clone();
     }
     let instance = args

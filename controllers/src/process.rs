@@ -6,9 +6,9 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use runtime::clock::{monotonic_ns, period_ns};
-use runtime::ipc::{HilServices, IpcError};
 use runtime::iceoryx2::prelude::Service;
-use runtime::scenario::Scenario;
+use runtime::ipc::{HilServices, IpcError};
+use runtime::scenario::{Mode, Scenario};
 use runtime::wait::{receive_next, WaitStrategy};
 use runtime::wire::{self, Command, Sample};
 
@@ -173,7 +173,10 @@ pub fn run<S: Service>(
         command.tx_ns = monotonic_ns();
         command_tx.send(&command, services.command_subscriber_count())?;
         summary.n_answered += 1;
-        expected_ns = Some(sample.publish_ns + period);
+        // Lockstep: the next sample follows this command at once, not a period later.
+        if scenario.run.mode == Mode::Realtime {
+            expected_ns = Some(sample.publish_ns + period);
+        }
     }
 }
 

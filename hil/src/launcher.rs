@@ -223,7 +223,14 @@ pub fn run_scenario(
     std::fs::write(&scenario_path, scenario.to_toml())
         .with_context(|| format!("cannot write {}", scenario_path.display()))?;
 
-    let result = supervise(scenario, &instance, &scenario_path, &report_path, timeout_s, stop);
+    let result = supervise(
+        scenario,
+        &instance,
+        &scenario_path,
+        &report_path,
+        timeout_s,
+        stop,
+    );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_dead_nodes(&instance) {
         eprintln!("hil: warning: {e}");
@@ -291,6 +298,7 @@ fn supervise(
 
     let timeout = Duration::from_secs_f64(timeout_s.unwrap_or_else(|| default_timeout_s(scenario)));
     let started = Instant::now();
+    let mut clean_exit_at: Option<Instant> = None;
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
             break Err(anyhow::anyhow!("interrupted: stopped all processes"));
@@ -305,7 +313,13 @@ fn supervise(
         let mut crashed = None;
         for child in children.iter_mut().skip(1) {
             if let Some(status) = child.poll()? {
-                if plant_status.is_none() {
+                // A controller leaves with code 0 on the end-of-run sample, possibly a moment
+                // before the plant-server is reaped; anything else while the plant runs is a
+                // crash. A clean exit with the plant still running 2 s later is one too.
+                let early_clean_exit = status.success()
+                    && *clean_exit_at.get_or_insert_with(Instant::now) + Duration::from_secs(2)
+                        < Instant::now();
+                if plant_status.is_none() && (!status.success() || early_clean_exit) {
                     crashed = Some(format!(
                         "{} exited before the run ended ({})",
                         child.role,
@@ -351,7 +365,11 @@ fn supervise(
         for child in &children[1..] {
             if let Some(status) = child.status {
                 if !status.success() {
-                    bail!("{} failed at the end of the run ({})", child.role, describe(status));
+                    bail!(
+                        "{} failed at the end of the run ({})",
+                        child.role,
+                        describe(status)
+                    );
                 }
             }
         }
@@ -366,10 +384,12 @@ fn stop_all(children: &mut [Supervised]) {
     }
     let started = Instant::now();
     while started.elapsed() < Duration::from_secs(2) {
-        let running = children
-            .iter_mut()
-            .filter(|c| matches!(c.poll(), Ok(None)))
-            .count();
+        let mut running = 0;
+        for child in children.iter_mut() {
+            if matches!(child.poll(), Ok(None)) {
+                running += 1;
+            }
+        }
         if running == 0 {
             return;
         }

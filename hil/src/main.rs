@@ -2,6 +2,7 @@
 //! command-line entry points.
 
 mod launcher;
+mod reproduce;
 
 use clap::{Parser, Subcommand};
 
@@ -60,7 +61,9 @@ fn main() {
     let code = match cli.command {
         Commands::Run(args) => run(args),
         Commands::Design { law } => design(law),
-        Commands::PlantServer(args) => exit_code("plant-server", plant_server::cli::main_with(args)),
+        Commands::PlantServer(args) => {
+            exit_code("plant-server", plant_server::cli::main_with(args))
+        }
         Commands::Controller(args) => exit_code("controller", controllers::cli::main_with(args)),
     };
     std::process::exit(code);
@@ -93,7 +96,10 @@ fn run(args: launcher::RunArgs) -> i32 {
                 print!("{}", outcome.report.render_text());
             }
             if args.keep_workdir {
-                eprintln!("hil: working directory kept at {}", outcome.workdir.display());
+                eprintln!(
+                    "hil: working directory kept at {}",
+                    outcome.workdir.display()
+                );
             }
             if outcome.report.fault.is_some() {
                 3
@@ -128,7 +134,10 @@ fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
         q_diag,
         r: args.r,
     };
-    let design = controllers::gslqr::design_gslqr_report(&models::gantry6::Gantry6Params::table1(), &request)?;
+    let design = controllers::gslqr::design_gslqr_report(
+        &models::gantry6::Gantry6Params::table1(),
+        &request,
+    )?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&design)?);
     } else {
@@ -145,7 +154,10 @@ fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
         for [re, im] in &design.closed_loop_poles {
             println!("  {re:>12.3} {im:+12.3}i");
         }
-        println!("relative CARE residual: {:.2e}", design.care_relative_residual);
+        println!(
+            "relative CARE residual: {:.2e}",
+            design.care_relative_residual
+        );
     }
     Ok(())
 }

@@ -155,7 +155,10 @@ mod tests {
         let err = Sensors::new(&plant_config(), 1)
             .measure(plant.as_ref())
             .unwrap_err();
-        assert!(matches!(err, SensorError::PositionOutOfRange { channel: 1, .. }));
+        assert!(matches!(
+            err,
+            SensorError::PositionOutOfRange { channel: 1, .. }
+        ));
     }
 
     #[test]
@@ -189,7 +192,10 @@ mod tests {
         assert_eq!(a, draw(7));
         assert_ne!(a, draw(8));
         let std = (a.iter().map(|x| x * x).sum::<f64>() / a.len() as f64).sqrt();
-        assert!((std / config.current_noise_a - 1.0).abs() < 0.1, "std {std}");
+        assert!(
+            (std / config.current_noise_a - 1.0).abs() < 0.1,
+            "std {std}"
+        );
     }
 
     #[test]

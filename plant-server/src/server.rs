@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use models::{DriveVoltages, Plant, MAX_DRIVES, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
-use runtime::ipc::{HilServices, IpcError};
 use runtime::iceoryx2::prelude::Service;
+use runtime::ipc::{HilServices, IpcError};
 use runtime::report::RunReport;
 use runtime::scenario::{MissPolicy, Mode, Scenario};
 use runtime::stats::CycleStats;
@@ -250,7 +250,8 @@ pub fn run<S: Service>(
                     cmd.controller_id, cmd.sample_seq
                 ))
             } else {
-                cmd.validate(owned, info.n_drives).map_err(|e| e.to_string())
+                cmd.validate(owned, info.n_drives)
+                    .map_err(|e| e.to_string())
             };
             if let Err(message) = verdict {
                 rejected += 1;
@@ -389,7 +390,12 @@ pub fn run<S: Service>(
         seq: cycles_done,
         sim_time_ns: cycles_done * period,
         publish_ns: monotonic_ns(),
-        status: wire::SAMPLE_END_OF_RUN | if fault.is_some() { wire::SAMPLE_FAULT } else { 0 },
+        status: wire::SAMPLE_END_OF_RUN
+            | if fault.is_some() {
+                wire::SAMPLE_FAULT
+            } else {
+                0
+            },
         n_encoders: info.n_encoders as u16,
         n_drives: info.n_drives as u16,
         ..Sample::default()

@@ -242,11 +242,7 @@ impl<S: Service> HilServices<S> {
     > {
         Ok((
             Receiver::new_without_event(&self.sample, &self.names.sample, MAX_SUBSCRIBER_BUFFER)?,
-            Receiver::new_without_event(
-                &self.command,
-                &self.names.command,
-                MAX_SUBSCRIBER_BUFFER,
-            )?,
+            Receiver::new_without_event(&self.command, &self.names.command, MAX_SUBSCRIBER_BUFFER)?,
             Receiver::new_without_event(
                 &self.telemetry,
                 &self.names.telemetry,
@@ -297,13 +293,16 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
         service: &str,
     ) -> Result<Self, IpcError> {
         let mut sender = Self::new_without_event(topic, service)?;
-        sender.notifier = Some(ready.notifier_builder().create().map_err(|e| {
-            IpcError::Port {
-                port: "notifier",
-                service: service.to_string(),
-                reason: e.to_string(),
-            }
-        })?);
+        sender.notifier = Some(
+            ready
+                .notifier_builder()
+                .create()
+                .map_err(|e| IpcError::Port {
+                    port: "notifier",
+                    service: service.to_string(),
+                    reason: e.to_string(),
+                })?,
+        );
         Ok(sender)
     }
 
@@ -376,13 +375,17 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
         buffer: usize,
     ) -> Result<Self, IpcError> {
         let mut receiver = Self::new_without_event(topic, service, buffer)?;
-        receiver.listener = Some(ready.listener_builder().create().map_err(|e| {
-            IpcError::Port {
-                port: "listener",
-                service: service.to_string(),
-                reason: e.to_string(),
-            }
-        })?);
+        receiver.listener =
+            Some(
+                ready
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| IpcError::Port {
+                        port: "listener",
+                        service: service.to_string(),
+                        reason: e.to_string(),
+                    })?,
+            );
         Ok(receiver)
     }
 
@@ -443,13 +446,11 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
     /// new one instead of returning at once for a message already received.
     pub fn drain_notifications(&self) -> Result<(), IpcError> {
         if let Some(listener) = &self.listener {
-            listener
-                .try_wait(|_| {})
-                .map_err(|e| IpcError::Transfer {
-                    op: "wait",
-                    service: self.service.clone(),
-                    reason: e.to_string(),
-                })?;
+            listener.try_wait(|_| {}).map_err(|e| IpcError::Transfer {
+                op: "wait",
+                service: self.service.clone(),
+                reason: e.to_string(),
+            })?;
         }
         Ok(())
     }

@@ -287,7 +287,10 @@ impl Scenario {
             if value.is_finite() && value > 0.0 {
                 Ok(())
             } else {
-                Err(invalid(field, format!("must be a finite number > 0 (got {value})")))
+                Err(invalid(
+                    field,
+                    format!("must be a finite number > 0 (got {value})"),
+                ))
             }
         };
         positive("run.rate_hz", run.rate_hz)?;
@@ -329,8 +332,7 @@ impl Scenario {
             crate::names::validate_instance(instance).map_err(|m| invalid("run.instance", m))?;
         }
         WaitStrategy::parse(&run.plant_wait).map_err(|m| invalid("run.plant_wait", m))?;
-        WaitStrategy::parse(&run.controller_wait)
-            .map_err(|m| invalid("run.controller_wait", m))?;
+        WaitStrategy::parse(&run.controller_wait).map_err(|m| invalid("run.controller_wait", m))?;
         if let Some(p) = run.rt.fifo_priority {
             if !(1..=99).contains(&p) {
                 return Err(invalid(
@@ -352,13 +354,19 @@ impl Scenario {
         if !(plant.current_noise_a.is_finite() && plant.current_noise_a >= 0.0) {
             return Err(invalid(
                 "plant.current_noise_a",
-                format!("must be a finite number >= 0 (got {})", plant.current_noise_a),
+                format!(
+                    "must be a finite number >= 0 (got {})",
+                    plant.current_noise_a
+                ),
             ));
         }
         if plant.measurement_delay_cycles > 1000 {
             return Err(invalid(
                 "plant.measurement_delay_cycles",
-                format!("must be at most 1000 (got {})", plant.measurement_delay_cycles),
+                format!(
+                    "must be at most 1000 (got {})",
+                    plant.measurement_delay_cycles
+                ),
             ));
         }
         if let Some(pos) = plant.load_position_m {
@@ -388,7 +396,10 @@ impl Scenario {
             }
             ids.push(c.id);
             if c.drives.is_empty() {
-                return Err(invalid(&field("drives"), "must name at least one drive".into()));
+                return Err(invalid(
+                    &field("drives"),
+                    "must name at least one drive".into(),
+                ));
             }
             for &d in &c.drives {
                 if d >= MAX_DRIVES {
@@ -447,15 +458,25 @@ mod tests {
         let cases = [
             ("rate_hz = 10000.0", "rate_hz = -5.0", "run.rate_hz"),
             ("duration_s = 3.0", "duration_s = nan", "run.duration_s"),
-            ("deadline_fraction = 0.8", "deadline_fraction = 1.5", "run.deadline_fraction"),
+            (
+                "deadline_fraction = 0.8",
+                "deadline_fraction = 1.5",
+                "run.deadline_fraction",
+            ),
             ("substeps = 4", "substeps = 0", "plant.substeps"),
             ("drives = [0, 1]", "drives = [0, 7]", "controller[0].drives"),
-            ("miss_policy = \"hold-last\"", "miss_policy = \"pray\"", "miss_policy"),
+            (
+                "miss_policy = \"hold-last\"",
+                "miss_policy = \"pray\"",
+                "miss_policy",
+            ),
             ("mode = \"lockstep\"", "mode = \"fast\"", "mode"),
             ("seed = 1", "seed = 1\nspeed = 2", "speed"),
         ];
         for (from, to, field) in cases {
-            let err = Scenario::parse(&with(from, to), "my.toml").unwrap_err().to_string();
+            let err = Scenario::parse(&with(from, to), "my.toml")
+                .unwrap_err()
+                .to_string();
             assert!(err.starts_with("my.toml"), "{err}");
             assert!(err.contains(field), "{field} not in: {err}");
         }

@@ -140,8 +140,10 @@ impl CycleStats {
     pub fn record_exchange(&mut self, publish_ns: u64, rx_ns: u64, tx_ns: u64, arrival_ns: u64) {
         self.sample_latency.record(rx_ns as i64 - publish_ns as i64);
         self.compute.record(tx_ns as i64 - rx_ns as i64);
-        self.command_latency.record(arrival_ns as i64 - tx_ns as i64);
-        self.round_trip.record(arrival_ns as i64 - publish_ns as i64);
+        self.command_latency
+            .record(arrival_ns as i64 - tx_ns as i64);
+        self.round_trip
+            .record(arrival_ns as i64 - publish_ns as i64);
     }
 
     /// Summaries for the report.

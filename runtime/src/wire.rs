@@ -242,7 +242,10 @@ impl Command {
                     owned_mask,
                 });
             }
-            for (axis, value) in [("ud_v", self.ud_v[drive_idx]), ("uq_v", self.uq_v[drive_idx])] {
+            for (axis, value) in [
+                ("ud_v", self.ud_v[drive_idx]),
+                ("uq_v", self.uq_v[drive_idx]),
+            ] {
                 if !value.is_finite() {
                     return Err(CommandError::NonFinite {
                         controller_id: self.controller_id,

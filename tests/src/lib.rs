@@ -49,7 +49,12 @@ pub fn instance(test: &str) -> String {
 pub fn leftover_files(instance: &str) -> Vec<PathBuf> {
     let prefix = format!("iox2_hil_{instance}_");
     let mut found = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+    for dir in [
+        "/dev/shm",
+        "/tmp/iceoryx2",
+        "/tmp/iceoryx2/nodes",
+        "/tmp/iceoryx2/services",
+    ] {
         collect(Path::new(dir), &prefix, &mut found, 0);
     }
     found

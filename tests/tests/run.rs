@@ -39,7 +39,10 @@ fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
     // The step of seed 000 eq. (34) goes to 0.1 m at t = 1 s; by 1.9 s both drives settled.
     for axis in 0..2 {
         let final_m = a["final_position_m"][axis].as_f64().unwrap();
-        assert!((final_m - 0.1).abs() < 50e-6, "axis {axis} ends at {final_m} m");
+        assert!(
+            (final_m - 0.1).abs() < 50e-6,
+            "axis {axis} ends at {final_m} m"
+        );
     }
     let sync = f64_at(&a, &["max_sync_error_mm"]);
     assert!(sync > 0.0 && sync < 5.0, "max sync error {sync} mm");
@@ -62,8 +65,16 @@ fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
 fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
     let inst = instance("rt");
     let out = hil(&[
-        "run", "--json", "--mode", "realtime", "--rate-hz", "1000", "--duration-s", "1.0",
-        "--instance", &inst,
+        "run",
+        "--json",
+        "--mode",
+        "realtime",
+        "--rate-hz",
+        "1000",
+        "--duration-s",
+        "1.0",
+        "--instance",
+        &inst,
     ]);
     assert!(
         out.status.success(),
@@ -75,9 +86,16 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
     assert_eq!(r["cycles"], 1000);
     let answered = r["round_trip_ns"]["count"].as_u64().unwrap();
     let misses = r["deadline_misses"].as_u64().unwrap();
-    assert_eq!(answered + misses, 1000, "every cycle is either answered or a miss");
+    assert_eq!(
+        answered + misses,
+        1000,
+        "every cycle is either answered or a miss"
+    );
     for key in ["p50", "p90", "p99", "p999", "max"] {
-        assert!(f64_at(&r, &["round_trip_ns", key]) > 0.0, "round_trip_ns.{key}");
+        assert!(
+            f64_at(&r, &["round_trip_ns", key]) > 0.0,
+            "round_trip_ns.{key}"
+        );
     }
     assert!(f64_at(&r, &["round_trip_ns", "p50"]) <= f64_at(&r, &["round_trip_ns", "max"]));
     assert_eq!(r["tick_lateness_ns"]["count"], 1000);
@@ -90,8 +108,15 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
 fn start_long_run(inst: &str) -> (std::process::Child, Vec<u32>) {
     let child = Command::new(hil_bin())
         .args([
-            "run", "--mode", "realtime", "--rate-hz", "1000", "--duration-s", "60",
-            "--instance", inst,
+            "run",
+            "--mode",
+            "realtime",
+            "--rate-hz",
+            "1000",
+            "--duration-s",
+            "60",
+            "--instance",
+            inst,
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -105,7 +130,10 @@ fn start_long_run(inst: &str) -> (std::process::Child, Vec<u32>) {
             std::thread::sleep(Duration::from_millis(500));
             return (child, kids);
         }
-        assert!(started.elapsed() < Duration::from_secs(20), "children did not start");
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "children did not start"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -140,7 +168,8 @@ fn killed_controller_is_reported_and_everything_is_cleaned_up() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
     assert!(
-        stderr.contains("controller 1 (law gslqr) exited before the run ended (signal 9 (SIGKILL))"),
+        stderr
+            .contains("controller 1 (law gslqr) exited before the run ended (signal 9 (SIGKILL))"),
         "stderr: {stderr}"
     );
     for kid in kids {
@@ -166,19 +195,23 @@ fn ctrl_c_stops_all_processes() {
     for kid in kids {
         assert!(!alive(kid), "child {kid} still runs after Ctrl-C");
     }
-    assert!(leftover_files(&inst).is_empty(), "{:?}", leftover_files(&inst));
+    assert!(
+        leftover_files(&inst).is_empty(),
+        "{:?}",
+        leftover_files(&inst)
+    );
 }
 
 fn fails_naming(args: &[&str], needles: &[&str]) {
     let out = hil(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{args:?} succeeded");
-    assert!(
-        !stderr.contains("panicked"),
-        "{args:?} panicked: {stderr}"
-    );
+    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
     for needle in needles {
-        assert!(stderr.contains(needle), "{args:?}: {needle:?} not in: {stderr}");
+        assert!(
+            stderr.contains(needle),
+            "{args:?}: {needle:?} not in: {stderr}"
+        );
     }
 }
 
@@ -191,7 +224,10 @@ fn bad_command_line_values_give_errors_naming_the_flag_or_field() {
     fails_naming(&["run", "--plant", "gantry7"], &["gantry7"]);
     fails_naming(&["run", "--controller", "magic"], &["magic"]);
     fails_naming(&["run", "--instance", "../etc"], &["run.instance"]);
-    fails_naming(&["run", "--scenario", "/nonexistent/x.toml"], &["/nonexistent/x.toml"]);
+    fails_naming(
+        &["run", "--scenario", "/nonexistent/x.toml"],
+        &["/nonexistent/x.toml"],
+    );
     fails_naming(&["design", "gslqr", "--l1", "0.2", "--l2", "0.5"], &["l2"]);
     fails_naming(&["design", "gslqr", "--q", "1,2,3"], &["6"]);
 }
@@ -203,10 +239,18 @@ fn bad_scenario_files_give_errors_naming_file_and_field() {
     let default = runtime_default_scenario();
     let cases = [
         ("substeps = 4", "substeps = 0", "plant.substeps"),
-        ("bus_voltage_v = 300.0", "bus_voltage_v = -1.0", "plant.bus_voltage_v"),
+        (
+            "bus_voltage_v = 300.0",
+            "bus_voltage_v = -1.0",
+            "plant.bus_voltage_v",
+        ),
         ("seed = 1", "seed = 1\nturbo = true", "turbo"),
         ("r = 0.02", "r = -0.02", "r"),
-        ("q = [500.0, 500.0, 1.0, 1.0, 0.1, 0.1]", "q = [500.0, 500.0]", "q"),
+        (
+            "q = [500.0, 500.0, 1.0, 1.0, 0.1, 0.1]",
+            "q = [500.0, 500.0]",
+            "q",
+        ),
         ("drives = [0, 1]", "drives = [0, 5]", "controller[0].drives"),
         ("kind = \"step34\"", "kind = \"zigzag\"", "zigzag"),
         ("rate_hz = 10000.0", "rate_hz = \"fast\"", "rate_hz"),
@@ -222,6 +266,9 @@ fn bad_scenario_files_give_errors_naming_file_and_field() {
 }
 
 fn runtime_default_scenario() -> String {
-    std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/default.toml"))
-        .expect("scenarios/default.toml")
+    std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../scenarios/default.toml"
+    ))
+    .expect("scenarios/default.toml")
 }

@@ -1,0 +1,156 @@
+//! Thrust-allocation baseline of seed 000 (its ref. [1], Li, Yao and Wang 2018).
+//!
+//! Seed 000 describes the baseline only by its allocation ratio
+//! `u1 / u2 = k_t2 l2 / (k_t1 l1)` (Section 3). Our implementation:
+//!
+//! 1. One position loop on the centroid: `y_C = (l2 y1 + l1 y2) / L` (seed 000, eq. (2)),
+//!    with a PID ([`PidGains`]: derivative on the measured centroid velocity, clamping
+//!    anti-windup) giving a common voltage `U` against the error `yd - y_C`.
+//! 2. The voltage is split in the seed's ratio: `u1 = w1 U`, `u2 = w2 U` with
+//!    `w1 = 2 k_t2 l2 / (k_t1 l1 + k_t2 l2)`, `w2 = 2 k_t1 l1 / (k_t1 l1 + k_t2 l2)`, so
+//!    `u1 / u2 = k_t2 l2 / (k_t1 l1)` and `w1 = w2 = 1` for a centred load. With equal coil
+//!    resistances this puts the thrusts in the ratio `f1 / f2 = l2 / l1`, which produces no
+//!    torque about the centroid (`f1 l1 = f2 l2`), so the common loop does not excite the
+//!    beam rotation.
+//!
+//! Departures: ref. [1] wraps the allocation in an adaptive robust controller with its own
+//! synchronisation loop; the seed compares only against the allocation, so we keep no
+//! rotation loop (the joint stiffness `K_alpha` alone keeps `y1 ~ y2`). The split is applied
+//! to voltages, as the seed writes it, not to forces: the back-EMF `k_e y'` is common to
+//! both motors while they move together, so the thrust ratio is exact only at low speed.
+
+use crate::estimator::KinematicObserver;
+use crate::law::{ControlInput, ControlLaw, ControlOutput};
+use crate::pid::{pid_update, PidGains};
+
+/// Geometry and motor constants the allocation needs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AllocationGeometry {
+    /// Distance from Y1 to the centroid [m].
+    pub l1_m: f64,
+    /// Distance from Y2 to the centroid [m].
+    pub l2_m: f64,
+    /// Thrust constant of Y1 [N/A].
+    pub kt1_n_per_a: f64,
+    /// Thrust constant of Y2 [N/A].
+    pub kt2_n_per_a: f64,
+}
+
+impl AllocationGeometry {
+    /// The split weights `(w1, w2)` (see the module documentation).
+    pub fn weights(&self) -> (f64, f64) {
+        let a1 = self.kt2_n_per_a * self.l2_m;
+        let a2 = self.kt1_n_per_a * self.l1_m;
+        (2.0 * a1 / (a1 + a2), 2.0 * a2 / (a1 + a2))
+    }
+}
+
+/// Common centroid loop with the seed's thrust allocation.
+#[derive(Debug, Clone)]
+pub struct ThrustAllocation {
+    gains: PidGains,
+    common_gains: PidGains,
+    geometry: AllocationGeometry,
+    weights: (f64, f64),
+    observer: KinematicObserver,
+    integrator_v: f64,
+}
+
+impl ThrustAllocation {
+    /// A law for the given loop gains (on `U`) and geometry; `gains.output_limit_v` limits
+    /// each of `u1`, `u2`.
+    pub fn new(gains: PidGains, geometry: AllocationGeometry) -> Self {
+        let weights = geometry.weights();
+        // Limit U so that neither w1 U nor w2 U exceeds the per-drive limit; the
+        // anti-windup then acts on the common loop.
+        let common_gains = PidGains {
+            output_limit_v: gains.output_limit_v.abs() / weights.0.max(weights.1),
+            ..gains
+        };
+        Self {
+            gains,
+            common_gains,
+            geometry,
+            weights,
+            observer: KinematicObserver::new(gains.observer_bandwidth_hz),
+            integrator_v: 0.0,
+        }
+    }
+
+    /// The split weights `(w1, w2)` in use.
+    pub fn weights(&self) -> (f64, f64) {
+        self.weights
+    }
+}
+
+impl ControlLaw for ThrustAllocation {
+    fn name(&self) -> &'static str {
+        "thrust-allocation"
+    }
+
+    fn step(&mut self, input: &ControlInput<'_>, output: &mut ControlOutput) {
+        *output = ControlOutput::default();
+        if input.encoder_counts.len() < 2 {
+            return;
+        }
+        let g = &self.geometry;
+        let length_m = g.l1_m + g.l2_m;
+        // seed 000, eq. (2).
+        let yc_m = (g.l2_m * input.position_m(0) + g.l1_m * input.position_m(1)) / length_m;
+        self.observer.update(yc_m, input.period_s);
+        let error_m = input.reference.position_m[0] - yc_m;
+        let common_v = pid_update(
+            &self.common_gains,
+            error_m,
+            self.observer.velocity_m_s(),
+            input.period_s,
+            &mut self.integrator_v,
+        );
+        let limit_v = self.gains.output_limit_v.abs();
+        output.uq_v[0] = (self.weights.0 * common_v).clamp(-limit_v, limit_v);
+        output.uq_v[1] = (self.weights.1 * common_v).clamp(-limit_v, limit_v);
+    }
+
+    fn reset(&mut self) {
+        self.observer.reset();
+        self.integrator_v = 0.0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reference::ReferencePoint;
+
+    #[test]
+    fn voltages_follow_the_seed_ratio() {
+        let geometry = AllocationGeometry {
+            l1_m: 0.2,
+            l2_m: 0.6,
+            kt1_n_per_a: 61.0,
+            kt2_n_per_a: 50.0,
+        };
+        let mut law = ThrustAllocation::new(PidGains::default(), geometry);
+        let mut reference = ReferencePoint::default();
+        reference.position_m[0] = 1e-3;
+        let input = ControlInput {
+            time_s: 0.0,
+            period_s: 1e-4,
+            encoder_counts: &[0, 0],
+            encoder_resolution_m: 1e-7,
+            current_d_a: &[0.0; 2],
+            current_q_a: &[0.0; 2],
+            reference: &reference,
+        };
+        let mut out = ControlOutput::default();
+        law.step(&input, &mut out);
+        assert!(out.uq_v[0] > 0.0);
+        let ratio = out.uq_v[0] / out.uq_v[1];
+        assert!(
+            (ratio - 50.0 * 0.6 / (61.0 * 0.2)).abs() < 1e-12,
+            "ratio {ratio}"
+        );
+        let (w1, w2) = law.weights();
+        assert!((w1 + w2 - 2.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,96 @@
+//! Runs the `vcan-suite` binary on real vcan: natively when this kernel has vcan, otherwise in a qemu VM.
+//!
+//! One VM boot runs three commands: the whole suite, the suite asked for a
+//! case that does not exist (must exit non-zero: proves that exit codes cross
+//! the VM boundary and that an empty selection is not a pass), and one case
+//! alone. Set `GANTRY_VCAN_MODE=vm` to force the VM on a kernel with vcan.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use tests::vm::{self, suite, VmCommand, VmSpec};
+
+const SUITE: &str = env!("CARGO_BIN_EXE_vcan-suite");
+
+fn listed_cases() -> Vec<String> {
+    let out = Command::new(SUITE)
+        .arg("--list")
+        .output()
+        .expect("run vcan-suite --list");
+    assert!(out.status.success(), "vcan-suite --list failed: {out:?}");
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(str::to_owned)
+        .collect()
+}
+
+#[test]
+fn vcan_suite_passes_on_real_vcan() {
+    let started = Instant::now();
+    let expected = listed_cases();
+    assert!(
+        expected.len() >= 4,
+        "vcan-suite lists too few cases: {expected:?}"
+    );
+    let vm_exe = format!("{}/vcan-suite", vm::VM_BIN_DIR);
+    let spec = VmSpec::new(Duration::from_secs(600))
+        .executable("suite", Path::new(SUITE), &[])
+        .command(VmCommand::new(
+            "no-such-case",
+            &[&vm_exe, "--exact", "no_such_case"],
+        ))
+        .command(VmCommand::new(
+            "one-case",
+            &[&vm_exe, "--exact", "missing_interface_is_enodev"],
+        ));
+
+    let outcome = vm::run_on_vcan(&spec).unwrap_or_else(|e| panic!("{e}"));
+    let out = outcome.output_of("suite");
+    let cases = suite::parse(&out);
+    println!(
+        "vcan suite ran {:?}: {} cases, boot {:?}, run {:?}, test total {:?}",
+        outcome.mode,
+        cases.len(),
+        outcome.boot_time,
+        outcome.elapsed,
+        started.elapsed()
+    );
+    for c in &cases {
+        println!(
+            "  {} {} {}",
+            if c.passed { "ok    " } else { "FAILED" },
+            c.name,
+            c.detail
+        );
+    }
+
+    let failed: Vec<_> = cases.iter().filter(|c| !c.passed).collect();
+    assert!(
+        failed.is_empty(),
+        "vcan cases failed: {failed:#?}\n--- output ---\n{out}"
+    );
+    for name in &expected {
+        assert!(
+            cases.iter().any(|c| &c.name == name && c.passed),
+            "case {name} did not report ok\n--- output ---\n{out}"
+        );
+    }
+    assert_eq!(cases.len(), expected.len(), "unexpected case lines\n{out}");
+    assert_eq!(
+        outcome.exit_code("suite"),
+        Some(0),
+        "suite exit code\n{out}"
+    );
+
+    assert_eq!(
+        outcome.exit_code("no-such-case"),
+        Some(1),
+        "an empty selection must fail\n{}",
+        outcome.output_of("no-such-case")
+    );
+    let one = suite::parse(&outcome.output_of("one-case"));
+    assert_eq!(one.len(), 1, "{one:?}");
+    assert!(one[0].passed, "{one:?}");
+    assert_eq!(outcome.exit_code("one-case"), Some(0));
+}
