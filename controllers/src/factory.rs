@@ -144,7 +144,12 @@ pub fn build_law(
                     format!("must be finite (got {})", p.ff_gain),
                 ));
             }
-            check_bandwidth("ff_observer_bandwidth_hz", p.ff_observer_bandwidth_hz, ctx)?;
+            let ff_observer_bandwidth_hz = check_bandwidth(
+                "ff_observer_bandwidth_hz",
+                p.ff_observer_bandwidth_hz,
+                DEFAULT_FF_OBSERVER_BANDWIDTH_HZ,
+                ctx,
+            )?;
             let k = design_gslqr(&design.params, design.l1_m, q, r)?;
             let coupling = CouplingModel::new(&design.params, design.l1_m);
             Ok(Box::new(GslqrFf::new(
@@ -152,7 +157,7 @@ pub fn build_law(
                 options,
                 coupling,
                 p.ff_gain,
-                p.ff_observer_bandwidth_hz,
+                ff_observer_bandwidth_hz,
             )))
         }
         "pid" => {
@@ -278,12 +283,22 @@ fn check_r(r: f64) -> Result<f64, LawConfigError> {
     }
 }
 
-fn check_bandwidth(field: &'static str, hz: f64, ctx: &LawContext) -> Result<(), LawConfigError> {
+/// Resolves an observer bandwidth: a value the user set must lie in (0, 0.25/T]; when unset
+/// the default is used, lowered to 0.2/T at slow rates (300 Hz is out of reach at 1 kHz).
+fn check_bandwidth(
+    field: &'static str,
+    hz: Option<f64>,
+    default_hz: f64,
+    ctx: &LawContext,
+) -> Result<f64, LawConfigError> {
     // The observer poles exp(-2 pi f T) stay well-behaved far below the Nyquist rate;
     // above f T = 0.25 the estimate is mostly quantisation noise.
     let max_hz = 0.25 / ctx.period_s;
+    let Some(hz) = hz else {
+        return Ok(default_hz.min(0.2 / ctx.period_s));
+    };
     if hz.is_finite() && hz > 0.0 && hz <= max_hz {
-        Ok(())
+        Ok(hz)
     } else {
         Err(invalid(
             field,
@@ -309,32 +324,31 @@ fn default_q() -> Vec<f64> {
 fn default_r() -> f64 {
     SEED_R
 }
-fn default_observer_bandwidth() -> f64 {
-    DEFAULT_OBSERVER_BANDWIDTH_HZ
-}
 fn default_ff_gain() -> f64 {
     SEED_FF_GAIN
-}
-fn default_ff_bandwidth() -> f64 {
-    DEFAULT_FF_OBSERVER_BANDWIDTH_HZ
 }
 
 /// Runtime options shared by `gslqr` and `gslqr-ff`.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 struct LqrRuntime {
-    observer_bandwidth_hz: f64,
+    observer_bandwidth_hz: Option<f64>,
     voltage_limit_v: Option<f64>,
 }
 
 impl LqrRuntime {
     fn validate(&self, ctx: &LawContext) -> Result<GslqrOptions, LawConfigError> {
-        check_bandwidth("observer_bandwidth_hz", self.observer_bandwidth_hz, ctx)?;
+        let observer_bandwidth_hz = check_bandwidth(
+            "observer_bandwidth_hz",
+            self.observer_bandwidth_hz,
+            DEFAULT_OBSERVER_BANDWIDTH_HZ,
+            ctx,
+        )?;
         let voltage_limit_v = match self.voltage_limit_v {
             Some(v) => check_limit("voltage_limit_v", v)?,
             None => f64::INFINITY,
         };
         Ok(GslqrOptions {
-            observer_bandwidth_hz: self.observer_bandwidth_hz,
+            observer_bandwidth_hz,
             voltage_limit_v,
         })
     }
@@ -353,9 +367,9 @@ pub struct GslqrParams {
     /// Design load position `l1` [m]; the plant's `load_position_m` by default.
     #[serde(default)]
     pub l1_m: Option<f64>,
-    /// Velocity observer bandwidth [Hz].
-    #[serde(default = "default_observer_bandwidth")]
-    pub observer_bandwidth_hz: f64,
+    /// Velocity observer bandwidth [Hz]; 300 Hz (at most 0.2/T) by default.
+    #[serde(default)]
+    pub observer_bandwidth_hz: Option<f64>,
     /// Output clamp [V]; none by default (the plant clips to its bus voltage).
     #[serde(default)]
     pub voltage_limit_v: Option<f64>,
@@ -383,18 +397,18 @@ pub struct GslqrFfParams {
     /// Design load position `l1` [m]; the plant's `load_position_m` by default.
     #[serde(default)]
     pub l1_m: Option<f64>,
-    /// Velocity observer bandwidth [Hz].
-    #[serde(default = "default_observer_bandwidth")]
-    pub observer_bandwidth_hz: f64,
+    /// Velocity observer bandwidth [Hz]; 300 Hz (at most 0.2/T) by default.
+    #[serde(default)]
+    pub observer_bandwidth_hz: Option<f64>,
     /// Output clamp [V]; none by default.
     #[serde(default)]
     pub voltage_limit_v: Option<f64>,
     /// Gain on the decoupling forces `f_bc1`, `f_bc2`; seed 000's 0.13 by default.
     #[serde(default = "default_ff_gain")]
     pub ff_gain: f64,
-    /// Bandwidth of the acceleration observers [Hz].
-    #[serde(default = "default_ff_bandwidth")]
-    pub ff_observer_bandwidth_hz: f64,
+    /// Bandwidth of the acceleration observers [Hz]; 100 Hz (at most 0.2/T) by default.
+    #[serde(default)]
+    pub ff_observer_bandwidth_hz: Option<f64>,
 }
 
 impl GslqrFfParams {
@@ -418,8 +432,8 @@ pub struct PidGainParams {
     pub kd_v_s_per_m: f64,
     /// Output clamp [V].
     pub output_limit_v: f64,
-    /// Velocity observer bandwidth [Hz].
-    pub observer_bandwidth_hz: f64,
+    /// Velocity observer bandwidth [Hz]; the law's default (at most 0.2/T) if unset.
+    pub observer_bandwidth_hz: Option<f64>,
 }
 
 impl Default for PidGainParams {
@@ -430,7 +444,7 @@ impl Default for PidGainParams {
             ki_v_per_m_s: g.ki_v_per_m_s,
             kd_v_s_per_m: g.kd_v_s_per_m,
             output_limit_v: g.output_limit_v,
-            observer_bandwidth_hz: g.observer_bandwidth_hz,
+            observer_bandwidth_hz: None,
         }
     }
 }
@@ -447,13 +461,18 @@ impl PidGainParams {
             }
         }
         check_limit("output_limit_v", self.output_limit_v)?;
-        check_bandwidth("observer_bandwidth_hz", self.observer_bandwidth_hz, ctx)?;
+        let observer_bandwidth_hz = check_bandwidth(
+            "observer_bandwidth_hz",
+            self.observer_bandwidth_hz,
+            PidGains::default().observer_bandwidth_hz,
+            ctx,
+        )?;
         Ok(PidGains {
             kp_v_per_m: self.kp_v_per_m,
             ki_v_per_m_s: self.ki_v_per_m_s,
             kd_v_s_per_m: self.kd_v_s_per_m,
             output_limit_v: self.output_limit_v,
-            observer_bandwidth_hz: self.observer_bandwidth_hz,
+            observer_bandwidth_hz,
         })
     }
 }
@@ -481,8 +500,8 @@ pub struct ThrustAllocationParams {
     pub kd_v_s_per_m: f64,
     /// Output clamp per drive [V].
     pub output_limit_v: f64,
-    /// Velocity observer bandwidth [Hz].
-    pub observer_bandwidth_hz: f64,
+    /// Velocity observer bandwidth [Hz]; the law's default (at most 0.2/T) if unset.
+    pub observer_bandwidth_hz: Option<f64>,
 }
 
 impl Default for ThrustAllocationParams {

@@ -232,7 +232,7 @@ pub fn run_scenario(
         stop,
     );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
-    if let Err(e) = runtime::ipc::cleanup_dead_nodes(&instance) {
+    if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
         eprintln!("hil: warning: {e}");
     }
     let report = result.and_then(|()| {

@@ -113,20 +113,36 @@ pub fn create_node<S: Service>(instance: &str, node_name: &str) -> Result<Node<S
         .map_err(|e| err(e.to_string()))
 }
 
-/// Removes the resources that crashed processes of `instance` left behind (shared memory,
-/// sockets). Call after all children are gone.
-pub fn cleanup_dead_nodes(instance: &str) -> Result<(), IpcError> {
+/// Removes what the processes of `instance` left behind: the resources of crashed nodes
+/// (shared memory, sockets) and, once no node of the instance is alive, the instance's
+/// global management segment. Call after all processes of the run are gone.
+pub fn cleanup_instance(instance: &str) -> Result<(), IpcError> {
     let config = instance_config(instance)?;
+    let mut n_alive = 0usize;
     let result = Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
-        if let NodeState::Dead(view) = state {
-            let _ = view.try_remove_stale_resources();
+        match state {
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            _ => n_alive += 1,
         }
         CallbackProgression::Continue
     });
     result.map_err(|e| IpcError::Node {
         node: instance.to_string(),
         reason: format!("cannot list nodes for cleanup: {e:?}"),
-    })
+    })?;
+    if n_alive == 0 {
+        // SAFETY: the instance prefix makes this iceoryx2 domain private to one run, and no
+        // node of it is alive, so no process uses the segment. The function is public but
+        // doc-hidden in iceoryx2 0.10 (its `testing` module); there is no other API for it.
+        let _ = unsafe {
+            iceoryx2::testing::remove_global_mgmt_segment::<iceoryx2::service::ipc::Service>(
+                &config,
+            )
+        };
+    }
+    Ok(())
 }
 
 /// The services of one plant instance.

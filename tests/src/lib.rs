@@ -5,27 +5,30 @@ pub mod vm;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// Path of the `hil` executable built by this cargo invocation (same profile as the tests);
-/// builds it if `cargo test` did not.
+/// Path of the `hil` executable of this cargo invocation's profile, built (or brought up
+/// to date) once per test process: `cargo test -p tests` alone does not rebuild binaries of
+/// other packages, and a stale `hil` would test old code.
 pub fn hil_bin() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    // target/<profile>/deps/<test> -> target/<profile>/hil
-    let profile_dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("test executable lives in target/<profile>/deps");
-    let hil = profile_dir.join("hil");
-    if !hil.exists() {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
-        let mut build = Command::new(cargo);
-        build.args(["build", "-p", "hil", "--bin", "hil"]);
-        if profile_dir.file_name().and_then(|n| n.to_str()) == Some("release") {
-            build.arg("--release");
-        }
-        let status = build.status().expect("run cargo build for hil");
-        assert!(status.success(), "cargo build -p hil failed");
-    }
-    hil
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let exe = std::env::current_exe().expect("test executable path");
+            // target/<profile>/deps/<test> -> target/<profile>/hil
+            let profile_dir = exe
+                .parent()
+                .and_then(Path::parent)
+                .expect("test executable lives in target/<profile>/deps");
+            let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
+            let mut build = Command::new(cargo);
+            build.args(["build", "--quiet", "-p", "hil", "--bin", "hil"]);
+            if profile_dir.file_name().and_then(|n| n.to_str()) == Some("release") {
+                build.arg("--release");
+            }
+            let status = build.status().expect("run cargo build for hil");
+            assert!(status.success(), "cargo build -p hil failed");
+            profile_dir.join("hil")
+        })
+        .clone()
 }
 
 /// Runs `hil` with `args` to completion.
