@@ -23,11 +23,45 @@ enum Commands {
         #[command(subcommand)]
         law: DesignCommand,
     },
+    /// Re-run a seed's comparison experiment as real processes and print its table.
+    Reproduce {
+        #[command(subcommand)]
+        seed: ReproduceCommand,
+    },
+    /// Benchmarks that print tables.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// The plant-server process (started by `hil run`).
     #[command(name = "plant-server")]
     PlantServer(plant_server::cli::Args),
     /// A controller process (started by `hil run`).
     Controller(controllers::cli::Args),
+}
+
+#[derive(Debug, Subcommand)]
+enum ReproduceCommand {
+    /// Seed 000 Tables 2 and 3: max |y1 - y2| of gslqr, thrust-allocation and gslqr-ff on the
+    /// step command (34), load near Y1 and near Y2.
+    Seed000 {
+        /// Cycle rate [Hz].
+        #[arg(long, default_value_t = 10_000.0)]
+        rate_hz: f64,
+        /// Print JSON (`rows`: load, l1_m, law, max_sync_error_mm, ...).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// ns per RK4 step of each plant model.
+    Model {
+        /// Steps per model.
+        #[arg(long, default_value_t = 200_000)]
+        steps: u32,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -61,6 +95,8 @@ fn main() {
     let code = match cli.command {
         Commands::Run(args) => run(args),
         Commands::Design { law } => design(law),
+        Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
+        Commands::Bench { what } => exit_code("hil bench", bench(what)),
         Commands::PlantServer(args) => {
             exit_code("plant-server", plant_server::cli::main_with(args))
         }
@@ -160,4 +196,35 @@ fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+fn reproduce(seed: ReproduceCommand) -> anyhow::Result<i32> {
+    match seed {
+        ReproduceCommand::Seed000 { rate_hz, json } => {
+            let table = reproduce::seed000(rate_hz)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&table)?);
+            } else {
+                print!("{}", table.render_markdown());
+            }
+        }
+    }
+    Ok(0)
+}
+
+fn bench(what: BenchCommand) -> anyhow::Result<i32> {
+    match what {
+        BenchCommand::Model { steps } => {
+            println!("| model | ns per RK4 step | % of a core at 20 kHz x 4 substeps |");
+            println!("| --- | --- | --- |");
+            for model in models::MODEL_NAMES {
+                let ns = models::bench_ns_per_step(model, steps)?;
+                println!(
+                    "| {model} | {ns:.1} | {:.2} |",
+                    ns * 4.0 * 20_000.0 / 1e9 * 100.0
+                );
+            }
+        }
+    }
+    Ok(0)
 }

@@ -39,11 +39,11 @@ pub const N_STATES: usize = 6;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Gantry6Params {
-    /// Mass of the crossbeam including the load, `M` [kg].
+    /// Mass of the crossbeam including the load, `M` \[kg\].
     pub mass_crossbeam_kg: f64,
-    /// Mass of the load on the crossbeam, `M_l` [kg]; part of `M`, not added to it.
+    /// Mass of the load on the crossbeam, `M_l` \[kg\]; part of `M`, not added to it.
     pub mass_load_kg: f64,
-    /// Length of the crossbeam between the two rails, `L` [m].
+    /// Length of the crossbeam between the two rails, `L` \[m\].
     pub beam_length_m: f64,
     /// Viscous damping of the Y1 rail, `b1` [N·s/m].
     pub damping1_n_s_per_m: f64,
@@ -59,13 +59,13 @@ pub struct Gantry6Params {
     pub back_emf1_v_s_per_m: f64,
     /// Back-EMF constant of the Y2 motor, `k_e2` [V·s/m].
     pub back_emf2_v_s_per_m: f64,
-    /// Coil inductance of the Y1 motor, `L_a1` [H].
+    /// Coil inductance of the Y1 motor, `L_a1` \[H\].
     pub inductance1_h: f64,
-    /// Coil inductance of the Y2 motor, `L_a2` [H].
+    /// Coil inductance of the Y2 motor, `L_a2` \[H\].
     pub inductance2_h: f64,
-    /// Coil resistance of the Y1 motor, `R_a1` [Ohm].
+    /// Coil resistance of the Y1 motor, `R_a1` \[Ohm\].
     pub resistance1_ohm: f64,
-    /// Coil resistance of the Y2 motor, `R_a2` [Ohm].
+    /// Coil resistance of the Y2 motor, `R_a2` \[Ohm\].
     pub resistance2_ohm: f64,
 }
 
@@ -203,26 +203,26 @@ pub fn linear_matrices(
 pub enum LoadTrajectory {
     /// Back and forth between the bounds at constant speed (a triangle wave).
     ConstantVelocity {
-        /// Start and first bound [m].
+        /// Start and first bound \[m\].
         from_m: f64,
-        /// Second bound [m].
+        /// Second bound \[m\].
         to_m: f64,
         /// Speed along the beam [m/s].
         speed_m_per_s: f64,
     },
     /// `l1(t) = from + (to - from) (1 - cos(2 pi t / T)) / 2`.
     Sinusoidal {
-        /// Start and first bound [m].
+        /// Start and first bound \[m\].
         from_m: f64,
-        /// Second bound [m].
+        /// Second bound \[m\].
         to_m: f64,
-        /// Period of one full oscillation `T` [s].
+        /// Period of one full oscillation `T` \[s\].
         period_s: f64,
     },
 }
 
 impl LoadTrajectory {
-    /// Distance of the centroid from Y1 at time `t_s` [m]; times before 0 count as 0.
+    /// Distance of the centroid from Y1 at time `t_s` \[m\]; times before 0 count as 0.
     pub fn position_m(&self, t_s: f64) -> f64 {
         let t_s = t_s.max(0.0);
         match *self {
@@ -296,7 +296,7 @@ fn check_load_position(option: &str, value_m: f64, beam_length_m: f64) -> Result
 /// Run options of [`Gantry6`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gantry6Options {
-    /// Centroid distance from Y1 [m], in `(0, L)`; used when `load_trajectory` is `None`.
+    /// Centroid distance from Y1 \[m\], in `(0, L)`; used when `load_trajectory` is `None`.
     pub l1_m: f64,
     /// RK4 substeps per [`Plant::advance`] call, at least 1.
     pub substeps: u32,
@@ -380,7 +380,7 @@ impl Gantry6 {
         &self.params
     }
 
-    /// Centroid distance from Y1 at time `t_s` [m].
+    /// Centroid distance from Y1 at time `t_s` \[m\].
     pub fn load_position_m(&self, t_s: f64) -> f64 {
         self.options
             .load_trajectory

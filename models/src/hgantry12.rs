@@ -42,7 +42,7 @@ pub const N_DRIVES: usize = 3;
 
 /// Thrust constant of seed 000, Table 1, that the default motors reproduce [N/A].
 pub const TABLE1_FORCE_CONSTANT_N_PER_A: f64 = 61.0;
-/// Default pole pitch `tau` [m]; with it the flux linkage follows from the force constant.
+/// Default pole pitch `tau` \[m\]; with it the flux linkage follows from the force constant.
 pub const DEFAULT_POLE_PITCH_M: f64 = 0.025;
 
 /// Physical parameters; per-motor arrays are indexed drive 0 (X1), 1 (X2), 2 (head).
@@ -55,19 +55,19 @@ pub const DEFAULT_POLE_PITCH_M: f64 = 0.025;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Hgantry12Params {
-    /// Beam mass `m_b` [kg].
+    /// Beam mass `m_b` \[kg\].
     pub mass_beam_kg: f64,
-    /// Mover mass of rail motor 1, `m_1` [kg], a point mass at the beam end `-L/2`.
+    /// Mover mass of rail motor 1, `m_1` \[kg\], a point mass at the beam end `-L/2`.
     pub mass_mover1_kg: f64,
-    /// Mover mass of rail motor 2, `m_2` [kg], a point mass at the beam end `+L/2`.
+    /// Mover mass of rail motor 2, `m_2` \[kg\], a point mass at the beam end `+L/2`.
     pub mass_mover2_kg: f64,
-    /// Head (load plus its motor's mover) mass `m_h` [kg].
+    /// Head (load plus its motor's mover) mass `m_h` \[kg\].
     pub mass_head_kg: f64,
-    /// Beam length between the rails `L_b` [m].
+    /// Beam length between the rails `L_b` \[m\].
     pub beam_length_m: f64,
-    /// Head length along the beam `L_h` [m] (its inertia is `m_h L_h^2 / 12`).
+    /// Head length along the beam `L_h` \[m\] (its inertia is `m_h L_h^2 / 12`).
     pub head_length_m: f64,
-    /// Offset `d` of the head's centre of mass from the beam axis [m] (seed 002's sign).
+    /// Offset `d` of the head's centre of mass from the beam axis \[m\] (seed 002's sign).
     pub head_offset_m: f64,
     /// Joint stiffness against beam rotation `k_b = k_b1 + k_b2` [N·m/rad].
     pub joint_stiffness_n_m_per_rad: f64,
@@ -79,15 +79,15 @@ pub struct Hgantry12Params {
     pub rail_damping2_n_s_per_m: f64,
     /// Damping of the head's guide along the beam, `c_y` [N·s/m].
     pub head_damping_n_s_per_m: f64,
-    /// Phase resistance `R_s` per motor [Ohm].
+    /// Phase resistance `R_s` per motor \[Ohm\].
     pub resistance_ohm: [f64; 3],
-    /// d-axis inductance `L_d` per motor [H].
+    /// d-axis inductance `L_d` per motor \[H\].
     pub inductance_d_h: [f64; 3],
-    /// q-axis inductance `L_q` per motor [H].
+    /// q-axis inductance `L_q` per motor \[H\].
     pub inductance_q_h: [f64; 3],
-    /// Permanent-magnet flux linkage `lambda_pm` per motor [Wb].
+    /// Permanent-magnet flux linkage `lambda_pm` per motor \[Wb\].
     pub flux_linkage_wb: [f64; 3],
-    /// Pole pitch `tau` per motor [m].
+    /// Pole pitch `tau` per motor \[m\].
     pub pole_pitch_m: [f64; 3],
 }
 
@@ -307,7 +307,7 @@ pub fn damping_matrix(params: &Hgantry12Params, q: &Vector3<f64>) -> Matrix3<f64
     )
 }
 
-/// Thrust of motor `drive_idx` [N]: `1.5 (pi / tau) (lambda i_q + (L_d - L_q) i_d i_q)`;
+/// Thrust of motor `drive_idx` \[N\]: `1.5 (pi / tau) (lambda i_q + (L_d - L_q) i_d i_q)`;
 /// 0 for an index out of range.
 ///
 /// Departs from seed 002, eqs. (10)-(11) and (23)-(25), which divide the force by a mass,
@@ -332,7 +332,7 @@ pub fn thrust_n(
 pub struct Hgantry12Options {
     /// RK4 substeps per [`Plant::advance`] call, at least 1.
     pub substeps: u32,
-    /// Initial load (head) position as the distance from rail 1 along the beam [m], in
+    /// Initial load (head) position as the distance from rail 1 along the beam \[m\], in
     /// `(0, L)`, so `Y = load_position_m - L/2`; `None` centres the head.
     pub load_position_m: Option<f64>,
 }

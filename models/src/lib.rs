@@ -27,9 +27,9 @@ pub const MAX_STATES: usize = 16;
 /// voltage of the coil. For stage3 (seed 003) `uq_v` is the drive's force command input.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct DriveVoltages {
-    /// d-axis voltage per drive [V].
+    /// d-axis voltage per drive \[V\].
     pub ud_v: [f64; MAX_DRIVES],
-    /// q-axis voltage per drive [V].
+    /// q-axis voltage per drive \[V\].
     pub uq_v: [f64; MAX_DRIVES],
 }
 
@@ -66,11 +66,11 @@ pub trait Plant: Send {
     /// Advances the model by `dt_s` seconds with the voltages held constant, using the
     /// configured number of RK4 substeps.
     fn advance(&mut self, voltages: &DriveVoltages, dt_s: f64);
-    /// True positions at the encoder locations [m], `n_encoders` entries written.
+    /// True positions at the encoder locations \[m\], `n_encoders` entries written.
     fn encoder_positions_m(&self, out: &mut [f64]);
-    /// True motor currents per drive (d, q) [A], `n_drives` entries written to each.
+    /// True motor currents per drive (d, q) \[A\], `n_drives` entries written to each.
     fn motor_currents_a(&self, out_d: &mut [f64], out_q: &mut [f64]);
-    /// Simulated time since the start [s].
+    /// Simulated time since the start \[s\].
     fn time_s(&self) -> f64;
 }
 
@@ -96,7 +96,7 @@ pub trait ContinuousModel<const N: usize> {
         None
     }
 
-    /// Energy stored in the state [J]: kinetic, spring and magnetic. Without damping,
+    /// Energy stored in the state \[J\]: kinetic, spring and magnetic. Without damping,
     /// resistance and inputs it is constant along a trajectory.
     fn stored_energy_j(&self, t_s: f64, state: &SVector<f64, N>) -> f64;
 }
@@ -135,7 +135,7 @@ pub struct BuildOptions {
     pub substeps: u32,
     /// Parameter TOML file; `None` uses the seed's values (see `models/params/<model>.toml`).
     pub params_file: Option<std::path::PathBuf>,
-    /// Load position along the beam as the distance from drive 1's rail [m]; `None`
+    /// Load position along the beam as the distance from drive 1's rail \[m\]; `None`
     /// centres it. gantry6: `l1`, the centroid's distance from Y1 (fixed); hgantry12: the
     /// head's initial position (it then moves with its own motor). Rejected for stage3.
     pub load_position_m: Option<f64>,
@@ -218,7 +218,7 @@ fn reject_option(model: &str, option: &str, is_set: bool) -> Result<(), ModelErr
     }
 }
 
-/// Mean wall-clock time of one RK4 step of the named model [ns], measured over `n_steps`
+/// Mean wall-clock time of one RK4 step of the named model \[ns\], measured over `n_steps`
 /// calls of [`Plant::advance`] with one substep each and a varying input.
 ///
 /// For `hil bench model`; the criterion bench in `benches/step.rs` is the careful measurement.

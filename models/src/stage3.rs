@@ -42,32 +42,32 @@ pub const N_POLY_COEFFS: usize = 6;
 /// intervals is cut to the oldest remembered command.
 pub const DELAY_LINE_CAPACITY: usize = 1024;
 
-/// Physical parameters of seed 003 (Tables 1-3, Section 4.1), coordinates in `C_xyz` [m].
+/// Physical parameters of seed 003 (Tables 1-3, Section 4.1), coordinates in `C_xyz` \[m\].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Stage3Params {
-    /// Mover mass `m` [kg].
+    /// Mover mass `m` \[kg\].
     pub mass_kg: f64,
     /// Moment of inertia about x at the centre of mass `J_x` [kg·m²].
     pub inertia_x_kg_m2: f64,
     /// Moment of inertia about y at the centre of mass `J_y` [kg·m²].
     pub inertia_y_kg_m2: f64,
-    /// Centre of mass `(x_0, y_0)` relative to the target point [m] (Table 1).
+    /// Centre of mass `(x_0, y_0)` relative to the target point \[m\] (Table 1).
     pub com_xy_m: [f64; 2],
-    /// Force points of the motors `(x_i, y_i)` [m] (Table 1).
+    /// Force points of the motors `(x_i, y_i)` \[m\] (Table 1).
     pub motor_xy_m: [[f64; 2]; 3],
-    /// Motor lag time constants `alpha_i` [s] (Table 2).
+    /// Motor lag time constants `alpha_i` \[s\] (Table 2).
     pub lag_time_constant_s: [f64; 3],
-    /// Transport delays `beta_i` [s] (Table 2).
+    /// Transport delays `beta_i` \[s\] (Table 2).
     pub delay_s: [f64; 3],
     /// Force-constant polynomial per motor, coefficient `j` in N/m^j per command unit
     /// (Table 3; the table's own coefficient names are also `alpha`).
     pub force_constant_poly_n_per_m_pow: [[f64; N_POLY_COEFFS]; 3],
-    /// Displacement range where the polynomial is trusted [m]: beyond `±` it, `g_i` is held
+    /// Displacement range where the polynomial is trusted \[m\]: beyond `±` it, `g_i` is held
     /// at the edge value (the polynomial is a fit to measurements over a finite stroke and
     /// diverges outside it). Departure from the seed, which states no range.
     pub force_constant_range_m: f64,
-    /// Nominal lengths `(l_1, l_2, l_3)` of Figure 3a [m], for the nominal decoupling matrix.
+    /// Nominal lengths `(l_1, l_2, l_3)` of Figure 3a \[m\], for the nominal decoupling matrix.
     pub nominal_lengths_m: [f64; 3],
 }
 
@@ -233,7 +233,7 @@ pub fn nominal_decoupling_matrix(l1_m: f64, l2_m: f64, l3_m: f64) -> Matrix3<f64
     )
 }
 
-/// Displacements of the three motors [m] for target-point coordinates `y = (z, theta_x,
+/// Displacements of the three motors \[m\] for target-point coordinates `y = (z, theta_x,
 /// theta_y)`: `y_v,i = z + y_i theta_x - x_i theta_y` (small angles).
 pub fn motor_displacements_m(params: &Stage3Params, target: &Vector3<f64>) -> Vector3<f64> {
     let mut displacements = Vector3::zeros();
@@ -338,7 +338,7 @@ const STATE_NAMES: &[&str] = &[
 const ENCODER_NAMES: &[&str] = &["z_m", "theta_x_rad", "theta_y_rad"];
 
 /// The 3-DoF stage as a [`Plant`]. Drive `i` takes its force command in `uq_v[i]`;
-/// the encoders report the target point's `z` [m], `theta_x` and `theta_y` [rad];
+/// the encoders report the target point's `z` \[m\], `theta_x` and `theta_y` \[rad\];
 /// `motor_currents_a` reports the lagged commands `c_i` as q currents.
 #[derive(Debug, Clone)]
 pub struct Stage3 {
@@ -633,12 +633,10 @@ mod tests {
         let mut first_response_s = [f64::NAN; 3];
         for _ in 0..10 {
             stage.advance(&commands(1.0, 1.0, 1.0), 1e-4);
-            for motor_idx in 0..3 {
-                if first_response_s[motor_idx].is_nan()
-                    && stage.state_vector()[6 + motor_idx] != 0.0
-                {
+            for (motor_idx, first_s) in first_response_s.iter_mut().enumerate() {
+                if first_s.is_nan() && stage.state_vector()[6 + motor_idx] != 0.0 {
                     // The response starts within the interval that just ended.
-                    first_response_s[motor_idx] = stage.time_s() - 1e-4;
+                    *first_s = stage.time_s() - 1e-4;
                 }
             }
         }

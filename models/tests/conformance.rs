@@ -126,8 +126,9 @@ fn check_finite_over_long_random_inputs<P: Plant + Clone, const N: usize>(case: 
     let mut currents_d = [0.0; MAX_DRIVES];
     let mut currents_q = [0.0; MAX_DRIVES];
     for step_idx in 0..N_RANDOM_STEPS {
-        // Hold each random input for 1..16 intervals, so the plant sees steps and bursts.
-        if rng.next_u64() % 16 == 0 {
+        // A new random input with probability 1/16 per interval (mean hold 16 intervals),
+        // so the plant sees both steps and sustained inputs.
+        if rng.next_u64().is_multiple_of(16) {
             voltages = random_voltages(&mut rng, n_drives, case.amplitude_v);
         }
         plant.advance(&voltages, case.dt_s);

@@ -456,9 +456,9 @@ pub fn run<S: Service>(
 /// Takes, per axis, the first reference a controller set (controllers set NaN for axes they
 /// do not track).
 fn merge_reference(reference: &mut [f64; MAX_ENCODERS], cmd: &Command, n_encoders: usize) {
-    for axis in 0..n_encoders {
-        if reference[axis].is_nan() && cmd.reference_m[axis].is_finite() {
-            reference[axis] = cmd.reference_m[axis];
+    for (mine, theirs) in reference[..n_encoders].iter_mut().zip(&cmd.reference_m) {
+        if mine.is_nan() && theirs.is_finite() {
+            *mine = *theirs;
         }
     }
 }

@@ -145,6 +145,13 @@ pub fn cleanup_instance(instance: &str) -> Result<(), IpcError> {
     Ok(())
 }
 
+/// The three deep-buffered receivers of a recorder: samples, commands, telemetry.
+pub type RecorderReceivers<S> = (
+    Receiver<S, Sample>,
+    Receiver<S, Command>,
+    Receiver<S, Telemetry>,
+);
+
 /// The services of one plant instance.
 pub struct HilServices<S: Service> {
     /// Names of the services.
@@ -246,16 +253,7 @@ impl<S: Service> HilServices<S> {
     }
 
     /// Recorder-side subscribers: deep buffers on all three topics, no event listeners.
-    pub fn recorder_subscribers(
-        &self,
-    ) -> Result<
-        (
-            Receiver<S, Sample>,
-            Receiver<S, Command>,
-            Receiver<S, Telemetry>,
-        ),
-        IpcError,
-    > {
+    pub fn recorder_subscribers(&self) -> Result<RecorderReceivers<S>, IpcError> {
         Ok((
             Receiver::new_without_event(&self.sample, &self.names.sample, MAX_SUBSCRIBER_BUFFER)?,
             Receiver::new_without_event(&self.command, &self.names.command, MAX_SUBSCRIBER_BUFFER)?,

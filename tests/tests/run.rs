@@ -42,7 +42,10 @@ fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
     let y1 = a["final_position_m"][0].as_f64().unwrap();
     let y2 = a["final_position_m"][1].as_f64().unwrap();
     assert!((0.09..0.1005).contains(&y1), "y1 ends at {y1} m");
-    assert!((y1 - y2).abs() < 20e-6, "y1 {y1} and y2 {y2} apart at the end");
+    assert!(
+        (y1 - y2).abs() < 20e-6,
+        "y1 {y1} and y2 {y2} apart at the end"
+    );
     let sync = f64_at(&a, &["max_sync_error_mm"]);
     assert!(sync > 0.0 && sync < 5.0, "max sync error {sync} mm");
     let rms = a["rms_tracking_error_m"].as_array().unwrap();
@@ -104,6 +107,9 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
 }
 
 /// Starts a long realtime run and returns the launcher and its children once all are up.
+/// The caller waits for the launcher (`wait_with_timeout`); if the children never start, the
+/// launcher is killed before the panic.
+#[allow(clippy::zombie_processes)]
 fn start_long_run(inst: &str) -> (std::process::Child, Vec<u32>) {
     let child = Command::new(hil_bin())
         .args([
