@@ -107,7 +107,7 @@ pub enum LawConfigError {
         message: String,
     },
     /// The LQR design failed.
-    #[error("controller: design failed: {0}")]
+    #[error("controller: design failed")]
     Design(#[from] DesignError),
 }
 

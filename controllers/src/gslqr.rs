@@ -91,7 +91,7 @@ pub enum DesignError {
         value: f64,
     },
     /// The Riccati equation has no usable solution for these parameters.
-    #[error("Riccati equation: {0}")]
+    #[error("Riccati equation")]
     Care(#[from] CareError),
 }
 

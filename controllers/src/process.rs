@@ -52,6 +52,18 @@ pub enum ControllerError {
     },
 }
 
+/// `error: cause: cause ...` in one line.
+fn error_chain(error: &dyn std::error::Error) -> String {
+    let mut text = error.to_string();
+    let mut source = error.source();
+    while let Some(cause) = source {
+        text.push_str(": ");
+        text.push_str(&cause.to_string());
+        source = cause.source();
+    }
+    text
+}
+
 /// What a controller process did, printed when it exits.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ControllerSummary {
@@ -86,7 +98,7 @@ pub fn build_for_scenario(
         ControllerError::Law {
             index,
             law: config.law.clone(),
-            message: e.to_string(),
+            message: error_chain(&e),
         }
     })?;
     let reference = crate::reference::ReferenceConfig::from_table(&scenario.reference)
@@ -168,7 +180,8 @@ pub fn run<S: Service>(
             reference: &point,
         };
         law.step(&input, &mut output);
-        let mut command = command_for(&sample, &output, &point, config.id, drive_mask, n_enc);
+        let n_tracked = n_enc.min(reference.tracked_channels());
+        let mut command = command_for(&sample, &output, &point, config.id, drive_mask, n_tracked);
         command.rx_ns = rx_ns;
         command.tx_ns = monotonic_ns();
         command_tx.send(&command, services.command_subscriber_count())?;

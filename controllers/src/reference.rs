@@ -271,6 +271,16 @@ pub enum Reference {
 }
 
 impl Reference {
+    /// How many channels, from 0, the reference defines: 2 for the seed-000 references (the
+    /// two drives of the dual-drive axis), all for per-channel steps and moves. Channels
+    /// beyond are not tracked (the tracking error of those axes is not reported).
+    pub fn tracked_channels(&self) -> usize {
+        match self {
+            Reference::Ramp33 { .. } | Reference::Step34 => 2,
+            Reference::Step { .. } | Reference::JerkLimited { .. } => MAX_ENCODERS,
+        }
+    }
+
     /// Writes the reference at time `time_s` into `out` (all channels; unused ones are 0).
     pub fn evaluate(&self, time_s: f64, out: &mut ReferencePoint) {
         *out = ReferencePoint::default();

@@ -67,8 +67,8 @@ pub fn seed000(rate_hz: f64) -> anyhow::Result<Seed000Table> {
                 law,
                 max_sync_error_mm: r.max_sync_error_mm.unwrap_or(f64::NAN),
                 max_tracking_error_mm: [
-                    r.max_tracking_error_m[0] * 1e3,
-                    r.max_tracking_error_m[1] * 1e3,
+                    r.max_tracking_error_m[0].unwrap_or(f64::NAN) * 1e3,
+                    r.max_tracking_error_m[1].unwrap_or(f64::NAN) * 1e3,
                 ],
                 deadline_misses: r.deadline_misses,
             });

@@ -37,7 +37,7 @@ pub struct ServerOptions {
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
     /// The model could not be built.
-    #[error("plant model: {0}")]
+    #[error("plant model")]
     Model(#[from] models::ModelError),
     /// Shared memory failed.
     #[error(transparent)]
@@ -427,14 +427,12 @@ pub fn run<S: Service>(
             .iter()
             .map(|s| s.to_string())
             .collect(),
-        max_tracking_error_m: tracking.max_abs_m[..n_enc].to_vec(),
+        max_tracking_error_m: (0..n_enc)
+            .map(|a| (tracking.n[a] > 0).then_some(tracking.max_abs_m[a]))
+            .collect(),
         rms_tracking_error_m: (0..n_enc)
             .map(|a| {
-                if tracking.n[a] == 0 {
-                    0.0
-                } else {
-                    (tracking.sum_sq_m2[a] / tracking.n[a] as f64).sqrt()
-                }
+                (tracking.n[a] > 0).then(|| (tracking.sum_sq_m2[a] / tracking.n[a] as f64).sqrt())
             })
             .collect(),
         max_sync_error_mm: info.sync_pair.map(|_| tracking.max_sync_m * 1e3),

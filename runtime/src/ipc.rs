@@ -27,9 +27,10 @@ pub const MAX_COMMAND_PUBLISHERS: usize = 8;
 /// Deepest buffer a subscriber may ask for: a recorder keeps this many messages of slack
 /// (0.8 s at 10 kHz) before the plant sees a failed delivery.
 pub const MAX_SUBSCRIBER_BUFFER: usize = 8192;
-/// Buffer of a control-path subscriber: it only ever needs the newest message, but a short
-/// queue lets it see (and count) the ones it skipped.
-pub const CONTROL_SUBSCRIBER_BUFFER: usize = 16;
+/// Buffer of a control-path subscriber. It only needs the newest message, but with safe
+/// overflow off a full buffer would lose the newest one; 256 messages (25 ms at 10 kHz) let a
+/// preempted controller catch up, skip to the newest and count the ones it skipped.
+pub const CONTROL_SUBSCRIBER_BUFFER: usize = 256;
 
 /// A failure to set up or use a shared-memory service, naming the service.
 #[derive(Debug, thiserror::Error)]

@@ -31,10 +31,10 @@ pub struct RunReport {
     pub cycles_per_s: f64,
     /// Names of the encoder axes, in the order of the per-axis arrays.
     pub axes: Vec<String>,
-    /// Maximum |position - reference| per axis [m].
-    pub max_tracking_error_m: Vec<f64>,
-    /// RMS of position - reference per axis [m].
-    pub rms_tracking_error_m: Vec<f64>,
+    /// Maximum |position - reference| per axis [m]; null for an axis no controller tracks.
+    pub max_tracking_error_m: Vec<Option<f64>>,
+    /// RMS of position - reference per axis [m]; null for an axis no controller tracks.
+    pub rms_tracking_error_m: Vec<Option<f64>>,
     /// Maximum |y1 - y2| over the run [mm] (dual-drive plants; null otherwise).
     pub max_sync_error_mm: Option<f64>,
     /// Final true position per axis [m].
@@ -85,12 +85,15 @@ impl RunReport {
         ));
         line("tracking error per axis:".to_string());
         for (idx, axis) in self.axes.iter().enumerate() {
+            let errors = match (self.max_tracking_error_m[idx], self.rms_tracking_error_m[idx]) {
+                (Some(max), Some(rms)) => {
+                    format!("max {:>12.3} um   rms {:>12.3} um", max * 1e6, rms * 1e6)
+                }
+                _ => format!("{:<36}", "(not tracked)"),
+            };
             line(format!(
-                "  {:<10} max {:>12.3} um   rms {:>12.3} um   final position {:.6} m",
-                axis,
-                self.max_tracking_error_m[idx] * 1e6,
-                self.rms_tracking_error_m[idx] * 1e6,
-                self.final_position_m[idx]
+                "  {:<10} {}   final position {:.6}",
+                axis, errors, self.final_position_m[idx]
             ));
         }
         if let Some(sync) = self.max_sync_error_mm {
