@@ -1,0 +1,136 @@
+//! The plant-server loop in-process over iceoryx2's process-local service variant, with a
+//! scripted controller thread: command semantics that a user relies on.
+
+use std::sync::atomic::AtomicBool;
+use std::thread;
+
+use models::DriveVoltages;
+use plant_server::server::{self, ServerOptions};
+use runtime::iceoryx2::prelude::local;
+use runtime::ipc::HilServices;
+use runtime::scenario::Scenario;
+use runtime::wait::{receive_next, WaitStrategy};
+use runtime::wire::{self, Command};
+
+fn scenario(n_cycles: u32, virtual_latency_us: f64) -> Scenario {
+    let mut s = Scenario::default_scenario();
+    s.run.duration_s = n_cycles as f64 / s.run.rate_hz;
+    s.run.virtual_latency_us = virtual_latency_us;
+    s.run.startup_timeout_s = 5.0;
+    s
+}
+
+/// Runs the plant with a scripted controller: `script(seq)` returns the commands to send for
+/// each sample (in order).
+fn run_with(
+    scenario: &Scenario,
+    instance: &str,
+    script: impl Fn(u64) -> Vec<Command> + Send + 'static,
+) -> runtime::report::RunReport {
+    let stop = AtomicBool::new(false);
+    let options = ServerOptions {
+        instance: instance.to_string(),
+        expect_recorders: 0,
+    };
+    thread::scope(|scope| {
+        let inst = instance.to_string();
+        let controller = scope.spawn(move || {
+            let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
+            let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
+            let rx = services.sample_subscriber().unwrap();
+            let mut tx = services.command_publisher().unwrap();
+            loop {
+                let Some(sample) =
+                    receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
+                else {
+                    continue;
+                };
+                if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
+                    return;
+                }
+                for mut cmd in script(sample.seq) {
+                    cmd.sample_seq = sample.seq;
+                    tx.send(&cmd, 1).unwrap();
+                }
+            }
+        });
+        let report = server::run::<local::Service>(scenario, &options, &stop).unwrap();
+        controller.join().unwrap();
+        report
+    })
+}
+
+fn constant(uq: f64) -> Command {
+    let mut cmd = Command {
+        controller_id: 1,
+        drive_mask: 0b11,
+        ..Command::default()
+    };
+    cmd.uq_v[0] = uq;
+    cmd.uq_v[1] = uq;
+    cmd.reference_m = [0.0; wire::MAX_ENCODERS];
+    cmd
+}
+
+#[test]
+fn command_takes_effect_after_the_virtual_latency() {
+    let n_cycles = 50;
+    let s = scenario(n_cycles, 20.0);
+    let report = run_with(&s, "local-latency", |_| vec![constant(10.0)]);
+    assert_eq!(report.cycles, n_cycles as u64);
+    assert_eq!(report.deadline_misses, 0);
+
+    // The same physics by hand: each 100 us cycle holds the previous voltage for 20 us.
+    let mut plant = server::build_plant(&s).unwrap();
+    let mut on = DriveVoltages::default();
+    on.uq_v[0] = 10.0;
+    on.uq_v[1] = 10.0;
+    let mut previous = DriveVoltages::default();
+    for _ in 0..n_cycles {
+        plant.advance(&previous, 20_000.0 * 1e-9);
+        plant.advance(&on, 80_000.0 * 1e-9);
+        previous = on;
+    }
+    let mut expected = [0.0; 4];
+    plant.encoder_positions_m(&mut expected[..2]);
+    assert_eq!(report.final_position_m, expected[..2].to_vec());
+
+    // And it differs from applying the command at once (the delay is really there).
+    let at_once = run_with(&scenario(n_cycles, 0.0), "local-latency-0", |_| vec![constant(10.0)]);
+    assert_ne!(at_once.final_position_m, report.final_position_m);
+}
+
+#[test]
+fn command_for_a_drive_the_sender_does_not_own_is_rejected_and_counted() {
+    let mut s = scenario(20, 20.0);
+    // Controller 1 owns drives 0 and 1 only; drive 2 does not even exist on gantry6.
+    s.controllers[0].drives = vec![0, 1];
+    let report = run_with(&s, "local-reject", |seq| {
+        let mut bad = constant(5.0);
+        bad.drive_mask = 0b101;
+        let mut stranger = constant(5.0);
+        stranger.controller_id = 99;
+        let mut nan = constant(5.0);
+        nan.uq_v[1] = f64::NAN;
+        if seq == 3 {
+            vec![bad, stranger, nan, constant(0.0)]
+        } else {
+            vec![constant(0.0)]
+        }
+    });
+    assert_eq!(report.rejected_commands, 3);
+    assert_eq!(report.cycles, 20);
+    assert_eq!(report.deadline_misses, 0);
+    // Rejected voltages were never applied: with 0 V throughout the gantry stays at rest.
+    assert_eq!(report.final_position_m, vec![0.0, 0.0]);
+}
+
+#[test]
+fn lockstep_runs_are_bit_identical() {
+    let s = scenario(300, 20.0);
+    let script = |seq: u64| vec![constant(((seq % 17) as f64 - 8.0) * 0.7)];
+    let a = run_with(&s, "local-det-a", script);
+    let b = run_with(&s, "local-det-b", script);
+    assert_eq!(a.final_position_m, b.final_position_m);
+    assert_ne!(a.final_position_m, vec![0.0, 0.0]);
+}
