@@ -277,3 +277,69 @@ fn runtime_default_scenario() -> String {
     ))
     .expect("scenarios/default.toml")
 }
+
+#[test]
+fn two_controller_processes_each_drive_their_own_motors() {
+    // hgantry12: GSLQR synchronizes the two Y drives, a separate PID process holds the load
+    // motor; each process commands only the drives it owns.
+    let dir = std::env::temp_dir().join(format!("hil-two-ctrl-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("two.toml");
+    std::fs::write(
+        &path,
+        r#"
+[run]
+mode = "lockstep"
+rate_hz = 10000.0
+duration_s = 1.5
+
+[plant]
+model = "hgantry12"
+load_position_m = 0.4
+
+[reference]
+kind = "step"
+amplitude = [0.01, 0.01, 0.0]
+start_s = 0.2
+
+[[controller]]
+id = 1
+law = "gslqr"
+drives = [0, 1]
+
+[[controller]]
+id = 2
+law = "pid"
+drives = [2]
+"#,
+    )
+    .unwrap();
+    let inst = instance("two");
+    let out = hil(&[
+        "run",
+        "--json",
+        "--scenario",
+        path.to_str().unwrap(),
+        "--instance",
+        &inst,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r = json(&out);
+    assert_eq!(r["laws"], serde_json::json!(["gslqr", "pid"]));
+    assert_eq!(r["axes"], serde_json::json!(["x1_m", "x2_m", "y_m"]));
+    assert_eq!(r["rejected_commands"], 0);
+    assert_eq!(r["deadline_misses"], 0);
+    for axis in 0..2 {
+        let x = r["final_position_m"][axis].as_f64().unwrap();
+        assert!((x - 0.01).abs() < 0.5e-3, "x{axis} ends at {x} m");
+    }
+    // The load axis is tracked by the PID process and stays put.
+    let y_err = r["max_tracking_error_m"][2].as_f64().expect("y is tracked");
+    assert!(y_err < 1e-4, "load moved by {y_err} m");
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(leftover_files(&inst).is_empty());
+}
