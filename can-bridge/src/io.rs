@@ -9,6 +9,7 @@
 //! [`RecvError::Unsupported`] so the caller can count and drop them.
 
 use std::io;
+use std::os::fd::AsRawFd;
 use std::time::Duration;
 
 use socketcan::{
@@ -283,8 +284,34 @@ impl SocketCanBus {
     }
 
     /// Waits up to `timeout` for a frame; `Ok(None)` if none came.
+    ///
+    /// Waits with `ppoll`, to the nanosecond: socketcan's `read_frame_timeout` polls with
+    /// millisecond resolution, so a sub-millisecond wait there would not wait at all and a
+    /// bridge loop would spin a core.
     pub fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, RecvError> {
-        match self.socket.read_frame_timeout(timeout) {
+        let mut pollfd = libc::pollfd {
+            fd: self.socket.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+            tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+        };
+        // SAFETY: one valid, writable pollfd for an fd this socket owns, a valid timespec,
+        // and a null signal mask (none changed).
+        let rc = unsafe { libc::ppoll(&mut pollfd, 1, &ts, std::ptr::null()) };
+        if rc < 0 {
+            let err = io::Error::last_os_error();
+            if err.kind() == io::ErrorKind::Interrupted {
+                return Ok(None);
+            }
+            return Err(recv_error(&self.iface, err));
+        }
+        if rc == 0 {
+            return Ok(None);
+        }
+        match self.socket.read_frame() {
             Ok(frame) => from_socket_frame(&frame).map(Some),
             Err(e) if e.kind() == io::ErrorKind::TimedOut || e.should_retry() => Ok(None),
             Err(e) => Err(recv_error(&self.iface, e)),

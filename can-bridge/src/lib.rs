@@ -10,11 +10,16 @@
 //! Layers, bottom up: [`frame`] (CAN frames, CiA 301 messages) → [`od`], [`cia402`] →
 //! [`drive`] (a simulated node) and [`master`] (the NMT master / controller side) →
 //! [`bus`], [`io`] (transports), with [`log`], [`timing`], [`diag`] beside them.
+//!
+//! On top, [`role`] and [`cli`] are the `can-bridge` processes (`hil can-bridge --role
+//! drive-sim|master`): they move data between the bus and shared memory and are the only
+//! modules that use `runtime` (clock, iceoryx2 services, scenario files).
 
 #![deny(missing_docs)]
 
 pub mod bus;
 pub mod cia402;
+pub mod cli;
 pub mod diag;
 pub mod drive;
 pub mod frame;
@@ -23,6 +28,7 @@ pub mod log;
 pub mod master;
 pub mod od;
 pub mod ring;
+pub mod role;
 pub mod timing;
 pub mod units;
 

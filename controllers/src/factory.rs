@@ -28,7 +28,16 @@ use crate::pid::{Pid, PidGains};
 use crate::thrust_allocation::{AllocationGeometry, ThrustAllocation};
 
 /// Every law [`build_law`] knows, as written in scenarios and on the command line.
-pub const LAW_NAMES: &[&str] = &["gslqr", "gslqr-ff", "pid", "thrust-allocation"];
+pub const LAW_NAMES: &[&str] = &[
+    "gslqr",
+    "gslqr-ff",
+    "pid",
+    "thrust-allocation",
+    "decoupled-k0",
+    "decoupled-k1",
+    "decoupled-k2",
+    "flatness",
+];
 
 /// Plant models whose drives 0, 1 are Y1, Y2 and whose encoders 0, 1 are y1, y2: the
 /// gantry laws accept these (they design from the seed-000 `gantry6` model).
@@ -183,6 +192,10 @@ pub fn build_law(
             };
             Ok(Box::new(ThrustAllocation::new(gains, geometry)))
         }
+        "decoupled-k0" => crate::decoupling::build("decoupled-k0", params, ctx),
+        "decoupled-k1" => crate::decoupling::build("decoupled-k1", params, ctx),
+        "decoupled-k2" => crate::decoupling::build("decoupled-k2", params, ctx),
+        "flatness" => crate::flatness::build(params, ctx),
         other => Err(LawConfigError::UnknownLaw {
             name: other.to_string(),
         }),
@@ -552,7 +565,23 @@ mod tests {
     #[test]
     fn every_listed_law_builds_with_defaults_and_reports_its_name() {
         for &name in LAW_NAMES {
-            let law = build_law(name, &toml::Table::new(), &ctx()).unwrap();
+            let mut c = ctx();
+            let mut params = toml::Table::new();
+            if name.starts_with("decoupled-") {
+                c.model = "stage3".to_string();
+                c.drives = vec![0, 1, 2];
+                if name == "decoupled-k2" {
+                    // K_2 has no defaults: its parameters come from the estimation experiment.
+                    params = table(
+                        "tau2 = [4e-7, 2e-7, 6e-7]\ntau1 = [2e-3, 2e-3, 2e-3]\n\
+                         theta0 = [[0.05, -0.4, 0.0], [0.02, 0.2, -0.4], [0.02, 0.2, 0.4]]",
+                    );
+                }
+            } else if name == "flatness" {
+                c.model = "hgantry12".to_string();
+                c.drives = vec![0, 1, 2];
+            }
+            let law = build_law(name, &params, &c).unwrap();
             assert_eq!(law.name(), name);
         }
     }

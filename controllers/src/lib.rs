@@ -3,8 +3,10 @@
 
 pub mod care;
 pub mod cli;
+pub mod decoupling;
 pub mod estimator;
 pub mod factory;
+pub mod flatness;
 pub mod gslqr;
 pub mod gslqr_ff;
 pub mod law;

@@ -53,6 +53,29 @@ fn count_allocations(f: impl FnOnce()) -> usize {
     ALLOCATIONS.with(|n| n.get())
 }
 
+/// A context each law accepts: the gantry laws on gantry6, the seed 003 decoupling laws on
+/// stage3 (`decoupled-k2` with estimate-like parameters), `flatness` on hgantry12.
+fn context_and_params(name: &str) -> (LawContext, toml::Table) {
+    let mut ctx = LawContext::gantry6(1e-4, 1e-7, 0.2);
+    let mut params = toml::Table::new();
+    if name.starts_with("decoupled-") {
+        ctx.model = "stage3".to_string();
+        ctx.drives = vec![0, 1, 2];
+        if name == "decoupled-k2" {
+            params = toml::from_str(
+                "tau2 = [4e-7, 2e-7, 6e-7]\ntau1 = [2e-3, 2e-3, 2e-3]\n\
+                 theta0 = [[0.05, -0.4, 0.0], [0.02, 0.2, -0.4], [0.02, 0.2, 0.4]]\n\
+                 gain_poly = [[-8.8, -3e4], [-9.4, -4e4], [-13.1, -2e4]]",
+            )
+            .unwrap();
+        }
+    } else if name == "flatness" {
+        ctx.model = "hgantry12".to_string();
+        ctx.drives = vec![0, 1, 2];
+    }
+    (ctx, params)
+}
+
 #[test]
 fn no_law_allocates_in_step_or_reset_and_no_reference_in_evaluate() {
     // The counter works: a Vec allocation is seen.
@@ -74,9 +97,9 @@ fn no_law_allocates_in_step_or_reset_and_no_reference_in_evaluate() {
     })
     .collect();
 
-    let ctx = LawContext::gantry6(1e-4, 1e-7, 0.2);
     for &name in LAW_NAMES {
-        let mut law = build_law(name, &toml::Table::new(), &ctx).unwrap();
+        let (ctx, params) = context_and_params(name);
+        let mut law = build_law(name, &params, &ctx).unwrap();
         for reference in &references {
             let mut point = ReferencePoint::default();
             let mut out = ControlOutput::default();
@@ -84,14 +107,14 @@ fn no_law_allocates_in_step_or_reset_and_no_reference_in_evaluate() {
                 for k in 0..2000i64 {
                     let t = k as f64 * 1e-4;
                     reference.evaluate(t, &mut point);
-                    let counts = [k * 3, k * 3 - (k % 7)];
-                    let currents = [0.01 * (k % 5) as f64, -0.02];
+                    let counts = [k * 3, k * 3 - (k % 7), k * 2];
+                    let currents = [0.01 * (k % 5) as f64, -0.02, 0.01];
                     let input = ControlInput {
                         time_s: t,
                         period_s: 1e-4,
                         encoder_counts: &counts,
                         encoder_resolution_m: 1e-7,
-                        current_d_a: &[0.0, 0.0],
+                        current_d_a: &[0.0, 0.0, 0.0],
                         current_q_a: &currents,
                         reference: &point,
                     };

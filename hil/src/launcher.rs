@@ -54,6 +54,17 @@ pub struct RunArgs {
     pub keep_workdir: bool,
 }
 
+/// `hil run` arguments: the scenario ([`RunArgs`]) plus where to record the run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunCommandArgs {
+    /// The run.
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Record the run to this MCAP file (a `hil record` child, started before the plant).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+}
+
 /// Loads the scenario and applies the command-line overrides, then validates everything,
 /// including the model and the laws, before any process starts.
 pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
@@ -208,6 +219,16 @@ pub fn run_scenario(
     timeout_s: Option<f64>,
     keep_workdir: bool,
 ) -> anyhow::Result<RunOutcome> {
+    run_scenario_recorded(scenario, timeout_s, keep_workdir, None)
+}
+
+/// [`run_scenario`], with a recorder writing the run to `record` (MCAP) if given.
+pub fn run_scenario_recorded(
+    scenario: &Scenario,
+    timeout_s: Option<f64>,
+    keep_workdir: bool,
+    record: Option<&Path>,
+) -> anyhow::Result<RunOutcome> {
     let stop = runtime::signals::install_stop_flag();
     let instance = scenario
         .run
@@ -230,6 +251,7 @@ pub fn run_scenario(
         &report_path,
         timeout_s,
         stop,
+        record,
     );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
@@ -260,8 +282,25 @@ fn supervise(
     report_path: &Path,
     timeout_s: Option<f64>,
     stop: &std::sync::atomic::AtomicBool,
+    record: Option<&Path>,
 ) -> anyhow::Result<()> {
     let scenario_arg = scenario_path.display().to_string();
+    // The recorder subscribes before the plant starts; the plant waits for it before cycle 0.
+    let mut recorder = match record {
+        Some(out) => Some(spawn(
+            "recorder",
+            &[
+                "record".into(),
+                "--instance".into(),
+                instance.to_string(),
+                "--out".into(),
+                out.display().to_string(),
+                "--scenario".into(),
+                scenario_arg.clone(),
+            ],
+        )?),
+        None => None,
+    };
     let mut children = vec![spawn(
         "plant-server",
         &[
@@ -272,6 +311,8 @@ fn supervise(
             instance.to_string(),
             "--report-json".into(),
             report_path.display().to_string(),
+            "--expect-recorders".into(),
+            usize::from(recorder.is_some()).to_string(),
         ],
     )?];
     for (idx, c) in scenario.controllers.iter().enumerate() {
@@ -329,6 +370,14 @@ fn supervise(
                 }
             }
         }
+        if let Some(rec) = recorder.as_mut() {
+            if let (Some(status), None) = (rec.poll()?, plant_status) {
+                crashed.get_or_insert(format!(
+                    "recorder exited before the run ended ({})",
+                    describe(status)
+                ));
+            }
+        }
         if let Some(message) = crashed {
             break Err(anyhow::anyhow!("{message}; stopped all processes"));
         }
@@ -361,6 +410,28 @@ fn supervise(
         std::thread::sleep(Duration::from_millis(5));
     }
     stop_all(&mut children);
+    if let Some(rec) = recorder.as_mut() {
+        // The recorder leaves once it has drained the end of the run and closed the file.
+        let drain = Instant::now();
+        while outcome.is_ok() && rec.poll()?.is_none() && drain.elapsed() < RECORDER_DRAIN {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let finished = rec.status;
+        stop_all(std::slice::from_mut(rec));
+        if outcome.is_ok() {
+            match finished {
+                None => bail!(
+                    "recorder did not finish within {} s after the run; stopped it",
+                    RECORDER_DRAIN.as_secs()
+                ),
+                Some(status) if !status.success() => bail!(
+                    "recorder failed ({}): the recording is incomplete",
+                    describe(status)
+                ),
+                Some(_) => {}
+            }
+        }
+    }
     if outcome.is_ok() {
         for child in &children[1..] {
             if let Some(status) = child.status {
@@ -376,6 +447,9 @@ fn supervise(
     }
     outcome
 }
+
+/// How long the recorder may take after the plant finished to drain and close its file.
+const RECORDER_DRAIN: Duration = Duration::from_secs(10);
 
 /// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
 fn stop_all(children: &mut [Supervised]) {

@@ -1,7 +1,10 @@
 //! `hil`: the gantry-hil launcher. A thin main over the launcher module and the crates'
 //! command-line entry points.
 
+mod bench;
+mod inspect;
 mod launcher;
+mod record;
 mod reproduce;
 
 use clap::{Parser, Subcommand};
@@ -17,7 +20,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Commands {
     /// Run a scenario: plant-server and controller processes, then print the report.
-    Run(launcher::RunArgs),
+    Run(launcher::RunCommandArgs),
     /// Design a controller and print its gains.
     Design {
         #[command(subcommand)]
@@ -33,11 +36,22 @@ enum Commands {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// Record an instance's samples, commands and telemetry to an MCAP file.
+    Record(record::RecordArgs),
+    /// Summarize a recording: duration, messages, sequence gaps, deadline misses, latency.
+    Inspect(inspect::InspectArgs),
+    /// Re-run the plant of a lockstep recording on its commands and check it reproduces the
+    /// recorded samples bit for bit.
+    Replay(inspect::ReplayArgs),
     /// The plant-server process (started by `hil run`).
     #[command(name = "plant-server")]
     PlantServer(plant_server::cli::Args),
     /// A controller process (started by `hil run`).
     Controller(controllers::cli::Args),
+    /// A CAN bus bridge: `--role drive-sim` (the plant's drives as CiA 402 nodes) or
+    /// `--role master` (CANopen master for a controller process).
+    #[command(name = "can-bridge")]
+    CanBridge(can_bridge::cli::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -52,6 +66,26 @@ enum ReproduceCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Seed 002: flatness-based control in successive loops on hgantry12 tracking a set of
+    /// setpoints: max tracking errors of the 12 states and peak voltages.
+    Seed002 {
+        /// Cycle rate [Hz].
+        #[arg(long, default_value_t = 10_000.0)]
+        rate_hz: f64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Seed 003 Tables 4, 5 and eq. (42): cross-talk and SAC of the static (K0, K1) and the
+    /// estimated dynamic (K2) decoupling on stage3, and the K2 estimates.
+    Seed003 {
+        /// Cycle rate [Hz]; the seed uses 0.2 ms steps.
+        #[arg(long, default_value_t = 5_000.0)]
+        rate_hz: f64,
+        /// Print JSON (`methods`: method, sac, cross_talk; `estimates`: tau2, tau1, ...).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -62,6 +96,13 @@ enum BenchCommand {
         #[arg(long, default_value_t = 200_000)]
         steps: u32,
     },
+    /// Round trip of a Sample and a Command between two processes over each transport.
+    Transport(bench::TransportArgs),
+    /// The closed loop at several realtime rates, and lockstep throughput.
+    Loop(bench::LoopArgs),
+    /// The answering process of `hil bench transport`.
+    #[command(hide = true)]
+    Peer(bench::PeerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -93,7 +134,7 @@ struct DesignGslqrArgs {
 fn main() {
     let cli = Cli::parse();
     let code = match cli.command {
-        Commands::Run(args) => run(args),
+        Commands::Run(args) => run(args.run, args.record),
         Commands::Design { law } => design(law),
         Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
         Commands::Bench { what } => exit_code("hil bench", bench(what)),
@@ -101,6 +142,10 @@ fn main() {
             exit_code("plant-server", plant_server::cli::main_with(args))
         }
         Commands::Controller(args) => exit_code("controller", controllers::cli::main_with(args)),
+        Commands::CanBridge(args) => exit_code("can-bridge", can_bridge::cli::main_with(args)),
+        Commands::Record(args) => exit_code("recorder", record::main_with(args)),
+        Commands::Inspect(args) => exit_code("hil inspect", inspect::inspect(&args)),
+        Commands::Replay(args) => exit_code("hil replay", inspect::replay(&args)),
     };
     std::process::exit(code);
 }
@@ -115,9 +160,15 @@ fn exit_code(role: &str, result: anyhow::Result<i32>) -> i32 {
     }
 }
 
-fn run(args: launcher::RunArgs) -> i32 {
-    let result = launcher::resolve_scenario(&args)
-        .and_then(|scenario| launcher::run_scenario(&scenario, args.timeout_s, args.keep_workdir));
+fn run(args: launcher::RunArgs, record: Option<std::path::PathBuf>) -> i32 {
+    let result = launcher::resolve_scenario(&args).and_then(|scenario| {
+        launcher::run_scenario_recorded(
+            &scenario,
+            args.timeout_s,
+            args.keep_workdir,
+            record.as_deref(),
+        )
+    });
     match result {
         Ok(outcome) => {
             if args.json {
@@ -178,7 +229,7 @@ fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&design)?);
     } else {
         println!(
-            "GSLQR gain K (u = -K eps), gantry6, l1 = {} m, l2 = {} m, Q = diag({:?}), R = {} I",
+            "GSLQR gain K (u = -K eps), gantry6, l1 = {:.4} m, l2 = {:.4} m, Q = diag({:?}), R = {} I",
             design.l1_m, design.l2_m, design.q_diag, design.r
         );
         println!("state order: {}", design.state.join(", "));
@@ -208,12 +259,31 @@ fn reproduce(seed: ReproduceCommand) -> anyhow::Result<i32> {
                 print!("{}", table.render_markdown());
             }
         }
+        ReproduceCommand::Seed002 { rate_hz, json } => {
+            let table = reproduce::seed002(rate_hz)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&table)?);
+            } else {
+                print!("{}", table.render_markdown());
+            }
+        }
+        ReproduceCommand::Seed003 { rate_hz, json } => {
+            let table = reproduce::seed003(rate_hz)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&table)?);
+            } else {
+                print!("{}", table.render_markdown());
+            }
+        }
     }
     Ok(0)
 }
 
 fn bench(what: BenchCommand) -> anyhow::Result<i32> {
     match what {
+        BenchCommand::Transport(args) => return bench::run_transport(&args),
+        BenchCommand::Loop(args) => return bench::run_loop(&args),
+        BenchCommand::Peer(args) => return bench::run_peer(&args),
         BenchCommand::Model { steps } => {
             println!("| model | ns per RK4 step | % of a core at 20 kHz x 4 substeps |");
             println!("| --- | --- | --- |");

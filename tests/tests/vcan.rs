@@ -3,7 +3,8 @@
 //! One VM boot runs three commands: the whole suite, the suite asked for a
 //! case that does not exist (must exit non-zero: proves that exit codes cross
 //! the VM boundary and that an empty selection is not a pass), and one case
-//! alone. Set `GANTRY_VCAN_MODE=vm` to force the VM on a kernel with vcan.
+//! alone. Set `GANTRY_VCAN_MODE=vm` to force the VM on a kernel with vcan. The `hil`
+//! binary (built if missing or stale) goes along for the closed loop over CAN.
 
 use std::path::Path;
 use std::process::Command;
@@ -34,8 +35,10 @@ fn vcan_suite_passes_on_real_vcan() {
         "vcan-suite lists too few cases: {expected:?}"
     );
     let vm_exe = format!("{}/vcan-suite", vm::VM_BIN_DIR);
+    // The closed-loop case runs the `hil` binary, which it finds next to itself.
     let spec = VmSpec::new(Duration::from_secs(600))
         .executable("suite", Path::new(SUITE), &[])
+        .file(&format!("{}/hil", vm::VM_BIN_DIR), tests::hil_bin())
         .command(VmCommand::new(
             "no-such-case",
             &[&vm_exe, "--exact", "no_such_case"],
@@ -56,6 +59,8 @@ fn vcan_suite_passes_on_real_vcan() {
         outcome.elapsed,
         started.elapsed()
     );
+    // The cases print their measurements (boot time, latencies, loop rate).
+    println!("--- suite output ---\n{out}");
     for c in &cases {
         println!(
             "  {} {} {}",

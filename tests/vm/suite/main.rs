@@ -5,6 +5,8 @@
 //! (tests/vm/), and asserts that every case passed. Add cases to a module here
 //! and list them in `CASES`. Usage: `vcan-suite [--list] [--exact] [FILTER...]`.
 
+mod bus;
+mod closed_loop;
 mod smoke;
 
 use tests::vm::suite::{self, Case};
@@ -27,6 +29,23 @@ const CASES: &[Case] = &[
         "dev_shm_is_tmpfs_and_mmapable",
         smoke::dev_shm_is_tmpfs_and_mmapable,
     ),
+    (
+        "canopen_boot_and_state_machine_over_vcan",
+        bus::canopen_boot_and_state_machine_over_vcan,
+    ),
+    (
+        "canopen_cyclic_exchange_over_vcan",
+        bus::canopen_cyclic_exchange_over_vcan,
+    ),
+    (
+        "canopen_heartbeat_loss_faults_drives_over_vcan",
+        bus::canopen_heartbeat_loss_faults_drives_over_vcan,
+    ),
+    (
+        "canopen_malformed_frame_flood_is_counted_over_vcan",
+        bus::canopen_malformed_frame_flood_is_counted_over_vcan,
+    ),
+    ("closed_loop_over_can", closed_loop::closed_loop_over_can),
 ];
 
 fn main() -> std::process::ExitCode {

@@ -1,0 +1,300 @@
+//! The drive-sim role: each simulated motor of a plant-server instance as a CANopen drive.
+//!
+//! Per SYNC: the latest Sample goes out as TPDOs (position, currents, statusword); once
+//! every node's voltage RPDO of that cycle has arrived, one Command with all of them is
+//! published into the plant's shared memory, answering the Sample the TPDOs carried, with
+//! the id and drive mask of the scenario's controller this bridge replaces.
+//!
+//! The plant answers a Command with the next Sample. A SYNC that arrives before it (the
+//! Sample of the TPDOs was already answered) is held until the new Sample is there: in
+//! lockstep without limit, in realtime for at most half a period. So in lockstep each bus
+//! cycle answers exactly one plant cycle.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use runtime::clock::monotonic_ns;
+use runtime::iceoryx2::prelude::ipc;
+use runtime::ipc::{HilServices, Receiver, Sender};
+use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
+
+use super::{BusPlan, BusPort, RoleError};
+use crate::drive::{DriveConfig, DriveMeasurement, DriveNode};
+use crate::frame::{cob, CanFrame};
+
+/// What a drive-sim run did.
+#[derive(Debug, Clone, Default)]
+pub struct DriveSimSummary {
+    /// SYNCs handed to the nodes.
+    pub n_syncs: u64,
+    /// Commands published.
+    pub n_commands: u64,
+    /// SYNCs that went out with an already answered Sample (realtime: the plant was late).
+    pub n_stale_syncs: u64,
+    /// Frames the nodes dropped (malformed or not accepted), summed over nodes.
+    pub n_dropped: u64,
+    /// Whether the plant ended the run with a fault.
+    pub plant_fault: bool,
+}
+
+struct Bridge<'a> {
+    plan: &'a BusPlan,
+    port: BusPort,
+    nodes: Vec<DriveNode>,
+    sample_rx: Receiver<ipc::Service, Sample>,
+    command_tx: Sender<ipc::Service, Command>,
+    services: HilServices<ipc::Service>,
+    latest: Option<Sample>,
+    answered_seq: Option<u64>,
+    /// A SYNC waiting for a fresh Sample, with its arrival time.
+    held_sync: Option<(CanFrame, u64)>,
+    /// State of the present bus cycle: the Sample its TPDOs carried and each node's RPDO
+    /// count at its SYNC; `None` once answered.
+    cycle: Option<(Sample, u64, [u64; MAX_DRIVES])>,
+    summary: DriveSimSummary,
+}
+
+/// Runs the drive-sim until the plant's end-of-run Sample or `stop`.
+pub fn run(
+    plan: &BusPlan,
+    iface: &str,
+    instance: &str,
+    log: Option<&Path>,
+    bitrate_bps: u32,
+    stop: &AtomicBool,
+) -> Result<DriveSimSummary, RoleError> {
+    let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-drive-sim")?;
+    let services = HilServices::<ipc::Service>::open(&node, instance)?;
+    let sample_rx = services.sample_subscriber()?;
+    let command_tx = services.command_publisher()?;
+    let port = BusPort::open(iface, "can-bridge drive-sim", log, bitrate_bps)?;
+
+    // The nodes power up when the plant is there, so the master's boot finds a plant.
+    let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
+    let first = loop {
+        if let Some(sample) = sample_rx.try_receive()? {
+            break sample;
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Ok(DriveSimSummary::default());
+        }
+        if monotonic_ns() > give_up {
+            return Err(RoleError::Timeout(format!(
+                "no Sample from the plant-server of instance {instance:?} within {} s",
+                plan.startup_timeout_ns as f64 * 1e-9
+            )));
+        }
+        sample_rx.block(Duration::from_millis(20))?;
+    };
+    // Lockstep has no wall-clock cycle: the watchdogs only catch a master that is gone.
+    let watchdog_ns = if plan.lockstep {
+        u64::from(plan.lockstep_watchdog_ms()) * 1_000_000
+    } else {
+        (20 * plan.period_ns).max(20_000_000)
+    };
+    let now = monotonic_ns();
+    let nodes = plan
+        .nodes
+        .iter()
+        .map(|&id| {
+            let mut config = DriveConfig::new(id);
+            config.device.scaling = plan.scaling;
+            config.device.max_voltage_mv = plan.max_voltage_mv;
+            config.sync_timeout_ns = watchdog_ns;
+            config.rpdo_timeout_ns = watchdog_ns;
+            DriveNode::new(config, now)
+        })
+        .collect();
+    let mut bridge = Bridge {
+        plan,
+        port,
+        nodes,
+        sample_rx,
+        command_tx,
+        services,
+        latest: Some(first),
+        answered_seq: None,
+        held_sync: None,
+        cycle: None,
+        summary: DriveSimSummary::default(),
+    };
+    let result = bridge.run(stop);
+    bridge.port.finish()?;
+    eprintln!(
+        "can-bridge drive-sim: {} SYNCs, {} commands, {} stale SYNCs, {} frames dropped by the nodes; {}",
+        bridge.summary.n_syncs,
+        bridge.summary.n_commands,
+        bridge.summary.n_stale_syncs,
+        bridge.summary.n_dropped,
+        bridge.port.summary(bitrate_bps)
+    );
+    result.map(|()| bridge.summary)
+}
+
+impl Bridge<'_> {
+    fn run(&mut self, stop: &AtomicBool) -> Result<(), RoleError> {
+        self.poll_nodes(monotonic_ns())?;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(());
+            }
+            // Newest Sample first: a held SYNC may go out now.
+            while let Some(sample) = self.sample_rx.try_receive()? {
+                if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
+                    self.summary.plant_fault = sample.status & wire::SAMPLE_FAULT != 0;
+                    return Ok(());
+                }
+                self.latest = Some(sample);
+            }
+            let now = monotonic_ns();
+            if let Some((sync, since_ns)) = self.held_sync {
+                let waited_ns = now.saturating_sub(since_ns);
+                if self.fresh() || (!self.plan.lockstep && waited_ns > self.plan.period_ns / 2) {
+                    self.held_sync = None;
+                    self.feed_sync(&sync, now)?;
+                }
+            }
+            // While a SYNC is held, wait for the plant rather than the bus.
+            let timeout = if self.held_sync.is_some() {
+                Duration::ZERO
+            } else {
+                Duration::from_micros(200)
+            };
+            match self.port.recv(timeout, now)? {
+                Some(frame) => self.on_frame(&frame, monotonic_ns())?,
+                None if self.held_sync.is_some() => {
+                    self.sample_rx.block(Duration::from_micros(200))?;
+                }
+                None => {}
+            }
+            self.poll_nodes(monotonic_ns())?;
+        }
+    }
+
+    /// Whether the latest Sample has not been answered yet.
+    fn fresh(&self) -> bool {
+        match (self.latest, self.answered_seq) {
+            (Some(sample), Some(answered)) => sample.seq > answered,
+            (Some(_), None) => true,
+            (None, _) => false,
+        }
+    }
+
+    fn on_frame(&mut self, frame: &CanFrame, now: u64) -> Result<(), RoleError> {
+        if frame.id() == cob::SYNC {
+            if self.fresh() {
+                return self.feed_sync(frame, now);
+            }
+            // A second SYNC while one is held means the plant missed a whole cycle:
+            // the earlier one is dropped (counted), the nodes see the newer one.
+            if self.held_sync.replace((*frame, now)).is_some() {
+                self.summary.n_stale_syncs += 1;
+            }
+            return Ok(());
+        }
+        for node_idx in 0..self.nodes.len() {
+            if let Err(err) = self.nodes[node_idx].on_frame(frame, now) {
+                self.summary.n_dropped += 1;
+                self.port.warn_dropped(&err, now);
+            }
+        }
+        self.maybe_answer(now)
+    }
+
+    /// Hands a SYNC to the nodes with the latest Sample as their measurement.
+    fn feed_sync(&mut self, sync: &CanFrame, now: u64) -> Result<(), RoleError> {
+        let sample = self.latest.unwrap_or_default();
+        if !self.fresh() {
+            self.summary.n_stale_syncs += 1;
+        }
+        let mut rpdos = [0u64; MAX_DRIVES];
+        for (node_idx, node) in self.nodes.iter_mut().enumerate() {
+            let drive = self.plan.drives[node_idx];
+            let measurement = DriveMeasurement {
+                position_counts: if drive < MAX_ENCODERS {
+                    sample.encoder_counts[drive]
+                } else {
+                    0
+                },
+                // The Sample carries no velocity; 0x606C stays 0.
+                velocity_counts_per_s: 0.0,
+                current_d_a: sample.current_d_a.get(drive).copied().unwrap_or(0.0),
+                current_q_a: sample.current_q_a.get(drive).copied().unwrap_or(0.0),
+                status_flags: if sample.status & wire::SAMPLE_SATURATED != 0 {
+                    crate::cia402::STATUSWORD_INTERNAL_LIMIT
+                } else {
+                    0
+                },
+            };
+            node.set_measurement(measurement);
+            if let Err(err) = node.on_frame(sync, now) {
+                self.summary.n_dropped += 1;
+                self.port.warn_dropped(&err, now);
+            }
+            rpdos[node_idx] = node.n_voltage_rpdos();
+        }
+        self.summary.n_syncs += 1;
+        self.cycle = Some((sample, now, rpdos));
+        self.port.end_cycle(self.plan.period_ns);
+        self.poll_nodes(now)
+    }
+
+    /// Publishes the Command once every node's voltage RPDO of this cycle has arrived.
+    fn maybe_answer(&mut self, now: u64) -> Result<(), RoleError> {
+        let Some((sample, sync_ns, rpdos)) = self.cycle else {
+            return Ok(());
+        };
+        let all_arrived = self
+            .nodes
+            .iter()
+            .enumerate()
+            .all(|(idx, node)| node.n_voltage_rpdos() > rpdos[idx]);
+        if !all_arrived || self.latest.is_none() {
+            return Ok(());
+        }
+        let mut command = Command {
+            sample_seq: sample.seq,
+            rx_ns: sync_ns,
+            tx_ns: 0,
+            reference_m: [f64::NAN; MAX_ENCODERS],
+            controller_id: self.plan.controller_id,
+            drive_mask: self.plan.drive_mask,
+            ..Command::default()
+        };
+        for (node_idx, node) in self.nodes.iter().enumerate() {
+            let drive = self.plan.drives[node_idx];
+            let voltage = node.voltage_command();
+            command.ud_v[drive] = voltage.ud_v;
+            command.uq_v[drive] = voltage.uq_v;
+        }
+        command.tx_ns = monotonic_ns().max(now);
+        self.command_tx
+            .send(&command, self.services.command_subscriber_count())?;
+        self.answered_seq = Some(sample.seq);
+        self.cycle = None;
+        self.summary.n_commands += 1;
+        Ok(())
+    }
+
+    fn poll_nodes(&mut self, now: u64) -> Result<(), RoleError> {
+        let mut out: [Option<CanFrame>; 64] = [None; 64];
+        for node_idx in 0..self.nodes.len() {
+            let mut n_out = 0;
+            let node = &mut self.nodes[node_idx];
+            node.poll(now, &mut |frame| {
+                if n_out < out.len() {
+                    out[n_out] = Some(frame);
+                    n_out += 1;
+                }
+            });
+            while let Some(event) = node.pop_event() {
+                eprintln!("can-bridge drive-sim: node {}: {event}", node.node_id());
+            }
+            for frame in out[..n_out].iter().flatten() {
+                self.port.send(frame)?;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,413 @@
+//! The master role: a CANopen NMT master between CiA 402 drives and a controller process.
+//!
+//! It is what a PC controller uses toward real amplifiers. It serves its own instance's
+//! shared memory as a plant-server would: the drives' TPDOs of a cycle become one Sample,
+//! and the Command a controller answers it with goes out as RPDOs. So an unmodified
+//! `hil controller --instance NAME-bus` runs against the bus.
+//!
+//! Each cycle: SYNC (with heartbeat, boot steps), wait until every drive's TPDO1/TPDO2
+//! arrived, publish the Sample, wait for the Command answering it, send the voltages. In
+//! lockstep the next cycle starts at once and every wait is bounded only by the startup
+//! timeout; in realtime cycles are paced by the period, the TPDOs must arrive within half
+//! of it and the Command within `run.deadline_fraction` of it, else the last voltages are
+//! held (counted). Drives that fault, reboot or go silent are recovered automatically.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use runtime::clock::monotonic_ns;
+use runtime::iceoryx2::prelude::ipc;
+use runtime::ipc::{HilServices, Receiver, Sender};
+use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
+
+use super::{BusPlan, BusPort, RoleError};
+use crate::drive::VoltageCommand;
+use crate::master::{Master, MasterConfig, NodePhase};
+use crate::units::Scaling;
+
+/// Boot cycles are at least this long, so a fast lockstep loop does not flood the bus.
+const MIN_BOOT_CYCLE_NS: u64 = 1_000_000;
+/// A drive in trouble is recovered at most this often.
+const RECOVER_INTERVAL_NS: u64 = 200_000_000;
+
+/// What a master run did.
+#[derive(Debug, Clone, Default)]
+pub struct MasterSummary {
+    /// Cycles in which a Sample was published and answered.
+    pub n_exchanges: u64,
+    /// Cycles in which not every TPDO arrived in time (boot excluded).
+    pub n_incomplete: u64,
+    /// Cycles whose Command did not arrive in time (realtime; the last voltages held).
+    pub n_late_commands: u64,
+    /// Recoveries of faulted or lost drives.
+    pub n_recoveries: u64,
+    /// Frames the master dropped as malformed.
+    pub n_dropped: u64,
+}
+
+struct Bridge<'a> {
+    plan: &'a BusPlan,
+    port: BusPort,
+    master: Master,
+    sample_tx: Sender<ipc::Service, Sample>,
+    command_rx: Receiver<ipc::Service, Command>,
+    services: HilServices<ipc::Service>,
+    last_recover_ns: [u64; MAX_DRIVES],
+    summary: MasterSummary,
+}
+
+/// Runs the master until the scenario's number of cycles is exchanged, or `stop`.
+pub fn run(
+    plan: &BusPlan,
+    iface: &str,
+    instance: &str,
+    log: Option<&Path>,
+    bitrate_bps: u32,
+    stop: &AtomicBool,
+) -> Result<MasterSummary, RoleError> {
+    let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-master")?;
+    let services = HilServices::<ipc::Service>::open(&node, instance)?;
+    let sample_tx = services.sample_publisher()?;
+    let command_rx = services.command_subscriber()?;
+    let port = BusPort::open(iface, "can-bridge master", log, bitrate_bps)?;
+    let mut config = MasterConfig::new(&plan.nodes)
+        .map_err(|e| RoleError::Scenario(format!("CAN master: {e}")))?;
+    config.scaling = plan.scaling;
+    if plan.lockstep {
+        // Lockstep has no wall-clock cycle, and a loaded (emulated) machine stalls a
+        // process for longer than the 150 ms default now and then: the heartbeats then
+        // only catch a side that is gone.
+        let timeout_ms = plan.lockstep_watchdog_ms();
+        config.node_heartbeat_timeout_ms = timeout_ms;
+        config.drive_consumer_timeout_ms = timeout_ms;
+    }
+
+    // The first Sample must reach the controller: wait until it is connected.
+    let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
+    while services.command_publisher_count() < 1 || services.sample_subscriber_count() < 1 {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(MasterSummary::default());
+        }
+        if monotonic_ns() > give_up {
+            return Err(RoleError::Timeout(format!(
+                "no controller connected to instance {instance:?} within {} s",
+                plan.startup_timeout_ns as f64 * 1e-9
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+
+    let mut bridge = Bridge {
+        plan,
+        port,
+        master: Master::new(config),
+        sample_tx,
+        command_rx,
+        services,
+        last_recover_ns: [0; MAX_DRIVES],
+        summary: MasterSummary::default(),
+    };
+    let result = bridge.run(stop);
+    // Tell the controller the run is over, whatever ended it.
+    let mut last = bridge.sample(bridge.summary.n_exchanges);
+    last.status |= wire::SAMPLE_END_OF_RUN;
+    if result.is_err() {
+        last.status |= wire::SAMPLE_FAULT;
+    }
+    let end_sent = bridge
+        .sample_tx
+        .send(&last, bridge.services.sample_subscriber_count());
+    bridge.port.finish()?;
+    eprintln!(
+        "can-bridge master: {} cycles exchanged, {} incomplete, {} late commands, {} recoveries, {} frames dropped; {}",
+        bridge.summary.n_exchanges,
+        bridge.summary.n_incomplete,
+        bridge.summary.n_late_commands,
+        bridge.summary.n_recoveries,
+        bridge.summary.n_dropped,
+        bridge.port.summary(bitrate_bps)
+    );
+    result?;
+    end_sent?;
+    Ok(bridge.summary)
+}
+
+impl Bridge<'_> {
+    fn run(&mut self, stop: &AtomicBool) -> Result<(), RoleError> {
+        let period = self.plan.period_ns;
+        let mut next_start = monotonic_ns();
+        while self.summary.n_exchanges < self.plan.n_cycles {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(());
+            }
+            let start = monotonic_ns();
+            let booting = !self.master.all_enabled();
+            let mut out = Vec::with_capacity(16);
+            self.master.begin_cycle(start, &mut |frame| out.push(frame));
+            for frame in &out {
+                self.port.send(frame)?;
+            }
+            self.log_events();
+
+            // Every node NMT-started before this SYNC answers it; waiting for all of them
+            // (not only in a complete cycle) keeps late TPDOs from being taken for the
+            // next cycle's.
+            let expected = self.started_nodes();
+            let tpdo_deadline = if self.plan.lockstep {
+                start.saturating_add(self.plan.startup_timeout_ns)
+            } else if booting {
+                start + period.max(MIN_BOOT_CYCLE_NS) / 2
+            } else {
+                start + period / 2
+            };
+            self.wait_tpdos(tpdo_deadline, expected)?;
+            if self.master.cycle_complete() {
+                self.exchange(start)?;
+            } else {
+                if !booting {
+                    self.summary.n_incomplete += 1;
+                }
+                // Keep the enabled drives' RPDO watchdogs fed (the voltages held). In
+                // lockstep only while some drive is not enabled yet: RPDOs to all drives
+                // would make the drive-sim answer a plant cycle with no controller output.
+                if !self.plan.lockstep || !self.master.all_enabled() {
+                    let mut out = Vec::with_capacity(8);
+                    self.master.send_commands(&mut |frame| out.push(frame));
+                    for frame in &out {
+                        self.port.send(frame)?;
+                    }
+                }
+                self.recover_failed(monotonic_ns());
+            }
+            self.port.end_cycle(period);
+
+            // Pacing: realtime by the period, boot by at least 1 ms, lockstep not at all.
+            let cycle_ns = if !self.master.all_enabled() {
+                period.max(MIN_BOOT_CYCLE_NS)
+            } else if self.plan.lockstep {
+                0
+            } else {
+                period
+            };
+            let now = monotonic_ns();
+            next_start = next_start.saturating_add(cycle_ns);
+            if next_start.saturating_add(cycle_ns) < now {
+                // More than a cycle behind: start again from now instead of bursting.
+                next_start = now;
+            }
+            loop {
+                let left_ns = next_start.saturating_sub(monotonic_ns());
+                if left_ns == 0 {
+                    break;
+                }
+                self.pump(Duration::from_nanos(left_ns.min(200_000)))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Which nodes were NMT-started (enabling or enabled) at the start of the cycle.
+    fn started_nodes(&self) -> [bool; MAX_DRIVES] {
+        let mut started = [false; MAX_DRIVES];
+        for (idx, flag) in started.iter_mut().enumerate().take(self.plan.nodes.len()) {
+            *flag = matches!(
+                self.master.phase(idx),
+                Some(NodePhase::Enabling | NodePhase::OperationEnabled)
+            );
+        }
+        started
+    }
+
+    /// Receives frames until each `expected` node's TPDO1 and TPDO2 of this cycle arrived
+    /// (or it dropped out), or `deadline_ns`.
+    fn wait_tpdos(
+        &mut self,
+        deadline_ns: u64,
+        expected: [bool; MAX_DRIVES],
+    ) -> Result<(), RoleError> {
+        loop {
+            let cycle = self.master.cycle();
+            let all_in = (0..self.plan.nodes.len()).all(|idx| {
+                let still_started = matches!(
+                    self.master.phase(idx),
+                    Some(NodePhase::Enabling | NodePhase::OperationEnabled)
+                );
+                !expected[idx]
+                    || !still_started
+                    || self
+                        .master
+                        .measurement(idx)
+                        .is_some_and(|m| m.status_cycle == cycle && m.current_cycle == cycle)
+            });
+            if all_in {
+                return Ok(());
+            }
+            let now = monotonic_ns();
+            if now >= deadline_ns {
+                if self.plan.lockstep {
+                    return Err(RoleError::Timeout(format!(
+                        "lockstep: the drives' TPDOs of bus cycle {cycle} did not arrive within {} s",
+                        self.plan.startup_timeout_ns as f64 * 1e-9
+                    )));
+                }
+                return Ok(());
+            }
+            let wait = Duration::from_nanos((deadline_ns - now).min(200_000));
+            self.pump(wait)?;
+        }
+    }
+
+    /// Processes frames for at most `wait` (returns after the first one).
+    fn pump(&mut self, wait: Duration) -> Result<(), RoleError> {
+        let now = monotonic_ns();
+        if let Some(frame) = self.port.recv(wait, now)? {
+            let now = monotonic_ns();
+            if let Err(err) = self.master.on_frame(&frame, now) {
+                self.summary.n_dropped += 1;
+                self.port.warn_dropped(&err, now);
+            }
+            // Drain what else is queued without waiting.
+            while let Some(frame) = self.port.recv(Duration::ZERO, now)? {
+                if let Err(err) = self.master.on_frame(&frame, now) {
+                    self.summary.n_dropped += 1;
+                    self.port.warn_dropped(&err, now);
+                }
+            }
+            let mut out = Vec::with_capacity(8);
+            self.master.flush(&mut |frame| out.push(frame));
+            for frame in &out {
+                self.port.send(frame)?;
+            }
+            self.log_events();
+        }
+        Ok(())
+    }
+
+    /// Publishes this cycle's Sample, waits for the controller's Command, sends RPDOs.
+    fn exchange(&mut self, start: u64) -> Result<(), RoleError> {
+        let seq = self.summary.n_exchanges;
+        let sample = self.sample(seq);
+        self.sample_tx
+            .send(&sample, self.services.sample_subscriber_count())?;
+        let deadline = if self.plan.lockstep {
+            monotonic_ns().saturating_add(self.plan.startup_timeout_ns)
+        } else {
+            start + (self.plan.deadline_fraction * self.plan.period_ns as f64) as u64
+        };
+        let mut answer = None;
+        while answer.is_none() {
+            while let Some(command) = self.command_rx.try_receive()? {
+                if command.sample_seq == seq {
+                    answer = Some(command);
+                }
+            }
+            if answer.is_some() {
+                break;
+            }
+            let now = monotonic_ns();
+            if now >= deadline {
+                break;
+            }
+            // The controller answers within microseconds; frames (heartbeats) can wait.
+            self.command_rx
+                .block(Duration::from_nanos((deadline - now).min(100_000)))?;
+        }
+        match answer {
+            Some(command) => {
+                for (node_idx, &drive) in self.plan.drives.iter().enumerate() {
+                    if command.drive_mask & (1 << drive) == 0 {
+                        continue;
+                    }
+                    let limit_v = Scaling::mv_to_volts(self.plan.max_voltage_mv);
+                    let clamp = |v: f64| {
+                        if v.is_finite() {
+                            v.clamp(-limit_v, limit_v)
+                        } else {
+                            0.0
+                        }
+                    };
+                    self.master.set_voltage(
+                        node_idx,
+                        VoltageCommand {
+                            ud_v: clamp(command.ud_v[drive]),
+                            uq_v: clamp(command.uq_v[drive]),
+                        },
+                    );
+                }
+            }
+            None if self.plan.lockstep => {
+                return Err(RoleError::Timeout(format!(
+                    "lockstep: no Command for Sample {seq} within {} s",
+                    self.plan.startup_timeout_ns as f64 * 1e-9
+                )));
+            }
+            None => self.summary.n_late_commands += 1,
+        }
+        let mut out = Vec::with_capacity(8);
+        self.master.send_commands(&mut |frame| out.push(frame));
+        for frame in &out {
+            self.port.send(frame)?;
+        }
+        self.summary.n_exchanges += 1;
+        Ok(())
+    }
+
+    /// The Sample of the present measurements, numbered `seq`.
+    fn sample(&self, seq: u64) -> Sample {
+        let n_axes = self
+            .plan
+            .drives
+            .iter()
+            .map(|d| d + 1)
+            .max()
+            .unwrap_or(0)
+            .min(MAX_DRIVES.min(MAX_ENCODERS));
+        let mut sample = Sample {
+            seq,
+            sim_time_ns: seq.saturating_mul(self.plan.period_ns),
+            publish_ns: monotonic_ns(),
+            n_encoders: n_axes as u16,
+            n_drives: n_axes as u16,
+            ..Sample::default()
+        };
+        for (node_idx, &drive) in self.plan.drives.iter().enumerate() {
+            let Some(m) = self.master.measurement(node_idx) else {
+                continue;
+            };
+            if drive < n_axes {
+                sample.encoder_counts[drive] = m.position_counts;
+                sample.current_d_a[drive] = m.current_d_a;
+                sample.current_q_a[drive] = m.current_q_a;
+            }
+            if m.statusword & crate::cia402::STATUSWORD_INTERNAL_LIMIT != 0 {
+                sample.status |= wire::SAMPLE_SATURATED;
+            }
+        }
+        sample
+    }
+
+    fn recover_failed(&mut self, now: u64) {
+        for idx in 0..self.plan.nodes.len() {
+            let troubled = matches!(
+                self.master.phase(idx),
+                Some(NodePhase::Faulted | NodePhase::Lost | NodePhase::Failed)
+            );
+            if troubled && now.saturating_sub(self.last_recover_ns[idx]) > RECOVER_INTERVAL_NS {
+                self.last_recover_ns[idx] = now;
+                self.master.recover(idx, now);
+                self.summary.n_recoveries += 1;
+                eprintln!(
+                    "can-bridge master: recovering node {}",
+                    self.plan.nodes[idx]
+                );
+            }
+        }
+    }
+
+    fn log_events(&mut self) {
+        while let Some(event) = self.master.pop_event() {
+            eprintln!("can-bridge master: {event}");
+        }
+    }
+}

@@ -1,0 +1,33 @@
+//! `hil bench ...`: benchmarks that print tables (and JSON with `--json`), each compared
+//! against a baseline measured in the same run.
+//!
+//! - `hil bench transport`: Sample/Command ping-pong between two processes over our runtime's
+//!   path (one row per wait strategy), raw iceoryx2, a Unix datagram socket, UDP and a
+//!   shared-memory seqlock (the physical limit).
+//! - `hil bench loop`: the full closed loop (`hil run`) at several realtime rates, plus
+//!   lockstep throughput.
+//!
+//! Benchmarks print what they measure; nothing here asserts on timing.
+
+mod closed_loop;
+mod seqlock;
+mod transport;
+
+pub use closed_loop::{run_loop, LoopArgs};
+pub use transport::{run_peer, run_transport, PeerArgs, TransportArgs};
+
+/// CPU time this process has used so far, all threads [ns] (CLOCK_PROCESS_CPUTIME_ID).
+fn process_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; the process CPU clock always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Microseconds with one decimal, for table cells.
+fn us(value_ns: u64) -> String {
+    format!("{:.1}", value_ns as f64 / 1000.0)
+}
