@@ -66,7 +66,7 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
             plan.period_ns / 1000
         );
     }
-    for warning in runtime::clock::apply_rt(&scenario.run.rt) {
+    for warning in runtime::clock::apply_rt(&scenario.run.rt, runtime::clock::Role::Other) {
         eprintln!("can-bridge: warning: {warning}");
     }
     let log = args.log.as_deref();

@@ -44,7 +44,10 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
         .or_else(|| scenario.run.instance.clone())
         .unwrap_or_else(|| "default".to_string());
     runtime::names::validate_instance(&instance).map_err(|m| anyhow::anyhow!("--instance: {m}"))?;
-    for warning in runtime::clock::apply_rt(&scenario.run.rt) {
+    for warning in runtime::clock::apply_rt(
+        &scenario.run.rt,
+        runtime::clock::Role::Controller(args.index),
+    ) {
         eprintln!("controller: warning: {warning}");
     }
     let summary = crate::process::run::<ipc::Service>(&scenario, &instance, args.index, stop)?;

@@ -14,7 +14,8 @@
 //! * `decoupled-k2` (method `M_2`): eq. (36),
 //!   `f_c,i = (tau2_i s^2 + tau1_i s + 1) / (g_i(y_v,i) L(s)) * sum_j theta0_ij u_j`, with
 //!   `L(s) = 7.036e-6 s^2 + 0.003751 s + 1` (the Q filter `Q = 1/L` of eq. (41), a 60 Hz
-//!   Butterworth low-pass) and `g_i(y) = 1 + gamma_i1 y + gamma_i2 y^2` (eq. (35), `m = 2`).
+//!   Butterworth low-pass) and `g_i(y) = 1 + theta3_i1 y + theta3_i2 y^2`,
+//!   `theta3_ij = gamma_j^i / gamma_0^i` (eq. (35), `m = 2`).
 //!   The parameters are *estimated* from one closed-loop excitation experiment with `K_0` by
 //!   the least squares of eqs. (24)-(36) ([`estimate`]); the law takes them as parameters
 //!   (`tau2`, `tau1`, `theta0`, `gain_poly`). `y_v,i` is computed from the encoders with the
@@ -39,9 +40,9 @@
 //! Q filter of `K_2` costs 14° at 10 Hz (28° at 20 Hz) and the motor lag 7° (14°). Phase
 //! margins on the continuous loop (the unit tests check them): 48° on `D(s)` alone, 39°
 //! with the slowest motor (2.1 ms lag, 0.3 ms delay plus 0.2 ms of sampling) as seen through
-//! a static decoupler, 34° through `K_2` (Q filter and 0.2 ms). `C` is discretised with the bilinear transform at the controller period.
-//! It acts on the error (`u = C e`, as eq. (1)), so a reference step gives an output jump of
-//! `k_p r` times the step.
+//! a static decoupler, 34° through `K_2` (Q filter and 0.2 ms). `C` is discretised with the
+//! bilinear transform at the controller period. It acts on the error (`u = C e`, as eq. (1)),
+//! so a reference step gives an output jump of `k_p r` times the step.
 //!
 //! `step` does not allocate: filters are fixed-size biquads.
 
@@ -57,7 +58,7 @@ use crate::law::{ControlInput, ControlLaw, ControlOutput};
 /// `L(s) = c2 s^2 + c1 s + c0` of the seed's Q filter `Q(s) = 1 / L(s)`, eq. (41), as
 /// `[c2, c1, c0]`.
 pub const SEED_Q_FILTER_DEN: [f64; 3] = [7.036e-6, 0.003751, 1.0];
-/// Default crossover of the per-DoF loops [Hz].
+/// Default crossover of the per-DoF loops \[Hz\].
 pub const DEFAULT_CROSSOVER_HZ: f64 = 10.0;
 /// Default ratio `w_p / w_z` of the lead filter.
 pub const DEFAULT_LEAD_RATIO: f64 = 12.0;
@@ -199,7 +200,7 @@ pub(crate) fn complex_div(a: (f64, f64), b: (f64, f64)) -> (f64, f64) {
 pub struct DynamicDecouplerParams {
     /// `tau2_i`, estimate of `alpha_i beta_i` [s^2].
     pub tau2_s2: [f64; 3],
-    /// `tau1_i`, estimate of `alpha_i + beta_i` [s].
+    /// `tau1_i`, estimate of `alpha_i + beta_i` \[s\].
     pub tau1_s: [f64; 3],
     /// `theta0_ij = k_ij / gamma_0^i` (row `i` = motor).
     pub theta0: [[f64; 3]; 3],
@@ -236,7 +237,7 @@ pub struct DecoupledLaw {
 /// Per-DoF loop design shared by the three laws.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopDesign {
-    /// Crossover [Hz].
+    /// Crossover \[Hz\].
     pub crossover_hz: f64,
     /// Lead ratio `w_p / w_z`.
     pub lead_ratio: f64,
@@ -395,7 +396,7 @@ pub const DEFAULT_NOMINAL_FORCE_CONSTANT: f64 = 11.05;
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DecoupledStaticParams {
-    /// Crossover of the DoF loops [Hz]; 10 by default.
+    /// Crossover of the DoF loops \[Hz\]; 10 by default.
     #[serde(default)]
     pub crossover_hz: Option<f64>,
     /// Lead ratio `w_p / w_z`; 12 by default.
@@ -414,7 +415,7 @@ pub struct DecoupledStaticParams {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DecoupledK2Params {
-    /// Crossover of the DoF loops [Hz]; 10 by default.
+    /// Crossover of the DoF loops \[Hz\]; 10 by default.
     #[serde(default)]
     pub crossover_hz: Option<f64>,
     /// Lead ratio `w_p / w_z`; 12 by default.
@@ -425,7 +426,7 @@ pub struct DecoupledK2Params {
     pub integral_ratio: Option<f64>,
     /// `tau2_i` per motor [s^2].
     pub tau2: [f64; 3],
-    /// `tau1_i` per motor [s].
+    /// `tau1_i` per motor \[s\].
     pub tau1: [f64; 3],
     /// `theta0_ij`, row `i` per motor.
     pub theta0: [[f64; 3]; 3],
@@ -596,7 +597,7 @@ pub(crate) fn build(
 mod tests {
     use super::*;
 
-    /// Phase margin [deg] and crossover [rad/s] of `C(s) d / s^2 * extra(s)`, found by bisection.
+    /// Phase margin \[deg\] and crossover [rad/s] of `C(s) d / s^2 * extra(s)`, found by bisection.
     fn phase_margin_deg(gains: &AxisGains, d: f64, extra: impl Fn(f64) -> (f64, f64)) -> f64 {
         let open = |w: f64| {
             let c = gains.response(w);

@@ -58,11 +58,11 @@ pub struct FlatnessGains {
     pub k2_per_s: [f64; 3],
     /// Diagonal of `K_3` for `(i_d1, i_q1, i_d2, i_q2, i_d3, i_q3)` [1/s].
     pub k3_per_s: [f64; 6],
-    /// Bandwidth of the encoder velocity observers [Hz].
+    /// Bandwidth of the encoder velocity observers \[Hz\].
     pub observer_bandwidth_hz: f64,
-    /// Clamp on the q-current setpoints [A].
+    /// Clamp on the q-current setpoints \[A\].
     pub current_limit_a: f64,
-    /// Clamp on the output voltages [V].
+    /// Clamp on the output voltages \[V\].
     pub voltage_limit_v: f64,
 }
 
@@ -88,9 +88,9 @@ pub struct FlatnessInternals {
     pub q_dot: [f64; 3],
     /// Velocity setpoint `v_1` (eq. (65)).
     pub velocity_setpoint: [f64; 3],
-    /// Thrust per motor [N] (virtual input of loop 2).
+    /// Thrust per motor \[N\] (virtual input of loop 2).
     pub thrust_n: [f64; 3],
-    /// q-current setpoints [A].
+    /// q-current setpoints \[A\].
     pub current_q_setpoint_a: [f64; 3],
 }
 
@@ -256,11 +256,11 @@ pub struct FlatnessParams {
     pub k2_per_s: [f64; 3],
     /// Diagonal of `K_3` for `(i_d1, i_q1, i_d2, i_q2, i_d3, i_q3)` [1/s].
     pub k3_per_s: [f64; 6],
-    /// Velocity observer bandwidth [Hz]; 300 (at most 0.2/T) by default.
+    /// Velocity observer bandwidth \[Hz\]; 300 (at most 0.2/T) by default.
     pub observer_bandwidth_hz: Option<f64>,
-    /// Clamp on the q-current setpoints [A].
+    /// Clamp on the q-current setpoints \[A\].
     pub current_limit_a: f64,
-    /// Clamp on the output voltages [V].
+    /// Clamp on the output voltages \[V\].
     pub voltage_limit_v: f64,
 }
 

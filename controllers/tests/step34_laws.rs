@@ -85,11 +85,22 @@ fn run(law: &mut dyn ControlLaw, l1_m: f64, duration_s: f64) -> RunResult {
     }
 }
 
+/// Laws for other plants (seed 002's H-gantry with its head motor, seed 003's stage); every
+/// other law drives the dual-drive gantry and is checked here.
+const OTHER_PLANT_LAWS: [&str; 4] = ["decoupled-k0", "decoupled-k1", "decoupled-k2", "flatness"];
+
+fn gantry_laws() -> impl Iterator<Item = &'static str> {
+    LAW_NAMES
+        .iter()
+        .copied()
+        .filter(|name| !OTHER_PLANT_LAWS.contains(name))
+}
+
 #[test]
 fn every_law_converges_on_step34_for_both_seed_load_positions() {
     for l1_m in [0.2, 0.5] {
         let mut sync_by_law = Vec::new();
-        for &name in LAW_NAMES {
+        for name in gantry_laws() {
             let ctx = LawContext::gantry6(PERIOD_S, RESOLUTION_M, l1_m);
             let mut law = build_law(name, &toml::Table::new(), &ctx).unwrap();
             let r = run(law.as_mut(), l1_m, 3.0);
@@ -134,7 +145,7 @@ fn every_law_converges_on_step34_for_both_seed_load_positions() {
 #[test]
 fn reset_makes_a_law_repeat_its_run_bit_for_bit() {
     let ctx = LawContext::gantry6(PERIOD_S, RESOLUTION_M, 0.2);
-    for &name in LAW_NAMES {
+    for name in gantry_laws() {
         let mut law = build_law(name, &toml::Table::new(), &ctx).unwrap();
         let first = run(law.as_mut(), 0.2, 1.2);
         law.reset();

@@ -40,8 +40,7 @@ fn run_with(
             let rx = services.sample_subscriber().unwrap();
             let mut tx = services.command_publisher().unwrap();
             loop {
-                let Some(sample) =
-                    receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
+                let Some(sample) = receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
                 else {
                     continue;
                 };
@@ -96,7 +95,9 @@ fn command_takes_effect_after_the_virtual_latency() {
     assert_eq!(report.final_position_m, expected[..2].to_vec());
 
     // And it differs from applying the command at once (the delay is really there).
-    let at_once = run_with(&scenario(n_cycles, 0.0), "local-latency-0", |_| vec![constant(10.0)]);
+    let at_once = run_with(&scenario(n_cycles, 0.0), "local-latency-0", |_| {
+        vec![constant(10.0)]
+    });
     assert_ne!(at_once.final_position_m, report.final_position_m);
 }
 

@@ -91,21 +91,71 @@ impl Pacer {
 }
 
 /// Real-time settings for a process: each is optional and each failure is reported.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RtConfig {
     /// SCHED_FIFO priority (1..=99); `None` keeps the normal scheduler.
     pub fifo_priority: Option<i32>,
-    /// CPU to pin the process to.
+    /// CPU to pin every process to (overrides `pin`).
     pub cpu: Option<usize>,
+    /// Pin each role to its own CPU: the plant-server to CPU 0, controller `i` to CPU
+    /// `1 + i mod (n - 1)` (on a machine with n >= 2 CPUs). Measured here with
+    /// `hil bench transport`: unpinned, a process woken from a block lands on its waker's
+    /// CPU and the two then take turns on one core (p50 round trip 110-170 us with
+    /// spin-then-block); pinned, the same strategies give 1.5 us p50. Default on.
+    #[serde(default = "default_pin")]
+    pub pin: bool,
     /// Lock all current and future memory (no page faults in the cycle).
     #[serde(default)]
     pub mlockall: bool,
 }
 
+fn default_pin() -> bool {
+    true
+}
+
+impl Default for RtConfig {
+    fn default() -> Self {
+        Self {
+            fifo_priority: None,
+            cpu: None,
+            mlockall: false,
+            pin: default_pin(),
+        }
+    }
+}
+
+/// Which process applies the real-time settings (for per-role CPU pinning).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The plant-server (or a bridge standing in for it).
+    Plant,
+    /// Controller number `i` of the scenario.
+    Controller(usize),
+    /// Anything else (recorder, bench peers): not pinned by role.
+    Other,
+}
+
+/// The CPU a role is pinned to, if any.
+pub fn role_cpu(config: &RtConfig, role: Role) -> Option<usize> {
+    if config.cpu.is_some() {
+        return config.cpu;
+    }
+    // SAFETY: sysconf takes a constant and touches no memory.
+    let n_cpus = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    if !config.pin || n_cpus < 2 {
+        return None;
+    }
+    match role {
+        Role::Plant => Some(0),
+        Role::Controller(i) => Some(1 + i % (n_cpus - 1)),
+        Role::Other => None,
+    }
+}
+
 /// Applies the real-time settings. Returns one human-readable warning per setting the OS
 /// refused; the run goes on without it (a HIL run on a laptop is still useful).
-pub fn apply_rt(config: &RtConfig) -> Vec<String> {
+pub fn apply_rt(config: &RtConfig, role: Role) -> Vec<String> {
     let mut warnings = Vec::new();
     // SAFETY: prctl with PR_SET_TIMERSLACK takes an integer argument and touches no memory.
     if unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) } != 0 {
@@ -114,7 +164,7 @@ pub fn apply_rt(config: &RtConfig) -> Vec<String> {
             std::io::Error::last_os_error()
         ));
     }
-    if let Some(cpu) = config.cpu {
+    if let Some(cpu) = role_cpu(config, role) {
         // SAFETY: cpu_set_t is plain data; CPU_SET writes inside it; sched_setaffinity reads it.
         let rc = unsafe {
             let mut set: libc::cpu_set_t = std::mem::zeroed();
@@ -176,6 +226,29 @@ mod tests {
             assert!(lateness >= 0, "woke {lateness} ns early");
         }
         assert_eq!(pacer.due_ns(3), start + 1_500_000);
+    }
+
+    #[test]
+    fn roles_are_pinned_to_separate_cpus_unless_overridden() {
+        let config = RtConfig::default();
+        assert!(config.pin);
+        let n_cpus = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) } as usize;
+        if n_cpus >= 2 {
+            assert_eq!(role_cpu(&config, Role::Plant), Some(0));
+            assert_eq!(role_cpu(&config, Role::Controller(0)), Some(1));
+            assert_ne!(role_cpu(&config, Role::Controller(5)), Some(0));
+        }
+        assert_eq!(role_cpu(&config, Role::Other), None);
+        let fixed = RtConfig {
+            cpu: Some(1),
+            ..RtConfig::default()
+        };
+        assert_eq!(role_cpu(&fixed, Role::Plant), Some(1));
+        let off = RtConfig {
+            pin: false,
+            ..RtConfig::default()
+        };
+        assert_eq!(role_cpu(&off, Role::Controller(0)), None);
     }
 
     #[test]

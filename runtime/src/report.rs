@@ -85,7 +85,10 @@ impl RunReport {
         ));
         line("tracking error per axis:".to_string());
         for (idx, axis) in self.axes.iter().enumerate() {
-            let errors = match (self.max_tracking_error_m[idx], self.rms_tracking_error_m[idx]) {
+            let errors = match (
+                self.max_tracking_error_m[idx],
+                self.rms_tracking_error_m[idx],
+            ) {
                 (Some(max), Some(rms)) => {
                     format!("max {:>12.3} um   rms {:>12.3} um", max * 1e6, rms * 1e6)
                 }

@@ -138,7 +138,7 @@ fn default_plant_wait() -> String {
     "spin-then-block:200".to_string()
 }
 fn default_controller_wait() -> String {
-    "predictive:40:80".to_string()
+    "predictive:150:300".to_string()
 }
 fn default_spin_tail_us() -> u64 {
     40

@@ -57,8 +57,8 @@ impl WaitStrategy {
                 spin_us: number("spin_us", 50)?,
             },
             "predictive" => Self::Predictive {
-                guard_us: number("guard_us", 30)?,
-                spin_us: number("spin_us", 60)?,
+                guard_us: number("guard_us", 150)?,
+                spin_us: number("spin_us", 300)?,
             },
             other => {
                 return Err(format!(

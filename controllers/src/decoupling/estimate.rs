@@ -30,6 +30,12 @@
 //!   commands exactly as held and interpolate the positions by cubics, so the estimate
 //!   describes the continuous motor (the zero-order hold's half-sample delay is the same for
 //!   every motor and does not couple the DoFs).
+//!
+//! What it estimates on the simulated stage: `stage3` applies each delay rounded up to its
+//! RK4 substep grid, so `tau1 ~ alpha + beta_eff` and `tau2 ~ alpha beta_eff` with the
+//! effective delay (at 5 kHz, 4 substeps and 20 us latency: +0, +35, +35 us for motors 1-3;
+//! `hil reproduce seed003` shows `tau1` within 2 % and `tau2` within 40 % of Table 2's
+//! `alpha + beta`, `alpha beta`, and `theta0` within 0.1 % of `K_1 / g_i(0)`).
 
 use models::stage3::{motor_displacements_m, Stage3, Stage3Options, Stage3Params};
 use models::Plant;
@@ -48,9 +54,9 @@ pub const N_UNKNOWNS: usize = GAIN_POLY_ORDER + 9;
 /// Recorded data of one closed-loop experiment, one entry per controller sample.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExperimentData {
-    /// Controller period [s].
+    /// Controller period \[s\].
     pub period_s: f64,
-    /// Delay from a sample to its command reaching the motors [s].
+    /// Delay from a sample to its command reaching the motors \[s\].
     pub command_latency_s: f64,
     /// Measured `(z, theta_x, theta_y)` at each sample [m, rad].
     pub positions: Vec<[f64; 3]>,
@@ -63,7 +69,7 @@ pub struct ExperimentData {
 pub struct EstimatorConfig {
     /// Desired decoupled gains `d_j` (`D_0` of eq. (39)).
     pub desired_gains: [f64; 3],
-    /// Motor positions `(x_i, y_i)` [m], to compute the motor displacements `y_v`.
+    /// Motor positions `(x_i, y_i)` \[m\], to compute the motor displacements `y_v`.
     pub motor_xy_m: [[f64; 2]; 3],
     /// `L(s)` of the Q filter, `[c2, c1, c0]` (eq. (41)).
     pub q_filter_den: [f64; 3],
@@ -88,7 +94,7 @@ pub struct MotorEstimate {
     pub omega: [f64; N_UNKNOWNS],
     /// `tau2_i` of eq. (35) [s^2].
     pub tau2_s2: f64,
-    /// `tau1_i` of eq. (35) [s].
+    /// `tau1_i` of eq. (35) \[s\].
     pub tau1_s: f64,
     /// `theta0_i1..3`.
     pub theta0: [f64; 3],
@@ -140,9 +146,9 @@ pub enum EstimateError {
     /// The period or the latency is not usable.
     #[error("period must be > 0 and latency in [0, period) (got {period_s} s, {latency_s} s)")]
     Timing {
-        /// Period [s].
+        /// Period \[s\].
         period_s: f64,
-        /// Latency [s].
+        /// Latency \[s\].
         latency_s: f64,
     },
     /// A regressor is identically zero: the experiment did not excite it.
@@ -387,13 +393,13 @@ pub fn estimate(
 /// Settings of the in-process excitation experiment.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ExcitationConfig {
-    /// Controller rate [Hz]; seed 003 uses 0.2 ms steps.
+    /// Controller rate \[Hz\]; seed 003 uses 0.2 ms steps.
     pub rate_hz: f64,
-    /// Length of the experiment [s]; seed 003 simulates 1 s (5000 samples).
+    /// Length of the experiment \[s\]; seed 003 simulates 1 s (5000 samples).
     pub duration_s: f64,
     /// Encoder resolution [m or rad per count].
     pub encoder_resolution_m: f64,
-    /// Sample-to-command delay, as the plant-server's lockstep `virtual_latency_us` [s].
+    /// Sample-to-command delay, as the plant-server's lockstep `virtual_latency_us` \[s\].
     pub command_latency_s: f64,
     /// RK4 substeps per plant interval.
     pub substeps: u32,
@@ -411,7 +417,7 @@ impl Default for ExcitationConfig {
     }
 }
 
-/// Reference of the excitation experiment per DoF: `(amplitude [m or rad], frequency [Hz])`
+/// Reference of the excitation experiment per DoF: `(amplitude [m or rad], frequency \[Hz\])`
 /// sine components with distinct frequencies per DoF, from 1.3 Hz (large, to move the
 /// motors over the force-constant curve) to 173 Hz (to separate the `s^2`, `s^3` and `s^4`
 /// regressors, i.e. the lag and delay parameters).
