@@ -48,7 +48,7 @@ pub enum DesignError {
     /// `l1 + l2` differs from the crossbeam length of the model parameters.
     #[error(
         "l2 (--l2) = {l2_m} m: l1 + l2 = {sum_m} m but the crossbeam length is L = {length_m} m; \
-         pass --l2 {expected_l2_m} or omit --l2"
+         pass --l2 {expected_l2_m:.6} or omit --l2"
     )]
     LengthMismatch {
         /// Given `l1` [m].

@@ -7,7 +7,7 @@ fn main() {
     match controllers::cli::main_with(args) {
         Ok(code) => std::process::exit(code),
         Err(e) => {
-            eprintln!("controller: error: {e:#}");
+            eprintln!("controller: error: {}", runtime::describe_error(e.as_ref()));
             std::process::exit(2);
         }
     }

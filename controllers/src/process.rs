@@ -52,18 +52,6 @@ pub enum ControllerError {
     },
 }
 
-/// `error: cause: cause ...` in one line.
-fn error_chain(error: &dyn std::error::Error) -> String {
-    let mut text = error.to_string();
-    let mut source = error.source();
-    while let Some(cause) = source {
-        text.push_str(": ");
-        text.push_str(&cause.to_string());
-        source = cause.source();
-    }
-    text
-}
-
 /// What a controller process did, printed when it exits.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ControllerSummary {
@@ -98,7 +86,7 @@ pub fn build_for_scenario(
         ControllerError::Law {
             index,
             law: config.law.clone(),
-            message: error_chain(&e),
+            message: runtime::describe_error(&e),
         }
     })?;
     let reference = crate::reference::ReferenceConfig::from_table(&scenario.reference)

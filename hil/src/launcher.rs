@@ -105,9 +105,8 @@ pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
     };
     scenario.validate(&origin)?;
     plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
-    for (idx, c) in scenario.controllers.iter().enumerate() {
-        controllers::process::build_for_scenario(&scenario, idx)
-            .with_context(|| format!("{origin}: controller[{idx}] (law {})", c.law))?;
+    for idx in 0..scenario.controllers.len() {
+        controllers::process::build_for_scenario(&scenario, idx).with_context(|| origin.clone())?;
     }
     Ok(scenario)
 }

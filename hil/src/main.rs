@@ -154,7 +154,7 @@ fn exit_code(role: &str, result: anyhow::Result<i32>) -> i32 {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("{role}: error: {e:#}");
+            eprintln!("{role}: error: {}", runtime::describe_error(e.as_ref()));
             2
         }
     }
@@ -195,7 +195,7 @@ fn run(args: launcher::RunArgs, record: Option<std::path::PathBuf>) -> i32 {
             }
         }
         Err(e) => {
-            eprintln!("hil: error: {e:#}");
+            eprintln!("hil: error: {}", runtime::describe_error(e.as_ref()));
             1
         }
     }
@@ -206,7 +206,10 @@ fn design(law: DesignCommand) -> i32 {
         DesignCommand::Gslqr(args) => match design_gslqr(&args) {
             Ok(()) => 0,
             Err(e) => {
-                eprintln!("hil design gslqr: error: {e:#}");
+                eprintln!(
+                    "hil design gslqr: error: {}",
+                    runtime::describe_error(e.as_ref())
+                );
                 1
             }
         },

@@ -7,7 +7,10 @@ fn main() {
     match plant_server::cli::main_with(args) {
         Ok(code) => std::process::exit(code),
         Err(e) => {
-            eprintln!("plant-server: error: {e:#}");
+            eprintln!(
+                "plant-server: error: {}",
+                runtime::describe_error(e.as_ref())
+            );
             std::process::exit(2);
         }
     }
