@@ -4,15 +4,20 @@
 //! - `hil bench transport`: Sample/Command ping-pong between two processes over our runtime's
 //!   path (one row per wait strategy), raw iceoryx2, a Unix datagram socket, UDP and a
 //!   shared-memory seqlock (the physical limit).
+//! - `hil bench can`: a CANopen bus cycle over SocketCAN (vcan) between the real master and
+//!   drive nodes in two processes, next to the shared-memory round trip between the same
+//!   processes, plus the computed wire time of the cycle's frames on a real bus.
 //! - `hil bench loop`: the full closed loop (`hil run`) at several realtime rates, plus
 //!   lockstep throughput.
 //!
 //! Benchmarks print what they measure; nothing here asserts on timing.
 
+mod can;
 mod closed_loop;
 mod seqlock;
 mod transport;
 
+pub use can::{run_can, run_can_peer, CanArgs, CanPeerArgs};
 pub use closed_loop::{run_loop, LoopArgs};
 pub use transport::{run_peer, run_transport, PeerArgs, TransportArgs};
 

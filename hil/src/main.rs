@@ -100,9 +100,15 @@ enum BenchCommand {
     Transport(bench::TransportArgs),
     /// The closed loop at several realtime rates, and lockstep throughput.
     Loop(bench::LoopArgs),
+    /// Round trip of a CANopen bus cycle over SocketCAN (SYNC to the last TPDO, and the
+    /// full cycle) next to the shared-memory round trip, in one run.
+    Can(bench::CanArgs),
     /// The answering process of `hil bench transport`.
     #[command(hide = true)]
     Peer(bench::PeerArgs),
+    /// The drive-node and shared-memory answering process of `hil bench can`.
+    #[command(name = "can-peer", hide = true)]
+    CanPeer(bench::CanPeerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -287,6 +293,8 @@ fn bench(what: BenchCommand) -> anyhow::Result<i32> {
         BenchCommand::Transport(args) => return bench::run_transport(&args),
         BenchCommand::Loop(args) => return bench::run_loop(&args),
         BenchCommand::Peer(args) => return bench::run_peer(&args),
+        BenchCommand::Can(args) => return bench::run_can(&args),
+        BenchCommand::CanPeer(args) => return bench::run_can_peer(&args),
         BenchCommand::Model { steps } => {
             println!("| model | ns per RK4 step | % of a core at 20 kHz x 4 substeps |");
             println!("| --- | --- | --- |");

@@ -151,7 +151,7 @@ impl Transport {
 }
 
 /// The wait strategy controllers use unless a scenario says otherwise.
-fn default_controller_wait() -> WaitStrategy {
+pub(super) fn default_controller_wait() -> WaitStrategy {
     let text = runtime::scenario::Scenario::default_scenario()
         .run
         .controller_wait;
@@ -204,7 +204,7 @@ pub trait Endpoint<Tx, Rx> {
 // ---------------------------------------------------------------------------------------
 // Our runtime's path.
 
-struct HilEndpoint<Tx, Rx>
+pub(super) struct HilEndpoint<Tx, Rx>
 where
     Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
     Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
@@ -217,7 +217,7 @@ where
     _node: Node<ipc::Service>,
 }
 
-fn hil_parent(
+pub(super) fn hil_parent(
     instance: &str,
     strategy: WaitStrategy,
 ) -> anyhow::Result<HilEndpoint<Sample, Command>> {
@@ -232,7 +232,7 @@ fn hil_parent(
     })
 }
 
-fn hil_peer(
+pub(super) fn hil_peer(
     instance: &str,
     strategy: WaitStrategy,
 ) -> anyhow::Result<HilEndpoint<Command, Sample>> {
@@ -512,7 +512,7 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
     }
 }
 
-fn pong<E: Endpoint<Command, Sample>>(
+pub(super) fn pong<E: Endpoint<Command, Sample>>(
     mut endpoint: E,
     warmup: u64,
     ready: &str,
@@ -547,7 +547,7 @@ fn pong<E: Endpoint<Command, Sample>>(
 // The measuring process.
 
 /// The peer process; killed and reaped if dropped before it finished.
-struct Peer {
+pub(super) struct Peer {
     child: Child,
     stdout: BufReader<ChildStdout>,
     finished: bool,
@@ -560,14 +560,25 @@ impl Peer {
         warmup: u64,
         cpu: Option<usize>,
     ) -> anyhow::Result<Self> {
+        let mut args = vec![
+            "bench".to_string(),
+            "peer".to_string(),
+            format!("--transport={}", transport.name()),
+            format!("--rendezvous={rendezvous}"),
+            format!("--warmup={warmup}"),
+        ];
+        args.extend(cpu.map(|cpu| format!("--cpu={cpu}")));
+        Self::start(&args)
+    }
+
+    /// Starts this executable with `args` (a hidden `hil bench ...` peer subcommand), its
+    /// stdout piped back for the `ready` / `cpu_ns` lines.
+    pub(super) fn start(args: &[String]) -> anyhow::Result<Self> {
         use std::os::unix::process::CommandExt;
         let exe = std::env::current_exe().context("cannot find the hil executable")?;
         let mut command = std::process::Command::new(&exe);
         command
-            .args(["bench", "peer", "--transport", transport.name()])
-            .args(["--rendezvous", rendezvous])
-            .args(["--warmup", &warmup.to_string()])
-            .args(cpu.map(|cpu| format!("--cpu={cpu}")))
+            .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
@@ -590,7 +601,7 @@ impl Peer {
     }
 
     /// Reads the next line and returns what follows `key`.
-    fn expect_line(&mut self, key: &str) -> anyhow::Result<String> {
+    pub(super) fn expect_line(&mut self, key: &str) -> anyhow::Result<String> {
         let mut line = String::new();
         self.stdout.read_line(&mut line)?;
         match line.strip_prefix(key) {
@@ -599,16 +610,21 @@ impl Peer {
         }
     }
 
-    /// Waits for the peer's CPU time and its exit.
-    fn finish(mut self) -> anyhow::Result<u64> {
+    /// Reads the `cpu_ns` line the peer prints after a measured part [ns].
+    pub(super) fn cpu_ns(&mut self) -> anyhow::Result<u64> {
         let cpu = self.expect_line("cpu_ns ")?;
+        cpu.parse::<u64>()
+            .with_context(|| format!("bench peer sent CPU time {cpu:?}"))
+    }
+
+    /// Waits for the peer's exit.
+    pub(super) fn finish(mut self) -> anyhow::Result<()> {
         let status = self.child.wait()?;
         self.finished = true;
         if !status.success() {
             bail!("bench peer failed ({status})");
         }
-        cpu.parse::<u64>()
-            .with_context(|| format!("bench peer sent CPU time {cpu:?}"))
+        Ok(())
     }
 }
 
@@ -622,11 +638,11 @@ impl Drop for Peer {
 }
 
 /// What one transport measured.
-struct Measured {
-    round_trip: Percentiles,
-    cpu_parent_ns: u64,
-    cpu_peer_ns: u64,
-    wall_ns: u64,
+pub(super) struct Measured {
+    pub(super) round_trip: Percentiles,
+    pub(super) cpu_parent_ns: u64,
+    pub(super) cpu_peer_ns: u64,
+    pub(super) wall_ns: u64,
 }
 
 /// How one transport is measured.
@@ -643,14 +659,23 @@ fn ping<E: Endpoint<Sample, Command>>(
     rendezvous: &str,
     plan: Plan,
 ) -> anyhow::Result<Measured> {
-    let Plan {
-        warmup,
-        iterations,
-        peer_cpu,
-    } = plan;
-    let mut peer = Peer::spawn(transport, rendezvous, warmup, peer_cpu)?;
+    let mut peer = Peer::spawn(transport, rendezvous, plan.warmup, plan.peer_cpu)?;
     let ready = peer.expect_line("ready")?;
     endpoint.connect_peer(&ready)?;
+    let measured = ping_pong(&mut endpoint, &mut peer, plan.warmup, plan.iterations)?;
+    peer.finish()?;
+    Ok(measured)
+}
+
+/// Sends `warmup + iterations` Samples one at a time to a peer that answers each with a
+/// Command (`pong`), records the last `iterations` round trips, then sends the end-of-run
+/// Sample and reads the peer's CPU time.
+pub(super) fn ping_pong<E: Endpoint<Sample, Command>>(
+    endpoint: &mut E,
+    peer: &mut Peer,
+    warmup: u64,
+    iterations: u64,
+) -> anyhow::Result<Measured> {
     let mut histogram = LatencyHistogram::new();
     let mut sample = Sample {
         n_encoders: 2,
@@ -689,7 +714,7 @@ fn ping<E: Endpoint<Sample, Command>>(
     sample.seq = warmup + iterations;
     sample.status = SAMPLE_END_OF_RUN;
     endpoint.send(&sample)?;
-    let cpu_peer_ns = peer.finish()?;
+    let cpu_peer_ns = peer.cpu_ns()?;
     Ok(Measured {
         round_trip: histogram.summary(),
         cpu_parent_ns,
