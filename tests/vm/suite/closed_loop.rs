@@ -48,7 +48,7 @@ r = 0.02
 const STEP_M: f64 = 0.001;
 const N_CYCLES: u64 = 300;
 
-fn hil_path() -> Result<PathBuf, String> {
+pub(crate) fn hil_path() -> Result<PathBuf, String> {
     let exe = std::env::current_exe().map_err(|e| format!("current_exe: {e}"))?;
     let hil = exe.with_file_name("hil");
     if hil.is_file() {

@@ -5,6 +5,7 @@
 //! (tests/vm/), and asserts that every case passed. Add cases to a module here
 //! and list them in `CASES`. Usage: `vcan-suite [--list] [--exact] [FILTER...]`.
 
+mod bench;
 mod bus;
 mod closed_loop;
 mod smoke;
@@ -46,6 +47,10 @@ const CASES: &[Case] = &[
         bus::canopen_malformed_frame_flood_is_counted_over_vcan,
     ),
     ("closed_loop_over_can", closed_loop::closed_loop_over_can),
+    (
+        "bench_can_reports_vcan_next_to_shm_round_trips",
+        bench::bench_can_reports_vcan_next_to_shm_round_trips,
+    ),
 ];
 
 fn main() -> std::process::ExitCode {
