@@ -302,7 +302,7 @@ impl DriveNode {
     /// The voltage to apply: the last command, or zero unless NMT operational and
     /// operation enabled.
     pub fn voltage_command(&self) -> VoltageCommand {
-        if self.nmt == NmtState::Operational && self.power.output_enabled() {
+        if self.output_enabled() {
             VoltageCommand {
                 ud_v: Scaling::mv_to_volts(self.voltage_mv.0),
                 uq_v: Scaling::mv_to_volts(self.voltage_mv.1),
@@ -310,6 +310,12 @@ impl DriveNode {
         } else {
             VoltageCommand::default()
         }
+    }
+
+    /// Whether the drive applies its voltage command now (NMT operational and operation
+    /// enabled); otherwise [`voltage_command`](Self::voltage_command) is zero.
+    pub fn output_enabled(&self) -> bool {
+        self.nmt == NmtState::Operational && self.power.output_enabled()
     }
 
     /// Target torque 0x6071 [‰] (stored only: the direct voltage mode does not use it).
@@ -695,6 +701,12 @@ impl DriveNode {
             (index::VOLTAGE_COMMAND, 1) => self.voltage_mv.0 = value as i32,
             (index::VOLTAGE_COMMAND, 2) => self.voltage_mv.1 = value as i32,
             (index::TARGET_TORQUE, 0) => self.target_torque_permille = value as i16,
+            (index::SIMULATED_FAULT, 0) => {
+                self.od.set(index::SIMULATED_FAULT, 0, 0);
+                if value != 0 {
+                    self.raise_external_fault(value as u16, now_ns);
+                }
+            }
             (index::QUICK_STOP_OPTION, 0) => {
                 if let Some(option) = QuickStopOption::from_code(value as i16) {
                     self.power.set_quick_stop_option(option);

@@ -273,6 +273,9 @@ struct Slot {
     command_mv: (i32, i32),
     measurement: NodeMeasurement,
     last_raw_position: Option<i32>,
+    /// NMT state as last seen (heartbeat, PDOs, NMT start sent, EMCY of a
+    /// communication fault); `None` after a reset until the next heartbeat.
+    nmt: Option<NmtState>,
 }
 
 /// The SDO writes of the configuration phase: (index, sub, value, size).
@@ -331,6 +334,7 @@ impl Master {
                 command_mv: (0, 0),
                 measurement: NodeMeasurement::default(),
                 last_raw_position: None,
+                nmt: None,
             });
         }
         Self {
@@ -376,6 +380,42 @@ impl Master {
         self.slot(drive_idx).map(|s| &s.measurement)
     }
 
+    /// NMT state of drive `drive_idx` as last seen on the bus, `None` if unknown.
+    pub fn nmt_state(&self, drive_idx: usize) -> Option<NmtState> {
+        self.slot(drive_idx).and_then(|s| s.nmt)
+    }
+
+    /// Whether drive `drive_idx` sends process data at each SYNC: NMT operational and
+    /// started (enabling, enabled, or faulted while still operational).
+    pub fn sends_tpdos(&self, drive_idx: usize) -> bool {
+        self.slot(drive_idx).is_some_and(|s| {
+            s.nmt == Some(NmtState::Operational)
+                && matches!(
+                    s.phase,
+                    NodePhase::Enabling | NodePhase::OperationEnabled | NodePhase::Faulted
+                )
+        })
+    }
+
+    /// Whether every drive that sends process data ([`sends_tpdos`](Self::sends_tpdos))
+    /// delivered its TPDO1 and TPDO2 after this cycle's SYNC, and at least one did. Unlike
+    /// [`cycle_complete`](Self::cycle_complete) a cycle with a faulted or recovering
+    /// drive counts: its measurement is there, its voltage is zero.
+    pub fn cycle_measured(&self) -> bool {
+        let mut n_measured = 0;
+        for (idx, slot) in self.slots.iter().enumerate() {
+            let Some(slot) = slot else { continue };
+            let fresh = slot.measurement.status_cycle == self.cycle
+                && slot.measurement.current_cycle == self.cycle;
+            if fresh {
+                n_measured += 1;
+            } else if self.sends_tpdos(idx) {
+                return false;
+            }
+        }
+        self.cycle > 0 && n_measured > 0
+    }
+
     /// Whether every drive is operation enabled.
     pub fn all_enabled(&self) -> bool {
         self.slots
@@ -417,7 +457,26 @@ impl Master {
         enter(slot, NodePhase::WaitBootUp, now_ns);
         slot.retries = 0;
         slot.last_heartbeat_ns = None;
+        slot.nmt = None;
         self.tx.push(nmt(NmtCommand::ResetCommunication, node));
+    }
+
+    /// Recovers a [`NodePhase::Faulted`] drive that is still NMT operational without a
+    /// reboot: back to enabling, where the next statusword gets a fault reset (rising
+    /// bit 7) or the controlwords that lead to operation enabled. Its TPDOs keep coming,
+    /// so the cycle goes on meanwhile. Returns `false` (and does nothing) if the drive is
+    /// not faulted or not operational; use [`recover`](Self::recover) then.
+    pub fn reset_fault(&mut self, drive_idx: usize, now_ns: u64) -> bool {
+        let Some(slot) = self.slot_mut(drive_idx) else {
+            return false;
+        };
+        if slot.phase != NodePhase::Faulted || slot.nmt != Some(NmtState::Operational) {
+            return false;
+        }
+        enter(slot, NodePhase::Enabling, now_ns);
+        // Without the reset bit, so the fault reset is a rising edge.
+        slot.controlword = 0;
+        true
     }
 
     /// Starts a cycle at `now_ns`: SYNC, then heartbeat, boot steps and timeouts.
@@ -513,6 +572,12 @@ impl Master {
                     self.events
                         .push_overwrite(MasterEvent::Emergency { node, emcy });
                     if emcy.error_code != 0 {
+                        // A communication fault takes the drive to pre-operational.
+                        if emcy.error_register & crate::drive::error_register::COMMUNICATION != 0 {
+                            if let Some(slot) = self.slots[slot_idx].as_mut() {
+                                slot.nmt = Some(NmtState::PreOperational);
+                            }
+                        }
                         self.fault(slot_idx, None);
                     }
                 }
@@ -561,6 +626,11 @@ impl Master {
             return;
         };
         slot.last_heartbeat_ns = Some(now_ns);
+        slot.nmt = Some(if state == NmtState::BootUp {
+            NmtState::PreOperational
+        } else {
+            state
+        });
         if state != NmtState::BootUp {
             return;
         }
@@ -604,6 +674,7 @@ impl Master {
                     // reset (if needed) is a rising edge.
                     slot.controlword = 0;
                     slot.last_heartbeat_ns = Some(now_ns);
+                    slot.nmt = Some(NmtState::Operational);
                     self.tx.push(nmt(NmtCommand::Start, node));
                     self.events.push_overwrite(MasterEvent::Started { node });
                 }
@@ -630,6 +701,8 @@ impl Master {
         let Some(slot) = self.slots[slot_idx].as_mut() else {
             return;
         };
+        // PDOs are only sent in NMT operational.
+        slot.nmt = Some(NmtState::Operational);
         match pdo {
             TxPdo::StatusPosition {
                 statusword,

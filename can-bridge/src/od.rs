@@ -37,6 +37,9 @@ pub mod index {
     pub const VOLTAGE_COMMAND: u16 = 0x2000;
     /// Current actual (sub 1 d, sub 2 q) [‰ of rated current], manufacturer-specific.
     pub const CURRENT_ACTUAL_DQ: u16 = 0x2001;
+    /// Simulated fault, manufacturer-specific: writing a non-zero EMCY code raises an
+    /// external fault with that code (fault injection for tests); reads 0.
+    pub const SIMULATED_FAULT: u16 = 0x2002;
     /// Position encoder resolution [counts/m], manufacturer-specific.
     pub const COUNTS_PER_METRE: u16 = 0x2010;
     /// Error code (CiA 402).
@@ -290,6 +293,7 @@ const OBJECT_NAMES: &[(u16, &str)] = &[
     (0x1A03, "TPDO4 mapping parameter"),
     (0x2000, "Direct voltage command"),
     (0x2001, "Current actual dq"),
+    (0x2002, "Simulated fault"),
     (0x2010, "Position encoder resolution"),
     (0x603F, "Error code"),
     (0x6040, "Controlword"),
@@ -489,6 +493,7 @@ impl ObjectDictionary {
         b.ro(0x2001, 0, "Highest sub-index supported", U8, 2);
         b.add_mapped(0x2001, 1, "Current actual d [permille]", I16, Ro, 0);
         b.add_mapped(0x2001, 2, "Current actual q [permille]", I16, Ro, 0);
+        b.add(0x2002, 0, "Simulated fault (EMCY code)", U16, Rw, 0);
         b.ro(
             0x2010,
             0,

@@ -364,3 +364,109 @@ fn nmt_stop_quick_stops_an_enabled_drive_and_silences_its_pdos() {
     // RPDOs are refused in stopped and counted.
     assert!(rig.drives[0].counters().get(DropReason::WrongNmtState) >= 1);
 }
+
+fn simulated_fault_sdo(node: u8, error_code: u16) -> CanFrame {
+    Message::SdoRequest {
+        node: common::node(node),
+        request: can_bridge::frame::SdoRequest::Download {
+            index: can_bridge::od::index::SIMULATED_FAULT,
+            sub: 0,
+            data: u32::from(error_code).to_le_bytes(),
+            size: Some(2),
+        },
+    }
+    .encode()
+}
+
+#[test]
+fn drive_fault_mid_run_is_answered_with_zero_voltage_and_fault_reset_recovers_it() {
+    use can_bridge::bus::EndpointId;
+    use can_bridge::role::drive_sim::CycleAnswer;
+
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let volts = [VoltageCommand {
+        ud_v: 1.0,
+        uq_v: 5.0,
+    }; 2];
+    // Boot: before the run started every node's RPDO is awaited, enabled or not.
+    assert!(CycleAnswer::at_sync(&rig.drives, false).needs_rpdo(0));
+    for _ in 0..5 {
+        let answer = CycleAnswer::at_sync(&rig.drives, true);
+        rig.cycle(&volts);
+        assert!(rig.master.cycle_complete() && answer.complete(&rig.drives));
+    }
+    assert_eq!(rig.drives[0].voltage_command().uq_v, 5.0);
+
+    // Without the master's RPDOs the cycle stays open: the plant is not answered early.
+    rig.send_commands = false;
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert!(!answer.complete(&rig.drives));
+    rig.send_commands = true;
+
+    // Node 1 faults (SDO to 0x2002) just before a SYNC it was expected to answer.
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    assert!(answer.needs_rpdo(0) && answer.needs_rpdo(1));
+    let fault_ns = rig.now_ns;
+    rig.bus
+        .send(EndpointId(0), simulated_fault_sdo(1, 0xFF01), rig.now_ns);
+    rig.cycle(&volts);
+    assert_eq!(rig.drives[0].power_state(), PowerState::FaultReactionActive);
+    assert_eq!(emcy_codes_after(&rig, fault_ns), [(fault_ns, 1, 0xFF01)]);
+    assert_eq!(
+        rig.drives[0]
+            .od()
+            .get(can_bridge::od::index::SIMULATED_FAULT, 0),
+        Some(0)
+    );
+    assert_eq!(rig.drives[0].voltage_command(), VoltageCommand::default());
+    assert_eq!(rig.drives[1].voltage_command().uq_v, 5.0);
+    // The master got no RPDO2 out to node 1, yet the cycle is answered (zero for it).
+    assert!(answer.complete(&rig.drives) && answer.faulted(&rig.drives[0]));
+    assert_eq!(rig.master.phase(0), Some(NodePhase::Faulted));
+    assert!(!rig.master.cycle_complete());
+    // Its TPDOs go on (still NMT operational), so the master's cycle has data.
+    assert!(rig.master.cycle_measured());
+    assert_eq!(rig.master.nmt_state(0), Some(NmtState::Operational));
+
+    // Fault reset without a reboot; the other drive keeps its voltage throughout.
+    assert!(
+        !rig.master.reset_fault(1, rig.now_ns),
+        "node 2 is not faulted"
+    );
+    assert!(rig.master.reset_fault(0, rig.now_ns));
+    let mut n_cycles = 0;
+    while rig.master.phase(0) != Some(NodePhase::OperationEnabled) && n_cycles < 100 {
+        let answer = CycleAnswer::at_sync(&rig.drives, true);
+        // Node 1's RPDO is awaited again only once it is enabled (the master then sees
+        // that in this cycle's TPDO1 and sends it one).
+        assert_eq!(answer.needs_rpdo(0), rig.drives[0].output_enabled());
+        assert!(answer.needs_rpdo(1));
+        rig.cycle(&volts);
+        assert!(answer.complete(&rig.drives));
+        assert!(rig.master.cycle_measured());
+        assert_eq!(rig.drives[1].voltage_command().uq_v, 5.0);
+        n_cycles += 1;
+    }
+    // Stop hold 10 ms at a 1 ms cycle, then fault reset, shutdown, switch on, enable.
+    assert!((10..30).contains(&n_cycles), "{n_cycles} cycles to recover");
+    assert_eq!(
+        rig.drives[0].od().get(can_bridge::od::index::ERROR_CODE, 0),
+        Some(0)
+    );
+    rig.cycle(&volts);
+    assert!(rig.master.cycle_complete());
+    assert_eq!(rig.drives[0].voltage_command().uq_v, 5.0);
+
+    // Both drives faulted: the cycle is answered at its SYNC, all zero.
+    rig.bus
+        .send(EndpointId(0), simulated_fault_sdo(1, 0xFF02), rig.now_ns);
+    rig.bus
+        .send(EndpointId(0), simulated_fault_sdo(2, 0xFF02), rig.now_ns);
+    rig.cycle(&volts);
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    assert!(!answer.needs_rpdo(0) && !answer.needs_rpdo(1));
+    assert!(answer.complete(&rig.drives));
+    assert!(rig.master.cycle_measured());
+}

@@ -129,6 +129,9 @@ struct Tracking {
     max_sync_m: f64,
 }
 
+/// In lockstep, how often the wait for commands checks that a command publisher is left.
+const PEER_CHECK_NS: u64 = 100_000_000;
+
 /// Runs the plant-server until the scenario's duration, a fault, or `stop`.
 pub fn run<S: Service>(
     scenario: &Scenario,
@@ -234,8 +237,21 @@ pub fn run<S: Service>(
         let mut n_arrivals = 0usize;
         let mut answered_mask = 0u32;
         let mut cycle_flags = 0u32;
+        let mut publishers_gone = false;
         while answered_mask & needed_mask != needed_mask {
-            let Some(cmd) = receive_next(&command_rx, strategy, None, deadline_ns)? else {
+            // Lockstep waits long: look every 100 ms whether anyone is left to answer.
+            let wait_until = match run.mode {
+                Mode::Realtime => deadline_ns,
+                Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
+            };
+            let Some(cmd) = receive_next(&command_rx, strategy, None, wait_until)? else {
+                if wait_until < deadline_ns {
+                    if services.command_publisher_count() == 0 {
+                        publishers_gone = true;
+                        break;
+                    }
+                    continue;
+                }
                 break;
             };
             let arrival_ns = monotonic_ns();
@@ -293,7 +309,12 @@ pub fn run<S: Service>(
 
         let missing = needed_mask & !answered_mask;
         if missing != 0 {
-            if run.mode == Mode::Lockstep {
+            if publishers_gone {
+                fault = Some(format!(
+                    "lockstep: no command for drives {missing:#b} of sample {seq}: every command \
+                     publisher (controller or CAN drive-sim) has gone"
+                ));
+            } else if run.mode == Mode::Lockstep {
                 fault = Some(format!(
                     "lockstep: no command for drives {missing:#b} of sample {seq} within {} s",
                     run.startup_timeout_s

@@ -135,3 +135,47 @@ fn lockstep_runs_are_bit_identical() {
     assert_eq!(a.final_position_m, b.final_position_m);
     assert_ne!(a.final_position_m, vec![0.0, 0.0]);
 }
+
+#[test]
+fn lockstep_run_ends_with_a_fault_when_every_command_publisher_has_gone() {
+    let instance = format!("t-gone-{}", std::process::id());
+    let scenario = scenario(100, 20.0);
+    let stop = AtomicBool::new(false);
+    let options = ServerOptions {
+        instance: instance.clone(),
+        expect_recorders: 0,
+    };
+    let report = thread::scope(|scope| {
+        let inst = instance.clone();
+        // Answers samples 0..=9, then leaves (its publisher goes with it).
+        let controller = scope.spawn(move || {
+            let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
+            let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
+            let rx = services.sample_subscriber().unwrap();
+            let mut tx = services.command_publisher().unwrap();
+            loop {
+                let Some(sample) = receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
+                else {
+                    continue;
+                };
+                let mut cmd = constant(0.0);
+                cmd.sample_seq = sample.seq;
+                tx.send(&cmd, 1).unwrap();
+                if sample.seq == 9 {
+                    return;
+                }
+            }
+        });
+        let report = server::run::<local::Service>(&scenario, &options, &stop).unwrap();
+        controller.join().unwrap();
+        report
+    });
+    // Sample 10 is published and never answered: the run ends there, not after the
+    // startup timeout's "no command ... within 5 s".
+    assert_eq!(report.cycles, 11);
+    let fault = report.fault.unwrap_or_default();
+    assert!(
+        fault.contains("sample 10") && fault.contains("every command publisher"),
+        "{fault}"
+    );
+}

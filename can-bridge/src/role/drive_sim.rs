@@ -22,10 +22,14 @@ use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
 use super::{BusPlan, BusPort, RoleError};
 use crate::drive::{DriveConfig, DriveMeasurement, DriveNode};
 use crate::frame::{cob, CanFrame};
+use crate::master::MAX_NODES;
 
 /// What a drive-sim run did.
 #[derive(Debug, Clone, Default)]
 pub struct DriveSimSummary {
+    /// Commands in which at least one node answered zero voltage because it was not
+    /// operation enabled at the SYNC (fault reaction, recovery) after the run started.
+    pub n_fault_commands: u64,
     /// SYNCs handed to the nodes.
     pub n_syncs: u64,
     /// Commands published.
@@ -49,10 +53,76 @@ struct Bridge<'a> {
     answered_seq: Option<u64>,
     /// A SYNC waiting for a fresh Sample, with its arrival time.
     held_sync: Option<(CanFrame, u64)>,
-    /// State of the present bus cycle: the Sample its TPDOs carried and each node's RPDO
-    /// count at its SYNC; `None` once answered.
-    cycle: Option<(Sample, u64, [u64; MAX_DRIVES])>,
+    /// The present bus cycle; `None` once answered.
+    cycle: Option<BusCycle>,
+    /// Whether a Command was published: from then on a node that is not operation
+    /// enabled at a SYNC answers zero voltage instead of holding the plant.
+    started: bool,
+    /// Nodes answering zero voltage for a fault (for one log line per episode).
+    faulted: [bool; MAX_DRIVES],
     summary: DriveSimSummary,
+}
+
+/// One bus cycle as the drive-sim sees it.
+#[derive(Debug, Clone, Copy)]
+struct BusCycle {
+    /// The Sample its TPDOs carried.
+    sample: Sample,
+    /// When its SYNC arrived \[ns\].
+    sync_ns: u64,
+    /// Which RPDOs answer it.
+    answer: CycleAnswer,
+}
+
+/// The drive-sim's rule for when a bus cycle is answered, i.e. when its Command goes to
+/// the plant: once every voltage RPDO that answers the cycle arrived.
+///
+/// Before the run started (no Command published yet: boot) that is every node's, so the
+/// plant waits at its first Sample until all drives are enabled. From then on it is the
+/// RPDO of each node that was operation enabled at the SYNC and still is: a node in fault
+/// reaction, fault or recovery gets no voltages from the master, and the Command carries
+/// zero voltage for it (the fault reaction) instead of stalling the plant. With every
+/// node faulted the cycle is answered at its SYNC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CycleAnswer {
+    started: bool,
+    rpdos: [u64; MAX_NODES],
+    needs_rpdo: [bool; MAX_NODES],
+}
+
+impl CycleAnswer {
+    /// The cycle whose SYNC `nodes` (at most [`MAX_NODES`]) just received; `started`:
+    /// whether a Command was published before.
+    pub fn at_sync(nodes: &[DriveNode], started: bool) -> Self {
+        let mut answer = Self {
+            started,
+            rpdos: [0; MAX_NODES],
+            needs_rpdo: [false; MAX_NODES],
+        };
+        for (idx, node) in nodes.iter().enumerate().take(MAX_NODES) {
+            answer.rpdos[idx] = node.n_voltage_rpdos();
+            answer.needs_rpdo[idx] = !started || node.output_enabled();
+        }
+        answer
+    }
+
+    /// Whether node `node_idx`'s voltage RPDO answers the cycle (as of the SYNC).
+    pub fn needs_rpdo(&self, node_idx: usize) -> bool {
+        self.needs_rpdo.get(node_idx).copied().unwrap_or(false)
+    }
+
+    /// Whether `node` is answered with zero voltage because of a fault (the run started
+    /// and it does not apply voltage).
+    pub fn faulted(&self, node: &DriveNode) -> bool {
+        self.started && !node.output_enabled()
+    }
+
+    /// Whether the cycle can be answered now.
+    pub fn complete(&self, nodes: &[DriveNode]) -> bool {
+        nodes.iter().enumerate().take(MAX_NODES).all(|(idx, node)| {
+            !self.needs_rpdo[idx] || node.n_voltage_rpdos() > self.rpdos[idx] || self.faulted(node)
+        })
+    }
 }
 
 /// Runs the drive-sim until the plant's end-of-run Sample or `stop`.
@@ -117,14 +187,17 @@ pub fn run(
         answered_seq: None,
         held_sync: None,
         cycle: None,
+        started: false,
+        faulted: [false; MAX_DRIVES],
         summary: DriveSimSummary::default(),
     };
     let result = bridge.run(stop);
     bridge.port.finish()?;
     eprintln!(
-        "can-bridge drive-sim: {} SYNCs, {} commands, {} stale SYNCs, {} frames dropped by the nodes; {}",
+        "can-bridge drive-sim: {} SYNCs, {} commands, {} with zero voltage for faulted nodes, {} stale SYNCs, {} frames dropped by the nodes; {}",
         bridge.summary.n_syncs,
         bridge.summary.n_commands,
+        bridge.summary.n_fault_commands,
         bridge.summary.n_stale_syncs,
         bridge.summary.n_dropped,
         bridge.port.summary(bitrate_bps)
@@ -168,8 +241,30 @@ impl Bridge<'_> {
                 }
                 None => {}
             }
-            self.poll_nodes(monotonic_ns())?;
+            let now = monotonic_ns();
+            self.poll_nodes(now)?;
+            // A node may have faulted since the SYNC: its RPDO no longer comes.
+            self.maybe_answer(now)?;
+            self.check_stopped()?;
         }
+    }
+
+    /// After the run started, every node NMT-stopped means the master gave up: the run
+    /// cannot go on, and holding the plant would only stall it.
+    fn check_stopped(&self) -> Result<(), RoleError> {
+        if self.started
+            && self
+                .nodes
+                .iter()
+                .all(|n| n.nmt_state() == crate::frame::NmtState::Stopped)
+        {
+            return Err(RoleError::DriveFault(
+                "can-bridge drive-sim: the master stopped every node (NMT stop): \
+                 a drive fault could not be recovered, the run ends"
+                    .into(),
+            ));
+        }
+        Ok(())
     }
 
     /// Whether the latest Sample has not been answered yet.
@@ -208,7 +303,6 @@ impl Bridge<'_> {
         if !self.fresh() {
             self.summary.n_stale_syncs += 1;
         }
-        let mut rpdos = [0u64; MAX_DRIVES];
         for (node_idx, node) in self.nodes.iter_mut().enumerate() {
             let drive = self.plan.drives[node_idx];
             let measurement = DriveMeasurement {
@@ -232,25 +326,28 @@ impl Bridge<'_> {
                 self.summary.n_dropped += 1;
                 self.port.warn_dropped(&err, now);
             }
-            rpdos[node_idx] = node.n_voltage_rpdos();
         }
         self.summary.n_syncs += 1;
-        self.cycle = Some((sample, now, rpdos));
+        self.cycle = Some(BusCycle {
+            sample,
+            sync_ns: now,
+            answer: CycleAnswer::at_sync(&self.nodes, self.started),
+        });
         self.port.end_cycle(self.plan.period_ns);
         self.poll_nodes(now)
     }
 
     /// Publishes the Command once every node's voltage RPDO of this cycle has arrived.
     fn maybe_answer(&mut self, now: u64) -> Result<(), RoleError> {
-        let Some((sample, sync_ns, rpdos)) = self.cycle else {
+        let Some(BusCycle {
+            sample,
+            sync_ns,
+            answer,
+        }) = self.cycle
+        else {
             return Ok(());
         };
-        let all_arrived = self
-            .nodes
-            .iter()
-            .enumerate()
-            .all(|(idx, node)| node.n_voltage_rpdos() > rpdos[idx]);
-        if !all_arrived || self.latest.is_none() {
+        if !answer.complete(&self.nodes) || self.latest.is_none() {
             return Ok(());
         }
         let mut command = Command {
@@ -262,16 +359,40 @@ impl Bridge<'_> {
             drive_mask: self.plan.drive_mask,
             ..Command::default()
         };
+        let mut any_faulted = false;
         for (node_idx, node) in self.nodes.iter().enumerate() {
             let drive = self.plan.drives[node_idx];
             let voltage = node.voltage_command();
             command.ud_v[drive] = voltage.ud_v;
             command.uq_v[drive] = voltage.uq_v;
+            let faulted = answer.faulted(node);
+            any_faulted |= faulted;
+            if faulted != self.faulted[node_idx] {
+                self.faulted[node_idx] = faulted;
+                if faulted {
+                    eprintln!(
+                        "can-bridge drive-sim: node {} not operation enabled ({}): answering the plant with zero voltage from sample {}",
+                        node.node_id(),
+                        node.power_state(),
+                        sample.seq
+                    );
+                } else {
+                    eprintln!(
+                        "can-bridge drive-sim: node {} operation enabled again at sample {}",
+                        node.node_id(),
+                        sample.seq
+                    );
+                }
+            }
+        }
+        if any_faulted {
+            self.summary.n_fault_commands += 1;
         }
         command.tx_ns = monotonic_ns().max(now);
         self.command_tx
             .send(&command, self.services.command_subscriber_count())?;
         self.answered_seq = Some(sample.seq);
+        self.started = true;
         self.cycle = None;
         self.summary.n_commands += 1;
         Ok(())

@@ -23,13 +23,17 @@ use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
 
 use super::{BusPlan, BusPort, RoleError};
 use crate::drive::VoltageCommand;
+use crate::frame::NmtState;
 use crate::master::{Master, MasterConfig, NodePhase};
 use crate::units::Scaling;
 
 /// Boot cycles are at least this long, so a fast lockstep loop does not flood the bus.
 const MIN_BOOT_CYCLE_NS: u64 = 1_000_000;
-/// A drive in trouble is recovered at most this often.
+/// A drive in trouble is rebooted at most this often.
 const RECOVER_INTERVAL_NS: u64 = 200_000_000;
+/// Recoveries of one drive in a row that do not bring it back to operation enabled
+/// before the master gives up and ends the run.
+const MAX_RECOVERY_ATTEMPTS: u32 = 3;
 
 /// What a master run did.
 #[derive(Debug, Clone, Default)]
@@ -40,8 +44,11 @@ pub struct MasterSummary {
     pub n_incomplete: u64,
     /// Cycles whose Command did not arrive in time (realtime; the last voltages held).
     pub n_late_commands: u64,
-    /// Recoveries of faulted or lost drives.
+    /// Recoveries of faulted or lost drives (fault resets and reboots).
     pub n_recoveries: u64,
+    /// Cycles exchanged with at least one drive not operation enabled (its voltage zero,
+    /// its measurement from its TPDOs).
+    pub n_fault_cycles: u64,
     /// Frames the master dropped as malformed.
     pub n_dropped: u64,
 }
@@ -54,6 +61,8 @@ struct Bridge<'a> {
     command_rx: Receiver<ipc::Service, Command>,
     services: HilServices<ipc::Service>,
     last_recover_ns: [u64; MAX_DRIVES],
+    /// Recoveries per drive since it was last operation enabled.
+    attempts: [u32; MAX_DRIVES],
     summary: MasterSummary,
 }
 
@@ -106,9 +115,22 @@ pub fn run(
         command_rx,
         services,
         last_recover_ns: [0; MAX_DRIVES],
+        attempts: [0; MAX_DRIVES],
         summary: MasterSummary::default(),
     };
     let result = bridge.run(stop);
+    if result.is_err() && bridge.summary.n_exchanges > 0 {
+        // Stop every drive: the drive-sim then ends the plant's run instead of waiting.
+        let stop_all = crate::frame::Message::Nmt {
+            command: crate::frame::NmtCommand::Stop,
+            target: crate::frame::NmtTarget::All,
+        }
+        .encode();
+        if let Err(e) = bridge.port.send(&stop_all) {
+            eprintln!("can-bridge master: NMT stop to all nodes failed: {e}");
+        }
+    }
+
     // Tell the controller the run is over, whatever ended it.
     let mut last = bridge.sample(bridge.summary.n_exchanges);
     last.status |= wire::SAMPLE_END_OF_RUN;
@@ -120,8 +142,9 @@ pub fn run(
         .send(&last, bridge.services.sample_subscriber_count());
     bridge.port.finish()?;
     eprintln!(
-        "can-bridge master: {} cycles exchanged, {} incomplete, {} late commands, {} recoveries, {} frames dropped; {}",
+        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} frames dropped; {}",
         bridge.summary.n_exchanges,
+        bridge.summary.n_fault_cycles,
         bridge.summary.n_incomplete,
         bridge.summary.n_late_commands,
         bridge.summary.n_recoveries,
@@ -162,8 +185,22 @@ impl Bridge<'_> {
                 start + period / 2
             };
             self.wait_tpdos(tpdo_deadline, expected)?;
-            if self.master.cycle_complete() {
+            let running = self.summary.n_exchanges > 0;
+            let complete = self.master.cycle_complete();
+            self.reset_faults(monotonic_ns())?;
+            if complete || (running && self.master.cycle_measured()) {
+                if !complete {
+                    self.summary.n_fault_cycles += 1;
+                }
                 self.exchange(start)?;
+            } else if running && self.plan.lockstep {
+                // In lockstep each bus cycle answers one plant cycle; without any drive's
+                // process data this one cannot be matched to the plant's.
+                return Err(RoleError::DriveFault(format!(
+                    "lockstep: no drive sends process data in bus cycle {} (faulted drives not operational: {})",
+                    self.master.cycle(),
+                    self.troubled_nodes()
+                )));
             } else {
                 if !booting {
                     self.summary.n_incomplete += 1;
@@ -178,7 +215,7 @@ impl Bridge<'_> {
                         self.port.send(frame)?;
                     }
                 }
-                self.recover_failed(monotonic_ns());
+                self.recover_failed(monotonic_ns())?;
             }
             self.port.end_cycle(period);
 
@@ -207,16 +244,63 @@ impl Bridge<'_> {
         Ok(())
     }
 
-    /// Which nodes were NMT-started (enabling or enabled) at the start of the cycle.
+    /// Which nodes send TPDOs at this cycle's SYNC (NMT started: enabling, enabled, or
+    /// faulted while operational).
     fn started_nodes(&self) -> [bool; MAX_DRIVES] {
         let mut started = [false; MAX_DRIVES];
         for (idx, flag) in started.iter_mut().enumerate().take(self.plan.nodes.len()) {
-            *flag = matches!(
-                self.master.phase(idx),
-                Some(NodePhase::Enabling | NodePhase::OperationEnabled)
-            );
+            *flag = self.master.sends_tpdos(idx);
         }
         started
+    }
+
+    /// Fault reset for every faulted drive that is still operational (its TPDOs go on),
+    /// right away; gives up on a drive after [`MAX_RECOVERY_ATTEMPTS`] in a row.
+    fn reset_faults(&mut self, now: u64) -> Result<(), RoleError> {
+        for idx in 0..self.plan.nodes.len() {
+            match self.master.phase(idx) {
+                Some(NodePhase::OperationEnabled) => self.attempts[idx] = 0,
+                Some(NodePhase::Faulted)
+                    if self.master.nmt_state(idx) == Some(NmtState::Operational) =>
+                {
+                    self.count_attempt(idx)?;
+                    self.master.reset_fault(idx, now);
+                    eprintln!(
+                        "can-bridge master: node {}: fault reset (recovery {} of {MAX_RECOVERY_ATTEMPTS}); its voltage is zero meanwhile",
+                        self.plan.nodes[idx], self.attempts[idx]
+                    );
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    fn count_attempt(&mut self, idx: usize) -> Result<(), RoleError> {
+        self.attempts[idx] += 1;
+        self.summary.n_recoveries += 1;
+        if self.attempts[idx] > MAX_RECOVERY_ATTEMPTS {
+            return Err(RoleError::DriveFault(format!(
+                "node {} did not recover after {MAX_RECOVERY_ATTEMPTS} attempts (last error code {:#06x})",
+                self.plan.nodes[idx],
+                self.master.measurement(idx).map_or(0, |m| m.error_code)
+            )));
+        }
+        Ok(())
+    }
+
+    fn troubled_nodes(&self) -> String {
+        let mut list = String::new();
+        for idx in 0..self.plan.nodes.len() {
+            let phase = self.master.phase(idx);
+            if phase != Some(NodePhase::OperationEnabled) {
+                if !list.is_empty() {
+                    list.push_str(", ");
+                }
+                list.push_str(&format!("node {} {:?}", self.plan.nodes[idx], phase));
+            }
+        }
+        list
     }
 
     /// Receives frames until each `expected` node's TPDO1 and TPDO2 of this cycle arrived
@@ -229,12 +313,8 @@ impl Bridge<'_> {
         loop {
             let cycle = self.master.cycle();
             let all_in = (0..self.plan.nodes.len()).all(|idx| {
-                let still_started = matches!(
-                    self.master.phase(idx),
-                    Some(NodePhase::Enabling | NodePhase::OperationEnabled)
-                );
                 !expected[idx]
-                    || !still_started
+                    || !self.master.sends_tpdos(idx)
                     || self
                         .master
                         .measurement(idx)
@@ -387,7 +467,8 @@ impl Bridge<'_> {
         sample
     }
 
-    fn recover_failed(&mut self, now: u64) {
+    fn recover_failed(&mut self, now: u64) -> Result<(), RoleError> {
+        let running = self.summary.n_exchanges > 0;
         for idx in 0..self.plan.nodes.len() {
             let troubled = matches!(
                 self.master.phase(idx),
@@ -395,14 +476,19 @@ impl Bridge<'_> {
             );
             if troubled && now.saturating_sub(self.last_recover_ns[idx]) > RECOVER_INTERVAL_NS {
                 self.last_recover_ns[idx] = now;
+                if running {
+                    self.count_attempt(idx)?;
+                } else {
+                    self.summary.n_recoveries += 1;
+                }
                 self.master.recover(idx, now);
-                self.summary.n_recoveries += 1;
                 eprintln!(
-                    "can-bridge master: recovering node {}",
+                    "can-bridge master: rebooting node {} (NMT reset communication)",
                     self.plan.nodes[idx]
                 );
             }
         }
+        Ok(())
     }
 
     fn log_events(&mut self) {

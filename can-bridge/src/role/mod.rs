@@ -59,6 +59,9 @@ pub enum RoleError {
     /// A peer did not show up or went silent.
     #[error("{0}")]
     Timeout(String),
+    /// A drive fault could not be recovered: the run cannot go on.
+    #[error("{0}")]
+    DriveFault(String),
 }
 
 /// What both roles take from the scenario.

@@ -116,147 +116,317 @@ impl Drop for Proc {
     }
 }
 
+/// The four processes of one closed loop over vcan0, started.
+struct Loop {
+    started: Instant,
+    dir: PathBuf,
+    log: String,
+    plant: Proc,
+    others: Vec<Proc>,
+}
+
+/// What a finished loop left: exit codes, outputs, the plant's JSON report.
+struct Finished {
+    loop_time: Duration,
+    plant_code: Option<i32>,
+    report_text: String,
+    plant_err: String,
+    others: Vec<(&'static str, Option<i32>, String, String)>,
+    log: String,
+    dir: PathBuf,
+}
+
+impl Loop {
+    fn start(scenario_text: &str, name: &str) -> Result<Self, String> {
+        let hil = hil_path()?;
+        let tag = format!("{}-{:x}", std::process::id(), rand_tag());
+        let plant_instance = format!("{name}-{tag}");
+        let bus_instance = format!("{name}-{tag}-bus");
+        let dir = std::env::temp_dir().join(format!("gantry-{name}-{tag}"));
+        std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+        let scenario = dir.join("scenario.toml");
+        std::fs::write(&scenario, scenario_text).map_err(|e| e.to_string())?;
+        let scenario = scenario.to_string_lossy().into_owned();
+        let log = dir.join("drive-sim.log").to_string_lossy().into_owned();
+
+        let started = Instant::now();
+        let plant = Proc::spawn(
+            "plant-server",
+            &hil,
+            &[
+                "plant-server",
+                "--scenario",
+                &scenario,
+                "--instance",
+                &plant_instance,
+                "--json",
+            ],
+        )?;
+        let drive_sim = Proc::spawn(
+            "drive-sim",
+            &hil,
+            &[
+                "can-bridge",
+                "--role",
+                "drive-sim",
+                "--iface",
+                "vcan0",
+                "--instance",
+                &plant_instance,
+                "--scenario",
+                &scenario,
+                "--log",
+                &log,
+            ],
+        )?;
+        let master = Proc::spawn(
+            "master",
+            &hil,
+            &[
+                "can-bridge",
+                "--role",
+                "master",
+                "--iface",
+                "vcan0",
+                "--instance",
+                &bus_instance,
+                "--scenario",
+                &scenario,
+            ],
+        )?;
+        let controller = Proc::spawn(
+            "controller",
+            &hil,
+            &[
+                "controller",
+                "--scenario",
+                &scenario,
+                "--instance",
+                &bus_instance,
+            ],
+        )?;
+        Ok(Self {
+            started,
+            dir,
+            log,
+            plant,
+            others: vec![drive_sim, master, controller],
+        })
+    }
+
+    fn finish(self) -> Finished {
+        let (plant_code, report_text, plant_err) = self.plant.finish(Duration::from_secs(120));
+        let loop_time = self.started.elapsed();
+        let mut others = Vec::new();
+        for p in self.others {
+            let name = p.name;
+            let (code, out, err) = p.finish(Duration::from_secs(10));
+            others.push((name, code, out, err));
+        }
+        Finished {
+            loop_time,
+            plant_code,
+            report_text,
+            plant_err,
+            others,
+            log: self.log,
+            dir: self.dir,
+        }
+    }
+}
+
+impl Finished {
+    fn transcript(&self) -> String {
+        let mut t = format!(
+            "plant-server exit {:?}\n{}\n{}\n",
+            self.plant_code, self.report_text, self.plant_err
+        );
+        for (name, code, out, err) in &self.others {
+            t.push_str(&format!("--- {name} exit {code:?}\n{out}{err}\n"));
+        }
+        t
+    }
+
+    fn check(&self, ok: bool, what: &str) -> CaseResult {
+        if ok {
+            Ok(())
+        } else {
+            Err(format!("{what}\n{}", self.transcript()).into())
+        }
+    }
+
+    fn report(&self) -> Result<serde_json::Value, String> {
+        if self.plant_code != Some(0) {
+            return Err(format!("plant-server failed\n{}", self.transcript()));
+        }
+        serde_json::from_str(&self.report_text)
+            .map_err(|e| format!("plant report is not JSON: {e}\n{}", self.transcript()))
+    }
+
+    fn stderr_of(&self, name: &str) -> &str {
+        self.others
+            .iter()
+            .find(|o| o.0 == name)
+            .map_or("", |o| o.3.as_str())
+    }
+
+    /// Checks shared by the lockstep cases: all cycles, no miss, no late or rejected
+    /// command, no fault, both axes toward the step, every process exit 0.
+    fn check_lockstep_run(&self, n_cycles: u64) -> Result<Vec<f64>, Box<dyn std::error::Error>> {
+        let report = self.report()?;
+        let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
+        self.check(field("cycles").as_u64() == Some(n_cycles), "cycles")?;
+        self.check(
+            field("deadline_misses").as_u64() == Some(0),
+            "deadline misses",
+        )?;
+        self.check(field("late_commands").as_u64() == Some(0), "late commands")?;
+        self.check(
+            field("rejected_commands").as_u64() == Some(0),
+            "rejected commands",
+        )?;
+        self.check(field("fault").is_null(), "plant fault")?;
+        let final_m: Vec<f64> = field("final_position_m")
+            .as_array()
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+            .unwrap_or_default();
+        self.check(
+            final_m.len() == 2
+                && final_m
+                    .iter()
+                    .all(|y| *y > 0.2 * STEP_M && *y < 2.0 * STEP_M),
+            &format!("y1/y2 = {final_m:?} m did not move toward the {STEP_M} m step"),
+        )?;
+        for (name, code, _, _) in &self.others {
+            self.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
+        }
+        Ok(final_m)
+    }
+}
+
+/// The number in `text` right before `suffix` (e.g. "12 recoveries"), if any.
+fn count_before(text: &str, suffix: &str) -> Option<u64> {
+    let at = text.find(suffix)?;
+    text[..at]
+        .trim_end()
+        .rsplit(|c: char| !c.is_ascii_digit())
+        .next()
+        .and_then(|n| n.parse().ok())
+}
+
 /// Plant, drive-sim, master and controller close the loop over vcan0 in lockstep: the plant
 /// runs all 300 cycles with no deadline miss, no late or rejected command and no fault,
 /// both drives move toward the 1 mm step, every process exits 0, and the drive-sim's
 /// candump log holds the cyclic traffic.
 pub fn closed_loop_over_can() -> CaseResult {
-    let hil = hil_path()?;
-    let tag = format!("{}-{:x}", std::process::id(), rand_tag());
-    let plant_instance = format!("canloop-{tag}");
-    let bus_instance = format!("canloop-{tag}-bus");
-    let dir = std::env::temp_dir().join(format!("gantry-canloop-{tag}"));
-    std::fs::create_dir_all(&dir)?;
-    let scenario = dir.join("scenario.toml");
-    std::fs::write(&scenario, SCENARIO)?;
-    let scenario = scenario.to_string_lossy().into_owned();
-    let log = dir.join("drive-sim.log").to_string_lossy().into_owned();
-
-    let started = Instant::now();
-    let plant = Proc::spawn(
-        "plant-server",
-        &hil,
-        &[
-            "plant-server",
-            "--scenario",
-            &scenario,
-            "--instance",
-            &plant_instance,
-            "--json",
-        ],
-    )?;
-    let drive_sim = Proc::spawn(
-        "drive-sim",
-        &hil,
-        &[
-            "can-bridge",
-            "--role",
-            "drive-sim",
-            "--iface",
-            "vcan0",
-            "--instance",
-            &plant_instance,
-            "--scenario",
-            &scenario,
-            "--log",
-            &log,
-        ],
-    )?;
-    let master = Proc::spawn(
-        "master",
-        &hil,
-        &[
-            "can-bridge",
-            "--role",
-            "master",
-            "--iface",
-            "vcan0",
-            "--instance",
-            &bus_instance,
-            "--scenario",
-            &scenario,
-        ],
-    )?;
-    let controller = Proc::spawn(
-        "controller",
-        &hil,
-        &[
-            "controller",
-            "--scenario",
-            &scenario,
-            "--instance",
-            &bus_instance,
-        ],
-    )?;
-
-    let (plant_code, report, plant_err) = plant.finish(Duration::from_secs(120));
-    let loop_time = started.elapsed();
-    let mut others = Vec::new();
-    for p in [drive_sim, master, controller] {
-        let name = p.name;
-        let (code, out, err) = p.finish(Duration::from_secs(10));
-        others.push((name, code, out, err));
-    }
-    let transcript = || {
-        let mut t = format!("plant-server exit {plant_code:?}\n{report}\n{plant_err}\n");
-        for (name, code, out, err) in &others {
-            t.push_str(&format!("--- {name} exit {code:?}\n{out}{err}\n"));
-        }
-        t
-    };
-    if plant_code != Some(0) {
-        return Err(format!("plant-server failed\n{}", transcript()).into());
-    }
-    let report: serde_json::Value = serde_json::from_str(&report)
-        .map_err(|e| format!("plant report is not JSON: {e}\n{}", transcript()))?;
-    let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
-    let check = |ok: bool, what: &str| -> CaseResult {
-        if ok {
-            Ok(())
-        } else {
-            Err(format!("{what}\n{}", transcript()).into())
-        }
-    };
-    check(field("cycles").as_u64() == Some(N_CYCLES), "cycles")?;
-    check(
-        field("deadline_misses").as_u64() == Some(0),
-        "deadline misses",
-    )?;
-    check(field("late_commands").as_u64() == Some(0), "late commands")?;
-    check(
-        field("rejected_commands").as_u64() == Some(0),
-        "rejected commands",
-    )?;
-    check(field("fault").is_null(), "plant fault")?;
-    let final_m: Vec<f64> = field("final_position_m")
-        .as_array()
-        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-        .unwrap_or_default();
-    check(
-        final_m.len() == 2
-            && final_m
-                .iter()
-                .all(|y| *y > 0.2 * STEP_M && *y < 2.0 * STEP_M),
-        &format!("y1/y2 = {final_m:?} m did not move toward the {STEP_M} m step"),
-    )?;
-    for (name, code, _, _) in &others {
-        check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
-    }
-    let log_text = std::fs::read_to_string(&log)?;
+    let run = Loop::start(SCENARIO, "canloop")?.finish();
+    let final_m = run.check_lockstep_run(N_CYCLES)?;
+    let report = run.report()?;
+    let log_text = std::fs::read_to_string(&run.log)?;
     let n_sync = log_text.lines().filter(|l| l.ends_with(" 080#")).count() as u64;
     let n_rpdo2 = log_text.lines().filter(|l| l.contains(" 301#")).count() as u64;
-    check(
+    run.check(
         n_sync >= N_CYCLES && n_rpdo2 >= N_CYCLES,
         &format!("candump log has {n_sync} SYNCs and {n_rpdo2} RPDO2 of node 1"),
     )?;
     println!(
         "closed loop over vcan0: {N_CYCLES} cycles in {:.2} s wall ({:.0} cycles/s), y = {final_m:?} m, \
          plant round trip {}",
-        loop_time.as_secs_f64(),
-        N_CYCLES as f64 / loop_time.as_secs_f64(),
+        run.loop_time.as_secs_f64(),
+        N_CYCLES as f64 / run.loop_time.as_secs_f64(),
         report["round_trip_ns"]
     );
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// A drive fault in the middle of a lockstep run over vcan0 does not stall the plant: an
+/// SDO write to node 1's simulated-fault object 0x2002 (from a third socket, once the run
+/// is 100 cycles in) faults the drive; the drive-sim answers the plant with zero voltage
+/// for it meanwhile (counted), the master logs the fault and fault-resets the node, and
+/// the run completes all 300 cycles with no plant fault and both axes toward the step,
+/// in bounded time.
+pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
+    use can_bridge::bus::CanTransport;
+    use can_bridge::frame::{Message, NodeId, SdoRequest};
+    use can_bridge::io::SocketCanBus;
+
+    let mut bus = SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, "canfault")?;
+    // Wait for the run (the first voltage RPDO2 of node 1), then 100 SYNCs.
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut n_syncs_in_run = None::<u64>;
+    let mut injected_at = None;
+    while Instant::now() < give_up && injected_at.is_none() {
+        let Some(frame) = bus.recv_timeout(Duration::from_millis(50))? else {
+            continue;
+        };
+        match (frame.id(), n_syncs_in_run.as_mut()) {
+            (0x301, None) => n_syncs_in_run = Some(0),
+            (0x080, Some(n)) => {
+                *n += 1;
+                if *n == 100 {
+                    let request = Message::SdoRequest {
+                        node: NodeId::new(1)?,
+                        request: SdoRequest::Download {
+                            index: can_bridge::od::index::SIMULATED_FAULT,
+                            sub: 0,
+                            data: 0xFF01u32.to_le_bytes(),
+                            size: Some(2),
+                        },
+                    };
+                    bus.send(&request.encode())
+                        .map_err(|e| format!("send SDO: {e}"))?;
+                    injected_at = Some(run.started.elapsed());
+                }
+            }
+            _ => {}
+        }
+    }
+    drop(bus);
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        "the run did not reach 100 cycles: no fault injected",
+    )?;
+    let final_m = run.check_lockstep_run(N_CYCLES)?;
+    let drive_sim = run.stderr_of("drive-sim");
+    let master = run.stderr_of("master");
+    let n_zero = count_before(drive_sim, "with zero voltage for faulted nodes").unwrap_or(0);
+    let n_recoveries = count_before(master, "recoveries").unwrap_or(0);
+    let n_fault_cycles = count_before(master, "with a faulted drive").unwrap_or(0);
+    run.check(
+        drive_sim.contains("external fault 0xff01"),
+        "drive-sim did not log the fault",
+    )?;
+    run.check(
+        master.contains("EMCY 0xff01") && master.contains("fault reset"),
+        "master did not log the EMCY and the fault reset",
+    )?;
+    run.check(
+        (1..=50).contains(&n_zero) && n_recoveries >= 1 && n_fault_cycles >= 1,
+        &format!(
+            "{n_zero} zero-voltage commands, {n_recoveries} recoveries, {n_fault_cycles} fault cycles"
+        ),
+    )?;
+    run.check(
+        drive_sim.contains("operation enabled again"),
+        "node 1 was not enabled again",
+    )?;
+    // Bounded: the unfaulted run takes ~13 s in the emulated VM; a stall would take the
+    // 20 s lockstep timeout per cycle.
+    run.check(
+        run.loop_time < Duration::from_secs(90),
+        &format!("run took {:?}", run.loop_time),
+    )?;
+    println!(
+        "drive fault mid-run over vcan0: injected at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
+         {n_zero} zero-voltage commands, {n_fault_cycles} master cycles with a faulted drive, \
+         {n_recoveries} recoveries, y = {final_m:?} m",
+        injected_at.unwrap_or_default().as_secs_f64(),
+        run.loop_time.as_secs_f64(),
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
     Ok(())
 }
 

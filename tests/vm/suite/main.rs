@@ -46,6 +46,10 @@ const CASES: &[Case] = &[
         bus::canopen_malformed_frame_flood_is_counted_over_vcan,
     ),
     ("closed_loop_over_can", closed_loop::closed_loop_over_can),
+    (
+        "drive_fault_mid_run_is_recovered_over_can",
+        closed_loop::drive_fault_mid_run_is_recovered_over_can,
+    ),
 ];
 
 fn main() -> std::process::ExitCode {
