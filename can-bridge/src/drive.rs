@@ -218,6 +218,7 @@ pub struct DriveNode {
     counters: DropCounters,
     n_syncs: u64,
     n_voltage_rpdos: u64,
+    n_target_rpdos: u64,
 }
 
 impl DriveNode {
@@ -247,6 +248,7 @@ impl DriveNode {
             counters: DropCounters::default(),
             n_syncs: 0,
             n_voltage_rpdos: 0,
+            n_target_rpdos: 0,
         };
         node.boot(now_ns);
         node
@@ -297,6 +299,17 @@ impl DriveNode {
     /// Voltage RPDOs accepted; the drive-sim role forwards a Command when it changes.
     pub fn n_voltage_rpdos(&self) -> u64 {
         self.n_voltage_rpdos
+    }
+
+    /// Target position RPDOs (RPDO4, 0x607A) accepted.
+    pub fn n_target_rpdos(&self) -> u64 {
+        self.n_target_rpdos
+    }
+
+    /// Target position 0x607A \[counts\]: the last one received (the master carries the
+    /// controller's reference in it; the direct voltage mode does not use it).
+    pub fn target_position_counts(&self) -> i32 {
+        self.od.get(index::TARGET_POSITION, 0).unwrap_or(0) as i32
     }
 
     /// The voltage to apply: the last command, or zero unless NMT operational and
@@ -633,6 +646,13 @@ impl DriveNode {
                 self.od.set(index::MODES_OF_OPERATION, 0, i64::from(mode));
                 self.od
                     .set(index::MODES_OF_OPERATION_DISPLAY, 0, i64::from(mode));
+            }
+            RxPdo::TargetPosition {
+                target_position_counts,
+            } => {
+                self.od
+                    .set(index::TARGET_POSITION, 0, i64::from(target_position_counts));
+                self.n_target_rpdos = self.n_target_rpdos.wrapping_add(1);
             }
         }
         Ok(())

@@ -529,6 +529,11 @@ pub enum RxPdo {
         /// Mode of operation.
         mode: i8,
     },
+    /// RPDO4 `0x500 + node`, DLC 4: target position 0x607A (the controller's reference).
+    TargetPosition {
+        /// Target position \[counts\], scaled like 0x6064 (low 32 bits).
+        target_position_counts: i32,
+    },
 }
 
 /// Transmit PDOs (drive to master) of the fixed mapping in `docs/can.md`.
@@ -767,6 +772,12 @@ impl Message {
                         data[2] = mode as u8;
                         CanFrame::from_parts(cob::RPDO[2] + n, 3, data)
                     }
+                    RxPdo::TargetPosition {
+                        target_position_counts,
+                    } => {
+                        data[..4].copy_from_slice(&target_position_counts.to_le_bytes());
+                        CanFrame::from_parts(cob::RPDO[3] + n, 4, data)
+                    }
                 }
             }
             Message::Tpdo { node, pdo } => {
@@ -938,7 +949,15 @@ impl Message {
                 })
             }
             0x9 => fail(FrameErrorKind::NotMapped { object: "TPDO4" }),
-            0xA => fail(FrameErrorKind::NotMapped { object: "RPDO4" }),
+            0xA => {
+                need("RPDO4", 4, 4)?;
+                Ok(Message::Rpdo {
+                    node,
+                    pdo: RxPdo::TargetPosition {
+                        target_position_counts: i32_at(0),
+                    },
+                })
+            }
             0xB => {
                 need("SDO response", 8, 8)?;
                 let (command, index, sub) = (d[0], u16_at(1), d[3]);

@@ -271,6 +271,8 @@ struct Slot {
     last_heartbeat_ns: Option<u64>,
     controlword: u16,
     command_mv: (i32, i32),
+    /// Target position for RPDO4 \[counts\]; `None`: not sent.
+    target_counts: Option<i32>,
     measurement: NodeMeasurement,
     last_raw_position: Option<i32>,
     /// NMT state as last seen (heartbeat, PDOs, NMT start sent, EMCY of a
@@ -332,6 +334,7 @@ impl Master {
                 last_heartbeat_ns: None,
                 controlword: 0,
                 command_mv: (0, 0),
+                target_counts: None,
                 measurement: NodeMeasurement::default(),
                 last_raw_position: None,
                 nmt: None,
@@ -447,6 +450,16 @@ impl Master {
         }
     }
 
+    /// Sets the target position 0x607A of drive `drive_idx` (the controller's reference
+    /// for its axis), sent as RPDO4 before the voltage by the next
+    /// [`send_commands`](Self::send_commands); NaN sends none.
+    pub fn set_target_position(&mut self, drive_idx: usize, position_m: f64) {
+        let scaling = self.config.scaling;
+        if let Some(slot) = self.slot_mut(drive_idx) {
+            slot.target_counts = scaling.metres_to_bus(position_m);
+        }
+    }
+
     /// Restarts the boot of drive `drive_idx` (NMT reset communication, configuration,
     /// NMT start, fault reset, enable).
     pub fn recover(&mut self, drive_idx: usize, now_ns: u64) {
@@ -526,10 +539,20 @@ impl Master {
         }
     }
 
-    /// Sends this cycle's voltage RPDOs (drives in operation enabled only).
+    /// Sends this cycle's RPDOs to the drives in operation enabled: the target position
+    /// (RPDO4, if set) first, so it is there when the voltage (RPDO2) completes the cycle.
     pub fn send_commands(&mut self, out: &mut impl FnMut(CanFrame)) {
         for slot in self.slots.iter().flatten() {
             if slot.phase == NodePhase::OperationEnabled {
+                if let Some(target_position_counts) = slot.target_counts {
+                    out(Message::Rpdo {
+                        node: slot.node,
+                        pdo: RxPdo::TargetPosition {
+                            target_position_counts,
+                        },
+                    }
+                    .encode());
+                }
                 out(Message::Rpdo {
                     node: slot.node,
                     pdo: RxPdo::Voltage {
@@ -837,6 +860,7 @@ fn enter(slot: &mut Slot, phase: NodePhase, now_ns: u64) {
     slot.retries = 0;
     if phase != NodePhase::OperationEnabled {
         slot.command_mv = (0, 0);
+        slot.target_counts = None;
     }
 }
 

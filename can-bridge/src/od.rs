@@ -58,6 +58,9 @@ pub mod index {
     pub const POSITION_ACTUAL: u16 = 0x6064;
     /// Velocity actual value [counts/s].
     pub const VELOCITY_ACTUAL: u16 = 0x606C;
+    /// Target position \[counts\] (carries the controller's reference; the direct
+    /// voltage mode does not use it).
+    pub const TARGET_POSITION: u16 = 0x607A;
     /// Target torque [‰ of rated torque].
     pub const TARGET_TORQUE: u16 = 0x6071;
     /// Motor rated current \[mA\].
@@ -77,7 +80,7 @@ pub const RPDO_MAPPING: [&[u32]; 4] = [
     &[0x6040_0010],
     &[0x2000_0120, 0x2000_0220],
     &[0x6071_0010, 0x6060_0008],
-    &[],
+    &[0x607A_0020],
 ];
 /// Fixed TPDO1..4 mapping entries (0x1A00..0x1A03).
 pub const TPDO_MAPPING: [&[u32]; 4] = [
@@ -86,7 +89,7 @@ pub const TPDO_MAPPING: [&[u32]; 4] = [
     &[0x6061_0008, 0x603F_0010],
     &[],
 ];
-/// RPDO transmission types: 255, applied on reception (RPDO4 unused).
+/// RPDO transmission types: 255, applied on reception.
 pub const RPDO_TRANSMISSION_TYPE: [u8; 4] = [255, 255, 255, 255];
 /// TPDO transmission types: 1 = every SYNC; 0 = at a SYNC when the content changed.
 pub const TPDO_TRANSMISSION_TYPE: [u8; 4] = [1, 1, 0, 1];
@@ -303,6 +306,7 @@ const OBJECT_NAMES: &[(u16, &str)] = &[
     (0x6061, "Modes of operation display"),
     (0x6064, "Position actual value"),
     (0x606C, "Velocity actual value"),
+    (0x607A, "Target position"),
     (0x6071, "Target torque"),
     (0x6075, "Motor rated current"),
     (0x6076, "Motor rated torque"),
@@ -532,6 +536,7 @@ impl ObjectDictionary {
         );
         b.add_mapped(0x6064, 0, "Position actual value", I32, Ro, 0);
         b.add_mapped(0x606C, 0, "Velocity actual value", I32, Ro, 0);
+        b.add_mapped(0x607A, 0, "Target position", I32, Rw, 0);
         let max_torque = i64::from(params.max_torque_permille.max(0));
         let entry = b.add_mapped(0x6071, 0, "Target torque", I16, Rw, 0);
         entry.min = -max_torque;
@@ -891,7 +896,8 @@ mod tests {
         let mut od = od();
         assert_eq!(od.get(0x1400, 1), Some(0x204));
         assert_eq!(od.get(0x1800, 1), Some(0x4000_0184));
-        assert_eq!(od.get(0x1403, 1), Some(0x8000_0504));
+        assert_eq!(od.get(0x1403, 1), Some(0x504));
+        assert_eq!(od.get(0x1803, 1), Some(0xC000_0484));
         od.write(0x1017, 0, &[1, 0, 0, 0], Some(2)).unwrap();
         od.write(0x6040, 0, &[6, 0, 0, 0], Some(2)).unwrap();
         od.reset_communication();

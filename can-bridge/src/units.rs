@@ -62,6 +62,15 @@ impl Scaling {
         (position_m * f64::from(self.counts_per_m)).round() as i64
     }
 
+    /// A position in metres to its 32-bit bus value (0x607A, 0x6064), rounded,
+    /// saturating; `None` for NaN (no position to carry).
+    pub fn metres_to_bus(&self, position_m: f64) -> Option<i32> {
+        if position_m.is_nan() {
+            return None;
+        }
+        Some((position_m * f64::from(self.counts_per_m)).round() as i32)
+    }
+
     /// Counts to metres.
     pub fn counts_to_metres(&self, counts: i64) -> f64 {
         if self.counts_per_m == 0 {

@@ -128,6 +128,9 @@ fn rx_pdo() -> impl Strategy<Value = RxPdo> {
                 mode,
             }
         }),
+        any::<i32>().prop_map(|target_position_counts| RxPdo::TargetPosition {
+            target_position_counts
+        }),
     ]
 }
 

@@ -250,7 +250,7 @@ fn malformed_frame_flood_is_counted_and_dropped_while_the_cycle_goes_on() {
         CanFrame::new(0x301, &[1, 2, 3]).unwrap(), // RPDO2, wrong DLC
         CanFrame::new(0x123, &[0; 8]).unwrap(),    // unknown COB-ID
         CanFrame::new(0x301, &i32::MAX.to_le_bytes().repeat(2)).unwrap(), // > 300 V
-        CanFrame::new(0x501, &[0; 8]).unwrap(),    // RPDO4, not mapped
+        CanFrame::new(0x481, &[0; 8]).unwrap(),    // TPDO4, not mapped
         CanFrame::new(0x000, &[0x99, 1]).unwrap(), // bad NMT command
     ];
     for _ in 0..100 {
@@ -469,4 +469,48 @@ fn drive_fault_mid_run_is_answered_with_zero_voltage_and_fault_reset_recovers_it
     assert!(!answer.needs_rpdo(0) && !answer.needs_rpdo(1));
     assert!(answer.complete(&rig.drives));
     assert!(rig.master.cycle_measured());
+}
+
+#[test]
+fn reference_travels_as_target_position_0x607a_before_the_voltage_each_cycle() {
+    use can_bridge::role::drive_sim::CycleAnswer;
+
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let volts = [VoltageCommand::default(); 2];
+    // No reference set: no RPDO4, the drive-sim knows no reference.
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert_eq!(answer.target_counts(0, &rig.drives[0]), None);
+
+    // 1.23456 mm at 10^7 counts/m; a negative one on drive 2.
+    rig.master.set_target_position(0, 0.001_234_56);
+    rig.master.set_target_position(1, -0.25);
+    let since = rig.now_ns;
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert_eq!(answer.target_counts(0, &rig.drives[0]), Some(12_346));
+    assert_eq!(answer.target_counts(1, &rig.drives[1]), Some(-2_500_000));
+    assert_eq!(
+        rig.drives[0]
+            .od()
+            .get(can_bridge::od::index::TARGET_POSITION, 0),
+        Some(12_346)
+    );
+    // On the wire: RPDO4 0x501 (DLC 4) right before RPDO2 0x301 of the same node.
+    let ids: Vec<u16> = rig
+        .trace
+        .iter()
+        .filter(|(t, _)| *t >= since)
+        .map(|(_, f)| f.id())
+        .filter(|id| (0x300..0x600).contains(id))
+        .collect();
+    assert_eq!(ids, [0x501, 0x301, 0x502, 0x302]);
+
+    // NaN (an axis without reference) sends none.
+    rig.master.set_target_position(0, f64::NAN);
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert_eq!(answer.target_counts(0, &rig.drives[0]), None);
+    assert_eq!(answer.target_counts(1, &rig.drives[1]), Some(-2_500_000));
 }

@@ -87,6 +87,7 @@ struct BusCycle {
 pub struct CycleAnswer {
     started: bool,
     rpdos: [u64; MAX_NODES],
+    targets: [u64; MAX_NODES],
     needs_rpdo: [bool; MAX_NODES],
 }
 
@@ -97,10 +98,12 @@ impl CycleAnswer {
         let mut answer = Self {
             started,
             rpdos: [0; MAX_NODES],
+            targets: [0; MAX_NODES],
             needs_rpdo: [false; MAX_NODES],
         };
         for (idx, node) in nodes.iter().enumerate().take(MAX_NODES) {
             answer.rpdos[idx] = node.n_voltage_rpdos();
+            answer.targets[idx] = node.n_target_rpdos();
             answer.needs_rpdo[idx] = !started || node.output_enabled();
         }
         answer
@@ -115,6 +118,13 @@ impl CycleAnswer {
     /// and it does not apply voltage).
     pub fn faulted(&self, node: &DriveNode) -> bool {
         self.started && !node.output_enabled()
+    }
+
+    /// The target position 0x607A `node` (index `node_idx`) received in this cycle
+    /// \[counts\]; `None` if none came (the reference is not known then).
+    pub fn target_counts(&self, node_idx: usize, node: &DriveNode) -> Option<i32> {
+        let at_sync = self.targets.get(node_idx).copied()?;
+        (node.n_target_rpdos() > at_sync).then(|| node.target_position_counts())
     }
 
     /// Whether the cycle can be answered now.
@@ -365,6 +375,13 @@ impl Bridge<'_> {
             let voltage = node.voltage_command();
             command.ud_v[drive] = voltage.ud_v;
             command.uq_v[drive] = voltage.uq_v;
+            // The reference of drive d's axis came as its target position.
+            if let (Some(counts), Some(reference)) = (
+                answer.target_counts(node_idx, node),
+                command.reference_m.get_mut(drive),
+            ) {
+                *reference = self.plan.scaling.counts_to_metres(i64::from(counts));
+            }
             let faulted = answer.faulted(node);
             any_faulted |= faulted;
             if faulted != self.faulted[node_idx] {

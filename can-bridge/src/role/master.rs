@@ -414,6 +414,9 @@ impl Bridge<'_> {
                             uq_v: clamp(command.uq_v[drive]),
                         },
                     );
+                    // Drive d carries axis (encoder) d: its reference goes out as 0x607A.
+                    let reference_m = command.reference_m.get(drive).copied().unwrap_or(f64::NAN);
+                    self.master.set_target_position(node_idx, reference_m);
                 }
             }
             None if self.plan.lockstep => {

@@ -149,10 +149,10 @@ impl BusPlan {
         u16::try_from(self.startup_timeout_ns / 1_000_000).unwrap_or(u16::MAX)
     }
 
-    /// Bits per cycle on the bus in the worst case (SYNC, per drive TPDO1, TPDO2, RPDO2),
-    /// and whether they fit into the period at `timing`.
+    /// Bits per cycle on the bus with worst-case stuffing (SYNC 53, per drive TPDO1 111,
+    /// TPDO2 130, RPDO2 130, RPDO4 92), and their time at `timing`.
     pub fn cycle_budget(&self, timing: BusTiming) -> (u64, u64) {
-        let bits = 53 + 371 * self.nodes.len() as u64;
+        let bits = 53 + 463 * self.nodes.len() as u64;
         (bits, timing.bits_time_ns(bits))
     }
 }
@@ -350,9 +350,21 @@ mod tests {
         assert_eq!(plan.scaling.counts_per_m, 10_000_000);
         assert_eq!(plan.max_voltage_mv, 300_000);
         assert!(plan.lockstep);
-        // Two drives: 795 bits, 0.8 ms at 1 Mbit/s (docs/can.md), more than 10 kHz allows.
+        // Two drives: 979 bits, 0.98 ms at 1 Mbit/s (docs/can.md), more than 10 kHz allows.
         let (bits, ns) = plan.cycle_budget(BusTiming::new(1_000_000));
-        assert_eq!(bits, 795);
+        assert_eq!(bits, 979);
+        // The same sum from the frames themselves.
+        let worst = |dlc: usize| {
+            let frame = CanFrame::new(0x100, &[0; 8][..dlc]).unwrap();
+            u64::from(crate::timing::frame_bits(
+                &frame,
+                crate::timing::Stuffing::WorstCase,
+            ))
+        };
+        assert_eq!(
+            worst(0) + 2 * (worst(6) + worst(8) + worst(8) + worst(4)),
+            979
+        );
         assert!(ns > plan.period_ns);
         let err = BusPlan::new(&scenario, 3).unwrap_err().to_string();
         assert!(err.contains("--controller-index 3"), "{err}");

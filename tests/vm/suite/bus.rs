@@ -580,7 +580,7 @@ pub fn canopen_malformed_frame_flood_is_counted_over_vcan() -> CaseResult {
         (std_frame(0x000, &[1])?, Some(DropReason::WrongDlc)),        // NMT, DLC 1
         (std_frame(0x080, &[0])?, Some(DropReason::OutOfRange)),      // SYNC counter 0
         (std_frame(0x000, &[0x99, 5])?, Some(DropReason::OutOfRange)), // NMT command 0x99
-        (std_frame(0x505, &[0; 8])?, Some(DropReason::NotMapped)),    // RPDO4
+        (std_frame(0x485, &[0; 8])?, Some(DropReason::NotMapped)),    // TPDO4
         (
             RawFrame::new(ExtendedId::new(0x0123_4567).ok_or("id")?, &[1, 2]).ok_or("frame")?,
             None,

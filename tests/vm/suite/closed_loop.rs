@@ -300,6 +300,29 @@ impl Finished {
         for (name, code, _, _) in &self.others {
             self.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
         }
+        // The reference crossed the bus (0x607A): tracking errors are there, and no
+        // larger than a step that the axes follow.
+        let errors = |name: &str| -> Vec<f64> {
+            field(name)
+                .as_array()
+                .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+                .unwrap_or_default()
+        };
+        let (max_err, rms_err) = (
+            errors("max_tracking_error_m"),
+            errors("rms_tracking_error_m"),
+        );
+        self.check(
+            max_err.len() == 2
+                && rms_err.len() == 2
+                && max_err
+                    .iter()
+                    .all(|e| *e > 0.5 * STEP_M && *e <= 1.05 * STEP_M)
+                && rms_err.iter().all(|e| *e > 0.0 && *e < 0.9 * STEP_M),
+            &format!(
+                "tracking errors max {max_err:?} m, rms {rms_err:?} m: not carried or not small"
+            ),
+        )?;
         Ok(final_m)
     }
 }
@@ -325,15 +348,24 @@ pub fn closed_loop_over_can() -> CaseResult {
     let log_text = std::fs::read_to_string(&run.log)?;
     let n_sync = log_text.lines().filter(|l| l.ends_with(" 080#")).count() as u64;
     let n_rpdo2 = log_text.lines().filter(|l| l.contains(" 301#")).count() as u64;
+    // The 1 mm reference as 0x607A: 10 000 counts, 10270000 little-endian.
+    let n_rpdo4 = log_text
+        .lines()
+        .filter(|l| l.contains(" 501#10270000"))
+        .count() as u64;
     run.check(
-        n_sync >= N_CYCLES && n_rpdo2 >= N_CYCLES,
-        &format!("candump log has {n_sync} SYNCs and {n_rpdo2} RPDO2 of node 1"),
+        n_sync >= N_CYCLES && n_rpdo2 >= N_CYCLES && n_rpdo4 >= N_CYCLES,
+        &format!(
+            "candump log has {n_sync} SYNCs, {n_rpdo2} RPDO2 and {n_rpdo4} RPDO4 (1 mm) of node 1"
+        ),
     )?;
     println!(
         "closed loop over vcan0: {N_CYCLES} cycles in {:.2} s wall ({:.0} cycles/s), y = {final_m:?} m, \
-         plant round trip {}",
+         tracking error max {} rms {} m, plant round trip {}",
         run.loop_time.as_secs_f64(),
         N_CYCLES as f64 / run.loop_time.as_secs_f64(),
+        report["max_tracking_error_m"],
+        report["rms_tracking_error_m"],
         report["round_trip_ns"]
     );
     let _ = std::fs::remove_dir_all(&run.dir);
