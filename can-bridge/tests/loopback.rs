@@ -514,3 +514,30 @@ fn reference_travels_as_target_position_0x607a_before_the_voltage_each_cycle() {
     assert_eq!(answer.target_counts(0, &rig.drives[0]), None);
     assert_eq!(answer.target_counts(1, &rig.drives[1]), Some(-2_500_000));
 }
+
+#[test]
+fn derived_velocity_reaches_the_master_in_tpdo2() {
+    use can_bridge::role::drive_sim::EncoderVelocity;
+
+    let mut rig = Rig::new(&[1], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let mut velocity = EncoderVelocity::default();
+    let volts = [VoltageCommand::default()];
+    // 1 mm/s at 10^7 counts/m: 10 counts per 1 ms sample.
+    for seq in 0..5u64 {
+        let counts = 7_000 + 10 * seq as i64;
+        let v = velocity.update(seq, seq * 1_000_000, counts);
+        rig.set_measurement(
+            0,
+            DriveMeasurement {
+                position_counts: counts,
+                velocity_counts_per_s: v,
+                ..DriveMeasurement::default()
+            },
+        );
+        rig.cycle(&volts);
+    }
+    let m = rig.master.measurement(0).unwrap();
+    assert_eq!(m.velocity_counts_per_s, 10_000);
+    assert_eq!(m.position_counts, 7_040);
+}

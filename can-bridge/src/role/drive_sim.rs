@@ -60,7 +60,42 @@ struct Bridge<'a> {
     started: bool,
     /// Nodes answering zero voltage for a fault (for one log line per episode).
     faulted: [bool; MAX_DRIVES],
+    /// Velocity of each node's axis from successive Samples.
+    velocity: [EncoderVelocity; MAX_NODES],
     summary: DriveSimSummary,
+}
+
+/// Velocity actual 0x606C of one drive, derived as a drive does from its encoder: the
+/// change in encoder counts between successive Samples over the change in their
+/// `sim_time_ns`, in counts/s. The first Sample gives 0; a repeated Sample (a SYNC with no
+/// new plant cycle) keeps the last value; a skipped one is spanned by its real time step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EncoderVelocity {
+    /// (seq, sim_time_ns, counts) of the last Sample.
+    last: Option<(u64, u64, i64)>,
+    velocity_counts_per_s: f64,
+}
+
+impl EncoderVelocity {
+    /// Takes one Sample's encoder reading; returns the velocity \[counts/s\].
+    pub fn update(&mut self, seq: u64, sim_time_ns: u64, counts: i64) -> f64 {
+        match self.last {
+            Some((last_seq, _, _)) if last_seq == seq => return self.velocity_counts_per_s,
+            Some((_, last_ns, last_counts)) if sim_time_ns > last_ns => {
+                let delta_counts = counts.wrapping_sub(last_counts) as f64;
+                self.velocity_counts_per_s = delta_counts * 1e9 / (sim_time_ns - last_ns) as f64;
+            }
+            // First Sample, or time did not advance (a new run): no velocity yet.
+            _ => self.velocity_counts_per_s = 0.0,
+        }
+        self.last = Some((seq, sim_time_ns, counts));
+        self.velocity_counts_per_s
+    }
+
+    /// The last velocity \[counts/s\].
+    pub fn counts_per_s(&self) -> f64 {
+        self.velocity_counts_per_s
+    }
 }
 
 /// One bus cycle as the drive-sim sees it.
@@ -199,6 +234,7 @@ pub fn run(
         cycle: None,
         started: false,
         faulted: [false; MAX_DRIVES],
+        velocity: [EncoderVelocity::default(); MAX_NODES],
         summary: DriveSimSummary::default(),
     };
     let result = bridge.run(stop);
@@ -315,14 +351,18 @@ impl Bridge<'_> {
         }
         for (node_idx, node) in self.nodes.iter_mut().enumerate() {
             let drive = self.plan.drives[node_idx];
+            let position_counts = if drive < MAX_ENCODERS {
+                sample.encoder_counts[drive]
+            } else {
+                0
+            };
+            // The Sample carries no velocity: differentiate the encoder, as a drive does.
+            let velocity_counts_per_s = self.velocity.get_mut(node_idx).map_or(0.0, |v| {
+                v.update(sample.seq, sample.sim_time_ns, position_counts)
+            });
             let measurement = DriveMeasurement {
-                position_counts: if drive < MAX_ENCODERS {
-                    sample.encoder_counts[drive]
-                } else {
-                    0
-                },
-                // The Sample carries no velocity; 0x606C stays 0.
-                velocity_counts_per_s: 0.0,
+                position_counts,
+                velocity_counts_per_s,
                 current_d_a: sample.current_d_a.get(drive).copied().unwrap_or(0.0),
                 current_q_a: sample.current_q_a.get(drive).copied().unwrap_or(0.0),
                 status_flags: if sample.status & wire::SAMPLE_SATURATED != 0 {
@@ -434,5 +474,28 @@ impl Bridge<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn encoder_velocity_is_counts_over_sim_time_between_samples() {
+        let mut v = EncoderVelocity::default();
+        // 1 kHz samples, 0.25 m/s at 10^7 counts/m = 2 500 counts per sample.
+        assert_eq!(v.update(0, 0, 1_000), 0.0, "first sample: no velocity yet");
+        assert_eq!(v.update(1, 1_000_000, 3_500), 2_500_000.0);
+        // The same Sample again (a SYNC without a new plant cycle) keeps the value.
+        assert_eq!(v.update(1, 1_000_000, 3_500), 2_500_000.0);
+        // A skipped Sample: two periods, 3 000 counts backwards.
+        assert_eq!(v.update(3, 3_000_000, 500), -1_500_000.0);
+        assert_eq!(v.counts_per_s(), -1_500_000.0);
+        // Standing still.
+        assert_eq!(v.update(4, 4_000_000, 500), 0.0);
+        // Time going backwards (a new run) restarts the estimate.
+        assert_eq!(v.update(0, 0, 9_999), 0.0);
+        assert_eq!(v.update(1, 100_000, 10_000), 10_000.0);
     }
 }
