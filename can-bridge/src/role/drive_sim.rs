@@ -204,10 +204,10 @@ pub fn run(
     };
     // Lockstep has no wall-clock cycle: the watchdogs only catch a master that is gone.
     let watchdog_ns = if plan.lockstep {
-        u64::from(plan.lockstep_watchdog_ms()) * 1_000_000
+        u64::from(plan.lockstep_watchdog_ms())
     } else {
-        (20 * plan.period_ns).max(20_000_000)
-    };
+        u64::from(plan.realtime_watchdog_ms())
+    } * 1_000_000;
     let now = monotonic_ns();
     let nodes = plan
         .nodes
@@ -262,7 +262,7 @@ impl Bridge<'_> {
             while let Some(sample) = self.sample_rx.try_receive()? {
                 if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
                     self.summary.plant_fault = sample.status & wire::SAMPLE_FAULT != 0;
-                    return Ok(());
+                    return self.announce_end();
                 }
                 self.latest = Some(sample);
             }
@@ -309,6 +309,21 @@ impl Bridge<'_> {
                  a drive fault could not be recovered, the run ends"
                     .into(),
             ));
+        }
+        Ok(())
+    }
+
+    /// The plant ended the run: every node reports NMT stopped in a heartbeat at once,
+    /// which tells the master (whose cycle count may differ in realtime) that the run is
+    /// over.
+    fn announce_end(&mut self) -> Result<(), RoleError> {
+        for idx in 0..self.nodes.len() {
+            let heartbeat = crate::frame::Message::Heartbeat {
+                node: self.nodes[idx].node_id(),
+                state: crate::frame::NmtState::Stopped,
+            }
+            .encode();
+            self.port.send(&heartbeat)?;
         }
         Ok(())
     }

@@ -90,6 +90,12 @@ pub fn run(
         let timeout_ms = plan.lockstep_watchdog_ms();
         config.node_heartbeat_timeout_ms = timeout_ms;
         config.drive_consumer_timeout_ms = timeout_ms;
+    } else {
+        // Realtime: like the drives' SYNC and RPDO watchdogs, 20 periods, at least the
+        // defaults.
+        let timeout_ms = plan.realtime_watchdog_ms();
+        config.node_heartbeat_timeout_ms = config.node_heartbeat_timeout_ms.max(timeout_ms);
+        config.drive_consumer_timeout_ms = config.drive_consumer_timeout_ms.max(timeout_ms);
     }
 
     // The first Sample must reach the controller: wait until it is connected.
@@ -164,6 +170,10 @@ impl Bridge<'_> {
             if stop.load(Ordering::Relaxed) {
                 return Ok(());
             }
+            if self.run_over() {
+                eprintln!("can-bridge master: every drive reports NMT stopped: the run is over");
+                return Ok(());
+            }
             let start = monotonic_ns();
             let booting = !self.master.all_enabled();
             let mut out = Vec::with_capacity(16);
@@ -185,6 +195,10 @@ impl Bridge<'_> {
                 start + period / 2
             };
             self.wait_tpdos(tpdo_deadline, expected)?;
+            if self.run_over() {
+                eprintln!("can-bridge master: every drive reports NMT stopped: the run is over");
+                return Ok(());
+            }
             let running = self.summary.n_exchanges > 0;
             let complete = self.master.cycle_complete();
             self.reset_faults(monotonic_ns())?;
@@ -242,6 +256,15 @@ impl Bridge<'_> {
             }
         }
         Ok(())
+    }
+
+    /// Whether every drive reported NMT stopped after the run started: the drive-sim's way
+    /// of saying the plant ended the run (in realtime the master exchanges fewer cycles
+    /// than the plant runs; in lockstep the plant may have ended with a fault).
+    fn run_over(&self) -> bool {
+        self.summary.n_exchanges > 0
+            && (0..self.plan.nodes.len())
+                .all(|idx| self.master.nmt_state(idx) == Some(NmtState::Stopped))
     }
 
     /// Which nodes send TPDOs at this cycle's SYNC (NMT started: enabling, enabled, or
@@ -320,7 +343,7 @@ impl Bridge<'_> {
                         .measurement(idx)
                         .is_some_and(|m| m.status_cycle == cycle && m.current_cycle == cycle)
             });
-            if all_in {
+            if all_in || self.run_over() {
                 return Ok(());
             }
             let now = monotonic_ns();

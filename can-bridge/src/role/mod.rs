@@ -149,6 +149,13 @@ impl BusPlan {
         u16::try_from(self.startup_timeout_ns / 1_000_000).unwrap_or(u16::MAX)
     }
 
+    /// Watchdog timeouts in realtime \[ms\]: 20 periods (at least 20 ms), so a slow rate
+    /// on a loaded machine does not fault the drives on every scheduling hiccup.
+    pub fn realtime_watchdog_ms(&self) -> u16 {
+        let ns = (20 * self.period_ns).max(20_000_000);
+        u16::try_from(ns / 1_000_000).unwrap_or(u16::MAX)
+    }
+
     /// Bits per cycle on the bus with worst-case stuffing (SYNC 53, per drive TPDO1 111,
     /// TPDO2 130, RPDO2 130, RPDO4 92), and their time at `timing`.
     pub fn cycle_budget(&self, timing: BusTiming) -> (u64, u64) {

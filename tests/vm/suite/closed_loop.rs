@@ -45,6 +45,30 @@ q = [500.0, 500.0, 1.0, 1.0, 0.1, 0.1]
 r = 0.02
 "#;
 
+/// The same loop in realtime at 200 Hz for 3 s. The law needs about that rate to be
+/// stable (at 50 Hz the plant diverges); the emulated VM does not hold it with four
+/// processes (its plant ticks are tens of ms late, most cycles miss their deadline), so
+/// the case checks that the loop survives that and converges, not that it keeps time.
+const REALTIME_HZ: f64 = 200.0;
+const REALTIME_CYCLES: u64 = 600;
+
+fn realtime_scenario() -> String {
+    // Waits that sleep and no CPU pinning: spinning processes on the VM's two emulated
+    // CPUs starve each other.
+    SCENARIO
+        .replace(
+            "startup_timeout_s = 20.0",
+            "startup_timeout_s = 20.0\nplant_wait = \"block\"\ncontroller_wait = \"block\"\n\
+             spin_tail_us = 0\ndeadline_fraction = 0.95\nrt = { pin = false }",
+        )
+        .replace("mode = \"lockstep\"", "mode = \"realtime\"")
+        .replace("rate_hz = 1000.0", &format!("rate_hz = {REALTIME_HZ:.1}"))
+        .replace(
+            "duration_s = 0.3",
+            &format!("duration_s = {:.1}", REALTIME_CYCLES as f64 / REALTIME_HZ),
+        )
+}
+
 const STEP_M: f64 = 0.001;
 const N_CYCLES: u64 = 300;
 
@@ -366,6 +390,74 @@ pub fn closed_loop_over_can() -> CaseResult {
         N_CYCLES as f64 / run.loop_time.as_secs_f64(),
         report["max_tracking_error_m"],
         report["rms_tracking_error_m"],
+        report["round_trip_ns"]
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// The CAN closed loop in realtime at 200 Hz: the plant runs all 600 cycles without a
+/// fault, every process exits 0 (the master learns the end from the drives' NMT-stopped
+/// heartbeats), both axes converge to the step, tracking errors are carried, and late
+/// commands and the master's incomplete cycles stay below a quarter of the cycles. The
+/// plant's deadline misses are printed, not bounded: the emulated VM misses most (the CAN
+/// boot alone takes seconds there). Counts, not timings, are asserted.
+pub fn closed_loop_realtime_over_can() -> CaseResult {
+    let run = Loop::start(&realtime_scenario(), "canrt")?.finish();
+    let report = run.report()?;
+    let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
+    let count = |name: &str| field(name).as_u64().unwrap_or(u64::MAX);
+    run.check(field("cycles").as_u64() == Some(REALTIME_CYCLES), "cycles")?;
+    run.check(field("fault").is_null(), "plant fault")?;
+    for (name, code, _, _) in &run.others {
+        run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
+    }
+    let final_m: Vec<f64> = field("final_position_m")
+        .as_array()
+        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+        .unwrap_or_default();
+    // 3 s is long enough for the step to settle: within 25 % of it.
+    run.check(
+        final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
+        &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
+    )?;
+    let rms: Vec<f64> = field("rms_tracking_error_m")
+        .as_array()
+        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+        .unwrap_or_default();
+    run.check(
+        rms.len() == 2 && rms.iter().all(|e| *e > 0.0 && *e < STEP_M),
+        &format!("rms tracking errors {rms:?} m"),
+    )?;
+    let (misses, late, rejected) = (
+        count("deadline_misses"),
+        count("late_commands"),
+        count("rejected_commands"),
+    );
+    let master = run.stderr_of("master");
+    let n_incomplete = count_before(master, "incomplete").unwrap_or(u64::MAX);
+    let n_master_late = count_before(master, "late commands").unwrap_or(u64::MAX);
+    let n_exchanges = count_before(master, "cycles exchanged").unwrap_or(0);
+    let bound = REALTIME_CYCLES / 4;
+    run.check(
+        late <= bound
+            && rejected == 0
+            && n_incomplete <= bound
+            && n_master_late <= bound
+            && n_exchanges >= REALTIME_CYCLES / 20,
+        &format!(
+            "plant: {misses} deadline misses, {late} late, {rejected} rejected commands; \
+             master: {n_exchanges} exchanged, {n_incomplete} incomplete, {n_master_late} late \
+             (bounds: {bound} late/incomplete, {} exchanged)",
+            REALTIME_CYCLES / 20
+        ),
+    )?;
+    println!(
+        "closed loop realtime over vcan0 at {REALTIME_HZ} Hz: {REALTIME_CYCLES} cycles in {:.2} s wall, \
+         plant {misses} deadline misses, {late} late commands; master {n_exchanges} exchanged, \
+         {n_incomplete} incomplete, {n_master_late} late; y = {final_m:?} m, rms tracking {rms:?} m, \
+         plant round trip {}",
+        run.loop_time.as_secs_f64(),
         report["round_trip_ns"]
     );
     let _ = std::fs::remove_dir_all(&run.dir);

@@ -50,6 +50,10 @@ const CASES: &[Case] = &[
         "drive_fault_mid_run_is_recovered_over_can",
         closed_loop::drive_fault_mid_run_is_recovered_over_can,
     ),
+    (
+        "closed_loop_realtime_over_can",
+        closed_loop::closed_loop_realtime_over_can,
+    ),
 ];
 
 fn main() -> std::process::ExitCode {
