@@ -42,6 +42,10 @@ pub struct Args {
     /// Bus bitrate [bit/s], for the bus load statistics and the cycle budget check.
     #[arg(long, default_value_t = 1_000_000)]
     pub bitrate: u32,
+    /// Delay each frame sent by its frame time at --bitrate behind the frames before it
+    /// (sent or received), as a real bus would; for vcan, which has no timing.
+    #[arg(long)]
+    pub emulate_bitrate: bool,
 }
 
 /// Runs the bridge; returns the process exit code (3: the run ended with a plant fault).
@@ -56,7 +60,8 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     if args.bitrate == 0 {
         anyhow::bail!("--bitrate must be > 0");
     }
-    let plan = BusPlan::new(&scenario, args.controller_index)?;
+    let mut plan = BusPlan::new(&scenario, args.controller_index)?;
+    plan.emulate_bitrate = args.emulate_bitrate;
     let (bits, budget_ns) = plan.cycle_budget(crate::timing::BusTiming::new(args.bitrate));
     if budget_ns > plan.period_ns {
         eprintln!(

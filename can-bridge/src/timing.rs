@@ -134,6 +134,121 @@ impl BusTiming {
     }
 }
 
+/// The occupancy of one shared bus as one endpoint emulates it on a bus that has no
+/// timing of its own (vcan): a frame it sends leaves the wire its frame time after the
+/// bus is free (queued behind the previous one, no arbitration by identifier), and a
+/// frame it receives was on the wire until it arrived, or, if a frame of its own was
+/// still being sent then, is queued behind that one.
+#[derive(Debug, Clone, Copy)]
+pub struct BusEmulator {
+    timing: BusTiming,
+    busy_until_ns: u64,
+}
+
+impl BusEmulator {
+    /// An idle bus.
+    pub const fn new(timing: BusTiming) -> Self {
+        Self {
+            timing,
+            busy_until_ns: 0,
+        }
+    }
+
+    /// `frame` is handed over at `now_ns`; returns when it has left the wire (when to
+    /// put it on the untimed bus) and books the bus until then.
+    pub fn send_done_ns(&mut self, frame: &CanFrame, now_ns: u64) -> u64 {
+        let start_ns = now_ns.max(self.busy_until_ns);
+        self.busy_until_ns = start_ns.saturating_add(self.timing.frame_time_ns(frame));
+        self.busy_until_ns
+    }
+
+    /// Accounts for `frame` received at `now_ns` (its sender already spent its frame time).
+    pub fn received(&mut self, frame: &CanFrame, now_ns: u64) {
+        self.busy_until_ns = if self.busy_until_ns > now_ns {
+            self.busy_until_ns
+                .saturating_add(self.timing.frame_time_ns(frame))
+        } else {
+            now_ns
+        };
+    }
+
+    /// Until when the bus is busy \[ns\].
+    pub const fn busy_until_ns(&self) -> u64 {
+        self.busy_until_ns
+    }
+}
+
+/// Per-cycle bus loads of a run: mean, maximum and a histogram (0.1 % bins up to 200 %)
+/// for percentiles, without allocating per cycle.
+#[derive(Debug, Clone)]
+pub struct LoadStats {
+    n_cycles: u64,
+    sum: f64,
+    max: f64,
+    bins: Box<[u32; LOAD_BINS]>,
+}
+
+const LOAD_BINS: usize = 2001;
+
+impl Default for LoadStats {
+    fn default() -> Self {
+        Self {
+            n_cycles: 0,
+            sum: 0.0,
+            max: 0.0,
+            bins: Box::new([0; LOAD_BINS]),
+        }
+    }
+}
+
+impl LoadStats {
+    /// Records one cycle's load (1.0 = the whole period busy).
+    pub fn record(&mut self, load: f64) {
+        let load = if load.is_finite() { load.max(0.0) } else { 0.0 };
+        self.n_cycles += 1;
+        self.sum += load;
+        self.max = self.max.max(load);
+        let bin = ((load * 1000.0).round() as usize).min(LOAD_BINS - 1);
+        self.bins[bin] = self.bins[bin].saturating_add(1);
+    }
+
+    /// Cycles recorded.
+    pub fn n_cycles(&self) -> u64 {
+        self.n_cycles
+    }
+
+    /// Mean load; 0 without cycles.
+    pub fn mean(&self) -> f64 {
+        if self.n_cycles == 0 {
+            0.0
+        } else {
+            self.sum / self.n_cycles as f64
+        }
+    }
+
+    /// Highest load.
+    pub fn max(&self) -> f64 {
+        self.max
+    }
+
+    /// The load that `quantile` (0..=1) of the cycles do not exceed, to 0.1 %
+    /// (loads above 200 % count as 200 %); 0 without cycles.
+    pub fn quantile(&self, quantile: f64) -> f64 {
+        if self.n_cycles == 0 {
+            return 0.0;
+        }
+        let rank = ((quantile.clamp(0.0, 1.0) * self.n_cycles as f64).ceil() as u64).max(1);
+        let mut seen = 0u64;
+        for (bin, &n) in self.bins.iter().enumerate() {
+            seen += u64::from(n);
+            if seen >= rank {
+                return bin as f64 / 1000.0;
+            }
+        }
+        self.max
+    }
+}
+
 /// Bus occupation over one cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CycleLoad {
@@ -276,5 +391,46 @@ mod tests {
         assert!((load.load - 0.999).abs() < 1e-12);
         assert_eq!(meter.end_cycle(1_000_000).n_frames, 0);
         assert_eq!(timing.frame_time_ns(&frame), 111_000);
+    }
+
+    #[test]
+    fn emulated_bus_delays_frames_by_their_frame_time_behind_each_other_and_received_ones() {
+        let timing = BusTiming {
+            bitrate_bps: 1_000_000,
+            stuffing: Stuffing::None,
+        };
+        let mut bus = BusEmulator::new(timing);
+        let sync = CanFrame::new(0x080, &[]).unwrap(); // 47 bits: 47 us
+        let rpdo2 = CanFrame::new(0x301, &[0; 8]).unwrap(); // 111 bits
+        assert_eq!(bus.send_done_ns(&sync, 1_000), 48_000);
+        // Handed over while the SYNC is on the wire: queued behind it.
+        assert_eq!(bus.send_done_ns(&rpdo2, 10_000), 159_000);
+        // Received while ours was still being sent: it waited behind ours.
+        bus.received(&sync, 100_000);
+        assert_eq!(bus.busy_until_ns(), 206_000);
+        // Received on an idle bus: the wire was busy until it arrived.
+        bus.received(&sync, 1_000_000);
+        assert_eq!(bus.busy_until_ns(), 1_000_000);
+        assert_eq!(bus.send_done_ns(&rpdo2, 1_000_000), 1_111_000);
+        // Idle again later: only the frame's own time.
+        assert_eq!(bus.send_done_ns(&sync, 5_000_000), 5_047_000);
+    }
+
+    #[test]
+    fn load_stats_give_mean_percentiles_and_max() {
+        let mut stats = LoadStats::default();
+        assert_eq!((stats.mean(), stats.quantile(0.5)), (0.0, 0.0));
+        for i in 0..100 {
+            stats.record(f64::from(i) / 100.0);
+        }
+        stats.record(3.0); // above the histogram: counts as 200 %, max stays exact
+        stats.record(f64::NAN); // as 0
+        assert_eq!(stats.n_cycles(), 102);
+        assert!((stats.mean() - 52.5 / 102.0).abs() < 1e-12);
+        // Sorted: 0, 0.00, 0.01, ..., 0.99, 2.0.
+        assert!((stats.quantile(0.5) - 0.49).abs() < 1e-12);
+        assert!((stats.quantile(0.99) - 0.99).abs() < 1e-12);
+        assert_eq!(stats.quantile(1.0), 2.0);
+        assert_eq!(stats.max(), 3.0);
     }
 }

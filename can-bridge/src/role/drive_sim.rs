@@ -183,7 +183,13 @@ pub fn run(
     let services = HilServices::<ipc::Service>::open(&node, instance)?;
     let sample_rx = services.sample_subscriber()?;
     let command_tx = services.command_publisher()?;
-    let port = BusPort::open(iface, "can-bridge drive-sim", log, bitrate_bps)?;
+    let port = BusPort::open(
+        iface,
+        "can-bridge drive-sim",
+        log,
+        bitrate_bps,
+        plan.emulate_bitrate,
+    )?;
 
     // The nodes power up when the plant is there, so the master's boot finds a plant.
     let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);

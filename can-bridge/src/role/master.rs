@@ -79,7 +79,13 @@ pub fn run(
     let services = HilServices::<ipc::Service>::open(&node, instance)?;
     let sample_tx = services.sample_publisher()?;
     let command_rx = services.command_subscriber()?;
-    let port = BusPort::open(iface, "can-bridge master", log, bitrate_bps)?;
+    let port = BusPort::open(
+        iface,
+        "can-bridge master",
+        log,
+        bitrate_bps,
+        plan.emulate_bitrate,
+    )?;
     let mut config = MasterConfig::new(&plan.nodes)
         .map_err(|e| RoleError::Scenario(format!("CAN master: {e}")))?;
     config.scaling = plan.scaling;

@@ -27,8 +27,9 @@ use crate::bus::CanTransport;
 use crate::diag::{DropReason, WarnLimiter};
 use crate::frame::{CanFrame, FrameError, NodeId};
 use crate::io::{RecvError, SendError, SendOrRecvError, SocketCanBus};
-use crate::timing::{BusLoadMeter, BusTiming};
+use crate::timing::{BusEmulator, BusLoadMeter, BusTiming, LoadStats};
 use crate::units::Scaling;
+use runtime::clock::monotonic_ns;
 
 /// Why a role cannot start or had to stop.
 #[derive(Debug, thiserror::Error)]
@@ -89,6 +90,9 @@ pub struct BusPlan {
     pub startup_timeout_ns: u64,
     /// Fraction of the period within which a command must be sent (realtime).
     pub deadline_fraction: f64,
+    /// Whether the roles delay their frames by their frame time at the bitrate (for a
+    /// bus without timing of its own, like vcan); off unless `--emulate-bitrate`.
+    pub emulate_bitrate: bool,
 }
 
 impl BusPlan {
@@ -140,6 +144,7 @@ impl BusPlan {
             n_cycles: scenario.n_cycles(),
             startup_timeout_ns: (scenario.run.startup_timeout_s * 1e9) as u64,
             deadline_fraction: scenario.run.deadline_fraction,
+            emulate_bitrate: false,
         })
     }
 
@@ -164,17 +169,6 @@ impl BusPlan {
     }
 }
 
-/// Bus load over a run.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct LoadSummary {
-    /// Cycles measured.
-    pub n_cycles: u64,
-    /// Sum of the per-cycle loads (for the mean).
-    pub sum: f64,
-    /// Highest per-cycle load.
-    pub max: f64,
-}
-
 /// One socket on the bus plus what every role does with it: candump log, bus load,
 /// dropped-frame counting with rate-limited warnings.
 pub struct BusPort {
@@ -182,6 +176,8 @@ pub struct BusPort {
     role: &'static str,
     log: Option<(BufWriter<File>, String)>,
     meter: BusLoadMeter,
+    /// With `--emulate-bitrate`: the bus occupancy frames are delayed by.
+    emulator: Option<BusEmulator>,
     limiter: WarnLimiter,
     /// Frames dropped at the transport (extended, remote, error).
     pub n_unsupported: u64,
@@ -190,17 +186,21 @@ pub struct BusPort {
     /// Frames received.
     pub n_received: u64,
     /// Per-cycle bus load.
-    pub load: LoadSummary,
+    pub load: LoadStats,
+    /// Time spent waiting for the emulated bus \[ns\].
+    pub emulated_wait_ns: u64,
 }
 
 impl BusPort {
     /// Opens `iface`; with `log`, every frame sent and received is written there in
-    /// candump's log format.
+    /// candump's log format. With `emulate_bitrate` each frame sent waits until the
+    /// emulated bus has carried it at `bitrate_bps` (see [`BusEmulator`]).
     pub fn open(
         iface: &str,
         role: &'static str,
         log: Option<&Path>,
         bitrate_bps: u32,
+        emulate_bitrate: bool,
     ) -> Result<Self, RoleError> {
         let bus = SocketCanBus::open(iface)?;
         let log = match log {
@@ -218,11 +218,13 @@ impl BusPort {
             role,
             log,
             meter: BusLoadMeter::new(BusTiming::new(bitrate_bps)),
+            emulator: emulate_bitrate.then(|| BusEmulator::new(BusTiming::new(bitrate_bps))),
             limiter: WarnLimiter::default(),
             n_unsupported: 0,
             n_sent: 0,
             n_received: 0,
-            load: LoadSummary::default(),
+            load: LoadStats::default(),
+            emulated_wait_ns: 0,
         })
     }
 
@@ -241,8 +243,15 @@ impl BusPort {
         Ok(())
     }
 
-    /// Sends `frame`; a full transmit queue is retried for up to 10 ms.
+    /// Sends `frame` (with bitrate emulation: once the emulated bus has carried it); a
+    /// full transmit queue is retried for up to 10 ms.
     pub fn send(&mut self, frame: &CanFrame) -> Result<(), RoleError> {
+        if let Some(emulator) = &mut self.emulator {
+            let now = monotonic_ns();
+            let done = emulator.send_done_ns(frame, now);
+            self.emulated_wait_ns += done.saturating_sub(now);
+            wait_until_ns(done);
+        }
         let mut tries = 0u32;
         loop {
             match self.bus.send(frame) {
@@ -277,6 +286,9 @@ impl BusPort {
             };
             match got {
                 Ok(Some(frame)) => {
+                    if let Some(emulator) = &mut self.emulator {
+                        emulator.received(&frame, monotonic_ns());
+                    }
                     self.n_received += 1;
                     self.meter.add(&frame);
                     self.log_frame(&frame)?;
@@ -307,9 +319,7 @@ impl BusPort {
     /// Ends a bus cycle of `period_ns` for the load statistics.
     pub fn end_cycle(&mut self, period_ns: u64) {
         let load = self.meter.end_cycle(period_ns).load;
-        self.load.n_cycles += 1;
-        self.load.sum += load;
-        self.load.max = self.load.max.max(load);
+        self.load.record(load);
     }
 
     /// Flushes the log.
@@ -323,22 +333,45 @@ impl BusPort {
         Ok(())
     }
 
-    /// A one-line summary for the end of a run.
+    /// A one-line summary for the end of a run: frame counts, per-cycle bus load (mean,
+    /// p50, p99, max) and, with emulation, the time frames waited for the bus.
     pub fn summary(&self, bitrate_bps: u32) -> String {
-        let mean = if self.load.n_cycles > 0 {
-            self.load.sum / self.load.n_cycles as f64
+        let emulated = if self.emulator.is_some() {
+            format!(
+                ", emulated: frames waited {:.1} ms for the bus",
+                self.emulated_wait_ns as f64 * 1e-6
+            )
         } else {
-            0.0
+            String::new()
         };
         format!(
-            "{} frames sent, {} received, {} unsupported dropped; bus load at {} bit/s: mean {:.1} %, max {:.1} %",
+            "{} frames sent, {} received, {} unsupported dropped; bus load per cycle at {} bit/s: mean {:.1} %, p50 {:.1} %, p99 {:.1} %, max {:.1} %{emulated}",
             self.n_sent,
             self.n_received,
             self.n_unsupported,
             bitrate_bps,
-            mean * 100.0,
-            self.load.max * 100.0
+            self.load.mean() * 100.0,
+            self.load.quantile(0.5) * 100.0,
+            self.load.quantile(0.99) * 100.0,
+            self.load.max() * 100.0
         )
+    }
+}
+
+/// Waits until `deadline_ns` on the monotonic clock: sleeps while more than 200 µs are
+/// left, then spins (a frame time at 1 Mbit/s is ~50–130 µs, below sleep resolution).
+fn wait_until_ns(deadline_ns: u64) {
+    loop {
+        let now = monotonic_ns();
+        if now >= deadline_ns {
+            return;
+        }
+        let left_ns = deadline_ns - now;
+        if left_ns > 200_000 {
+            std::thread::sleep(Duration::from_nanos(left_ns - 100_000));
+        } else {
+            std::hint::spin_loop();
+        }
     }
 }
 
