@@ -1,7 +1,9 @@
 //! The drive-sim role: each simulated motor of a plant-server instance as a CANopen drive.
 //!
-//! Per SYNC: the latest Sample goes out as TPDOs (position, currents, statusword); once
-//! every node's voltage RPDO of that cycle has arrived, one Command with all of them is
+//! Per SYNC: the latest Sample goes out as TPDOs (position, velocity derived from the
+//! encoder, currents, statusword); once the voltage RPDOs that answer the cycle have
+//! arrived ([`CycleAnswer`]: a faulted node answers zero voltage instead), one Command
+//! with all of them and each node's target position as the reference of its axis is
 //! published into the plant's shared memory, answering the Sample the TPDOs carried, with
 //! the id and drive mask of the scenario's controller this bridge replaces.
 //!
