@@ -313,6 +313,8 @@ pub struct Master {
     config: MasterConfig,
     slots: [Option<Slot>; MAX_NODES],
     cycle: u64,
+    /// Which drives sent process data at this cycle's SYNC ([`Master::sends_tpdos`]).
+    tpdos_expected: [bool; MAX_NODES],
     sync_counter: u8,
     next_heartbeat_ns: Option<u64>,
     started: bool,
@@ -344,6 +346,7 @@ impl Master {
             config,
             slots,
             cycle: 0,
+            tpdos_expected: [false; MAX_NODES],
             sync_counter: 0,
             next_heartbeat_ns: None,
             started: false,
@@ -400,8 +403,9 @@ impl Master {
         })
     }
 
-    /// Whether every drive that sends process data ([`sends_tpdos`](Self::sends_tpdos))
-    /// delivered its TPDO1 and TPDO2 after this cycle's SYNC, and at least one did. Unlike
+    /// Whether every drive that sent process data at this cycle's SYNC and still does
+    /// ([`sends_tpdos`](Self::sends_tpdos)) delivered its TPDO1 and TPDO2 after the SYNC,
+    /// and at least one did (a drive NMT-started during the cycle answers the next). Unlike
     /// [`cycle_complete`](Self::cycle_complete) a cycle with a faulted or recovering
     /// drive counts: its measurement is there, its voltage is zero.
     pub fn cycle_measured(&self) -> bool {
@@ -412,7 +416,7 @@ impl Master {
                 && slot.measurement.current_cycle == self.cycle;
             if fresh {
                 n_measured += 1;
-            } else if self.sends_tpdos(idx) {
+            } else if self.tpdos_expected[idx] && self.sends_tpdos(idx) {
                 return false;
             }
         }
@@ -504,6 +508,9 @@ impl Master {
             self.next_heartbeat_ns = (period_ns > 0).then_some(now_ns);
         }
         self.cycle = self.cycle.wrapping_add(1);
+        for idx in 0..MAX_NODES {
+            self.tpdos_expected[idx] = self.sends_tpdos(idx);
+        }
         let counter = self.config.sync_counter_overflow.map(|overflow| {
             let overflow = overflow.clamp(2, MAX_SYNC_COUNTER);
             self.sync_counter = if self.sync_counter >= overflow {
@@ -655,6 +662,11 @@ impl Master {
             state
         });
         if state != NmtState::BootUp {
+            // An enabled drive that reports it left operational (stopped by someone else,
+            // or locally) gets no more PDOs through: it needs a recovery.
+            if slot.phase == NodePhase::OperationEnabled && state != NmtState::Operational {
+                self.fault(slot_idx, None);
+            }
             return;
         }
         self.events.push_overwrite(MasterEvent::BootUp { node });

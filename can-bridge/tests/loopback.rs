@@ -541,3 +541,50 @@ fn derived_velocity_reaches_the_master_in_tpdo2() {
     assert_eq!(m.velocity_counts_per_s, 10_000);
     assert_eq!(m.position_counts, 7_040);
 }
+
+#[test]
+fn drive_stopped_by_someone_else_is_faulted_by_its_heartbeat_and_rebooted_while_the_other_runs() {
+    use can_bridge::bus::EndpointId;
+    use can_bridge::frame::{NmtCommand, NmtTarget};
+
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let volts = [VoltageCommand {
+        ud_v: 0.0,
+        uq_v: 2.0,
+    }; 2];
+    rig.cycle(&volts);
+    let stop = Message::Nmt {
+        command: NmtCommand::Stop,
+        target: NmtTarget::Node(common::node(1)),
+    }
+    .encode();
+    // From a third party (endpoint 9): the master does not know of it.
+    rig.bus.send(EndpointId(9), stop, rig.now_ns);
+    let mut n_cycles = 0;
+    while rig.master.phase(0) == Some(NodePhase::OperationEnabled) && n_cycles < 200 {
+        rig.cycle(&volts);
+        n_cycles += 1;
+    }
+    // Its next heartbeat (50 ms period as configured by the master) says stopped.
+    assert!(n_cycles <= 52, "{n_cycles} cycles until the fault");
+    assert_eq!(rig.master.phase(0), Some(NodePhase::Faulted));
+    assert_eq!(rig.master.nmt_state(0), Some(NmtState::Stopped));
+    assert!(
+        !rig.master.reset_fault(0, rig.now_ns),
+        "stopped: needs a reboot"
+    );
+    // Node 2 carries the cycle meanwhile (until the heartbeat the roles wait for node 1's
+    // TPDOs, which the rig does not).
+    rig.cycle(&volts);
+    assert!(rig.master.cycle_measured() && !rig.master.cycle_complete());
+    rig.master.recover(0, rig.now_ns);
+    let mut n_boot = 0;
+    while rig.master.phase(0) != Some(NodePhase::OperationEnabled) && n_boot < 200 {
+        rig.cycle(&volts);
+        assert!(rig.master.cycle_measured());
+        n_boot += 1;
+    }
+    assert!(n_boot < 200, "node 1 did not come back");
+    assert_eq!(rig.drives[1].voltage_command().uq_v, 2.0);
+}

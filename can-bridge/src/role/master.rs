@@ -44,8 +44,11 @@ pub struct MasterSummary {
     pub n_incomplete: u64,
     /// Cycles whose Command did not arrive in time (realtime; the last voltages held).
     pub n_late_commands: u64,
-    /// Recoveries of faulted or lost drives (fault resets and reboots).
+    /// Recoveries of faulted or lost drives after the run started (fault resets and
+    /// reboots).
     pub n_recoveries: u64,
+    /// Boots restarted before the run started (a step that ran out of retries).
+    pub n_boot_restarts: u64,
     /// Cycles exchanged with at least one drive not operation enabled (its voltage zero,
     /// its measurement from its TPDOs).
     pub n_fault_cycles: u64,
@@ -154,12 +157,13 @@ pub fn run(
         .send(&last, bridge.services.sample_subscriber_count());
     bridge.port.finish()?;
     eprintln!(
-        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} frames dropped; {}",
+        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} boot restarts, {} frames dropped; {}",
         bridge.summary.n_exchanges,
         bridge.summary.n_fault_cycles,
         bridge.summary.n_incomplete,
         bridge.summary.n_late_commands,
         bridge.summary.n_recoveries,
+        bridge.summary.n_boot_restarts,
         bridge.summary.n_dropped,
         bridge.port.summary(bitrate_bps)
     );
@@ -208,6 +212,10 @@ impl Bridge<'_> {
             let running = self.summary.n_exchanges > 0;
             let complete = self.master.cycle_complete();
             self.reset_faults(monotonic_ns())?;
+            if running {
+                // Drives that left operational or went silent: reboot (rate-limited).
+                self.recover_failed(monotonic_ns())?;
+            }
             if complete || (running && self.master.cycle_measured()) {
                 if !complete {
                     self.summary.n_fault_cycles += 1;
@@ -235,7 +243,9 @@ impl Bridge<'_> {
                         self.port.send(frame)?;
                     }
                 }
-                self.recover_failed(monotonic_ns())?;
+                if !running {
+                    self.recover_failed(monotonic_ns())?;
+                }
             }
             self.port.end_cycle(period);
 
@@ -511,7 +521,7 @@ impl Bridge<'_> {
                 if running {
                     self.count_attempt(idx)?;
                 } else {
-                    self.summary.n_recoveries += 1;
+                    self.summary.n_boot_restarts += 1;
                 }
                 self.master.recover(idx, now);
                 eprintln!(

@@ -289,7 +289,13 @@ impl Finished {
 
     /// Checks shared by the lockstep cases: all cycles, no miss, no late or rejected
     /// command, no fault, both axes toward the step, every process exit 0.
-    fn check_lockstep_run(&self, n_cycles: u64) -> Result<Vec<f64>, Box<dyn std::error::Error>> {
+    /// `max_rms_m`: bound of the rms tracking error (a fault costs some cycles at zero
+    /// voltage).
+    fn check_lockstep_run(
+        &self,
+        n_cycles: u64,
+        max_rms_m: f64,
+    ) -> Result<Vec<f64>, Box<dyn std::error::Error>> {
         let report = self.report()?;
         let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
         self.check(field("cycles").as_u64() == Some(n_cycles), "cycles")?;
@@ -335,13 +341,44 @@ impl Finished {
                 && max_err
                     .iter()
                     .all(|e| *e > 0.5 * STEP_M && *e <= 1.05 * STEP_M)
-                && rms_err.iter().all(|e| *e > 0.0 && *e < 0.9 * STEP_M),
+                && rms_err.iter().all(|e| *e > 0.0 && *e < max_rms_m),
             &format!(
                 "tracking errors max {max_err:?} m, rms {rms_err:?} m: not carried or not small"
             ),
         )?;
         Ok(final_m)
     }
+}
+
+/// Sends `frame` on `bus` (a third socket on vcan0, opened before the loop started) once
+/// the run is 100 SYNCs past node 1's first voltage RPDO2; returns when (since the loop
+/// started), `None` if it never got there within 60 s.
+fn inject_mid_run(
+    mut bus: can_bridge::io::SocketCanBus,
+    run: &Loop,
+    frame: &can_bridge::frame::CanFrame,
+) -> Result<Option<Duration>, Box<dyn std::error::Error>> {
+    use can_bridge::bus::CanTransport;
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut n_syncs_in_run = None::<u64>;
+    while Instant::now() < give_up {
+        let Some(received) = bus.recv_timeout(Duration::from_millis(50))? else {
+            continue;
+        };
+        match (received.id(), n_syncs_in_run.as_mut()) {
+            (0x301, None) => n_syncs_in_run = Some(0),
+            (0x080, Some(n)) => {
+                *n += 1;
+                if *n == 100 {
+                    bus.send(frame)
+                        .map_err(|e| format!("send {frame:?}: {e}"))?;
+                    return Ok(Some(run.started.elapsed()));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(None)
 }
 
 fn as_refs(args: &[String]) -> Vec<&str> {
@@ -365,7 +402,7 @@ fn count_before(text: &str, suffix: &str) -> Option<u64> {
 pub fn closed_loop_over_can() -> CaseResult {
     // Both roles emulate the 1 Mbit/s bus timing on vcan.
     let run = Loop::start(SCENARIO, "canloop", &["--emulate-bitrate"])?.finish();
-    let final_m = run.check_lockstep_run(N_CYCLES)?;
+    let final_m = run.check_lockstep_run(N_CYCLES, 0.9 * STEP_M)?;
     let report = run.report()?;
     let log_text = std::fs::read_to_string(&run.log)?;
     let n_sync = log_text.lines().filter(|l| l.ends_with(" 080#")).count() as u64;
@@ -499,49 +536,26 @@ pub fn closed_loop_realtime_over_can() -> CaseResult {
 /// the run completes all 300 cycles with no plant fault and both axes toward the step,
 /// in bounded time.
 pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
-    use can_bridge::bus::CanTransport;
     use can_bridge::frame::{Message, NodeId, SdoRequest};
-    use can_bridge::io::SocketCanBus;
 
-    let mut bus = SocketCanBus::open("vcan0")?;
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
     let run = Loop::start(SCENARIO, "canfault", &[])?;
-    // Wait for the run (the first voltage RPDO2 of node 1), then 100 SYNCs.
-    let give_up = Instant::now() + Duration::from_secs(60);
-    let mut n_syncs_in_run = None::<u64>;
-    let mut injected_at = None;
-    while Instant::now() < give_up && injected_at.is_none() {
-        let Some(frame) = bus.recv_timeout(Duration::from_millis(50))? else {
-            continue;
-        };
-        match (frame.id(), n_syncs_in_run.as_mut()) {
-            (0x301, None) => n_syncs_in_run = Some(0),
-            (0x080, Some(n)) => {
-                *n += 1;
-                if *n == 100 {
-                    let request = Message::SdoRequest {
-                        node: NodeId::new(1)?,
-                        request: SdoRequest::Download {
-                            index: can_bridge::od::index::SIMULATED_FAULT,
-                            sub: 0,
-                            data: 0xFF01u32.to_le_bytes(),
-                            size: Some(2),
-                        },
-                    };
-                    bus.send(&request.encode())
-                        .map_err(|e| format!("send SDO: {e}"))?;
-                    injected_at = Some(run.started.elapsed());
-                }
-            }
-            _ => {}
-        }
-    }
-    drop(bus);
+    let request = Message::SdoRequest {
+        node: NodeId::new(1)?,
+        request: SdoRequest::Download {
+            index: can_bridge::od::index::SIMULATED_FAULT,
+            sub: 0,
+            data: 0xFF01u32.to_le_bytes(),
+            size: Some(2),
+        },
+    };
+    let injected_at = inject_mid_run(bus, &run, &request.encode())?;
     let run = run.finish();
     run.check(
         injected_at.is_some(),
         "the run did not reach 100 cycles: no fault injected",
     )?;
-    let final_m = run.check_lockstep_run(N_CYCLES)?;
+    let final_m = run.check_lockstep_run(N_CYCLES, STEP_M)?;
     let drive_sim = run.stderr_of("drive-sim");
     let master = run.stderr_of("master");
     let n_zero = count_before(drive_sim, "with zero voltage for faulted nodes").unwrap_or(0);
@@ -575,6 +589,53 @@ pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
         "drive fault mid-run over vcan0: injected at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
          {n_zero} zero-voltage commands, {n_fault_cycles} master cycles with a faulted drive, \
          {n_recoveries} recoveries, y = {final_m:?} m",
+        injected_at.unwrap_or_default().as_secs_f64(),
+        run.loop_time.as_secs_f64(),
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// A drive stopped by a third party in the middle of a lockstep run (NMT stop to node 1
+/// from another socket, once the run is 100 cycles in): its heartbeat tells the master,
+/// which reboots it (NMT reset communication, configuration, start, enable) while node 2
+/// carries the cycle and the drive-sim answers zero voltage for node 1; the run completes
+/// all 300 cycles with no plant fault.
+pub fn stopped_drive_is_rebooted_mid_run_over_can() -> CaseResult {
+    use can_bridge::frame::{Message, NmtCommand, NmtTarget, NodeId};
+
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, "canstop", &[])?;
+    let stop = Message::Nmt {
+        command: NmtCommand::Stop,
+        target: NmtTarget::Node(NodeId::new(1)?),
+    };
+    let injected_at = inject_mid_run(bus, &run, &stop.encode())?;
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        "the run did not reach 100 cycles: no NMT stop sent",
+    )?;
+    let final_m = run.check_lockstep_run(N_CYCLES, STEP_M)?;
+    let drive_sim = run.stderr_of("drive-sim");
+    let master = run.stderr_of("master");
+    let n_zero = count_before(drive_sim, "with zero voltage for faulted nodes").unwrap_or(0);
+    let n_recoveries = count_before(master, "recoveries").unwrap_or(0);
+    run.check(
+        master.contains("rebooting node 1") && n_recoveries >= 1 && n_zero >= 1,
+        &format!("no reboot of node 1: {n_recoveries} recoveries, {n_zero} zero-voltage commands"),
+    )?;
+    run.check(
+        drive_sim.contains("node 1 operation enabled again"),
+        "node 1 was not enabled again",
+    )?;
+    run.check(
+        run.loop_time < Duration::from_secs(90),
+        &format!("run took {:?}", run.loop_time),
+    )?;
+    println!(
+        "drive stopped mid-run over vcan0: NMT stop at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
+         {n_zero} zero-voltage commands, {n_recoveries} recoveries, y = {final_m:?} m",
         injected_at.unwrap_or_default().as_secs_f64(),
         run.loop_time.as_secs_f64(),
     );
