@@ -643,6 +643,55 @@ pub fn stopped_drive_is_rebooted_mid_run_over_can() -> CaseResult {
     Ok(())
 }
 
+/// When recovery is impossible the run ends promptly with a clear fault, never a stall
+/// until the lockstep timeout: every drive is NMT-stopped by a third party mid-run (NMT
+/// stop to all nodes), the drive-sim sees all its nodes stopped and exits with that
+/// error, and the plant ends the run at once with a fault naming the unanswered sample
+/// ("every command publisher ... has gone"), well before its 20 s lockstep timeout.
+pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseResult {
+    use can_bridge::frame::{Message, NmtCommand, NmtTarget};
+
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, "canallstop", &[])?;
+    let stop = Message::Nmt {
+        command: NmtCommand::Stop,
+        target: NmtTarget::All,
+    };
+    let injected_at = inject_mid_run(bus, &run, &stop.encode())?;
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        "the run did not reach 100 cycles: no NMT stop sent",
+    )?;
+    let injected_at = injected_at.unwrap_or_default();
+    let report: serde_json::Value = serde_json::from_str(&run.report_text)
+        .map_err(|e| format!("plant report is not JSON: {e}\n{}", run.transcript()))?;
+    let fault = report["fault"].as_str().unwrap_or_default().to_owned();
+    let cycles = report["cycles"].as_u64().unwrap_or(0);
+    run.check(
+        fault.contains("every command publisher") && (100..N_CYCLES).contains(&cycles),
+        &format!("plant fault {fault:?} after {cycles} cycles"),
+    )?;
+    let drive_sim_code = run.others.iter().find(|o| o.0 == "drive-sim").and_then(|o| o.1);
+    run.check(
+        drive_sim_code.is_some_and(|c| c != 0)
+            && run.stderr_of("drive-sim").contains("stopped every node"),
+        &format!("drive-sim exit {drive_sim_code:?} without the stop error"),
+    )?;
+    // Promptly: the plant checks for publishers every 100 ms; the lockstep timeout is 20 s.
+    let after_stop = run.loop_time.saturating_sub(injected_at);
+    run.check(
+        after_stop < Duration::from_secs(10),
+        &format!("run ended {after_stop:?} after the NMT stop"),
+    )?;
+    println!(
+        "all drives stopped mid-run over vcan0: plant ended {:.2} s after the NMT stop, after {cycles} cycles, fault {fault:?}",
+        after_stop.as_secs_f64()
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
 fn rand_tag() -> u32 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

@@ -58,6 +58,10 @@ const CASES: &[Case] = &[
         "stopped_drive_is_rebooted_mid_run_over_can",
         closed_loop::stopped_drive_is_rebooted_mid_run_over_can,
     ),
+    (
+        "all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can",
+        closed_loop::all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can,
+    ),
 ];
 
 fn main() -> std::process::ExitCode {
