@@ -305,13 +305,15 @@ impl Bridge<'_> {
 
     /// After the run started, every node NMT-stopped means the master gave up: the run
     /// cannot go on, and holding the plant would only stall it.
-    fn check_stopped(&self) -> Result<(), RoleError> {
+    fn check_stopped(&mut self) -> Result<(), RoleError> {
         if self.started
             && self
                 .nodes
                 .iter()
                 .all(|n| n.nmt_state() == crate::frame::NmtState::Stopped)
         {
+            // Heartbeats saying so at once, so the master ends too instead of waiting.
+            self.announce_end()?;
             return Err(RoleError::DriveFault(
                 "can-bridge drive-sim: the master stopped every node (NMT stop): \
                  a drive fault could not be recovered, the run ends"

@@ -672,7 +672,11 @@ pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseRe
         fault.contains("every command publisher") && (100..N_CYCLES).contains(&cycles),
         &format!("plant fault {fault:?} after {cycles} cycles"),
     )?;
-    let drive_sim_code = run.others.iter().find(|o| o.0 == "drive-sim").and_then(|o| o.1);
+    let drive_sim_code = run
+        .others
+        .iter()
+        .find(|o| o.0 == "drive-sim")
+        .and_then(|o| o.1);
     run.check(
         drive_sim_code.is_some_and(|c| c != 0)
             && run.stderr_of("drive-sim").contains("stopped every node"),
@@ -680,6 +684,19 @@ pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseRe
     )?;
     // Promptly: the plant checks for publishers every 100 ms; the lockstep timeout is 20 s.
     let after_stop = run.loop_time.saturating_sub(injected_at);
+    // The master ends as well (the drive-sim's stopped heartbeats), without its timeout.
+    let master_code = run
+        .others
+        .iter()
+        .find(|o| o.0 == "master")
+        .and_then(|o| o.1);
+    run.check(
+        master_code == Some(0)
+            && run
+                .stderr_of("master")
+                .contains("every drive reports NMT stopped"),
+        &format!("master exit {master_code:?}"),
+    )?;
     run.check(
         after_stop < Duration::from_secs(10),
         &format!("run ended {after_stop:?} after the NMT stop"),
