@@ -218,6 +218,7 @@ pub struct DriveNode {
     counters: DropCounters,
     n_syncs: u64,
     n_voltage_rpdos: u64,
+    n_target_rpdos: u64,
 }
 
 impl DriveNode {
@@ -247,6 +248,7 @@ impl DriveNode {
             counters: DropCounters::default(),
             n_syncs: 0,
             n_voltage_rpdos: 0,
+            n_target_rpdos: 0,
         };
         node.boot(now_ns);
         node
@@ -299,10 +301,21 @@ impl DriveNode {
         self.n_voltage_rpdos
     }
 
+    /// Target position RPDOs (RPDO4, 0x607A) accepted.
+    pub fn n_target_rpdos(&self) -> u64 {
+        self.n_target_rpdos
+    }
+
+    /// Target position 0x607A \[counts\]: the last one received (the master carries the
+    /// controller's reference in it; the direct voltage mode does not use it).
+    pub fn target_position_counts(&self) -> i32 {
+        self.od.get(index::TARGET_POSITION, 0).unwrap_or(0) as i32
+    }
+
     /// The voltage to apply: the last command, or zero unless NMT operational and
     /// operation enabled.
     pub fn voltage_command(&self) -> VoltageCommand {
-        if self.nmt == NmtState::Operational && self.power.output_enabled() {
+        if self.output_enabled() {
             VoltageCommand {
                 ud_v: Scaling::mv_to_volts(self.voltage_mv.0),
                 uq_v: Scaling::mv_to_volts(self.voltage_mv.1),
@@ -310,6 +323,12 @@ impl DriveNode {
         } else {
             VoltageCommand::default()
         }
+    }
+
+    /// Whether the drive applies its voltage command now (NMT operational and operation
+    /// enabled); otherwise [`voltage_command`](Self::voltage_command) is zero.
+    pub fn output_enabled(&self) -> bool {
+        self.nmt == NmtState::Operational && self.power.output_enabled()
     }
 
     /// Target torque 0x6071 [‰] (stored only: the direct voltage mode does not use it).
@@ -628,6 +647,13 @@ impl DriveNode {
                 self.od
                     .set(index::MODES_OF_OPERATION_DISPLAY, 0, i64::from(mode));
             }
+            RxPdo::TargetPosition {
+                target_position_counts,
+            } => {
+                self.od
+                    .set(index::TARGET_POSITION, 0, i64::from(target_position_counts));
+                self.n_target_rpdos = self.n_target_rpdos.wrapping_add(1);
+            }
         }
         Ok(())
     }
@@ -695,6 +721,12 @@ impl DriveNode {
             (index::VOLTAGE_COMMAND, 1) => self.voltage_mv.0 = value as i32,
             (index::VOLTAGE_COMMAND, 2) => self.voltage_mv.1 = value as i32,
             (index::TARGET_TORQUE, 0) => self.target_torque_permille = value as i16,
+            (index::SIMULATED_FAULT, 0) => {
+                self.od.set(index::SIMULATED_FAULT, 0, 0);
+                if value != 0 {
+                    self.raise_external_fault(value as u16, now_ns);
+                }
+            }
             (index::QUICK_STOP_OPTION, 0) => {
                 if let Some(option) = QuickStopOption::from_code(value as i16) {
                     self.power.set_quick_stop_option(option);

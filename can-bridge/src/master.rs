@@ -271,8 +271,13 @@ struct Slot {
     last_heartbeat_ns: Option<u64>,
     controlword: u16,
     command_mv: (i32, i32),
+    /// Target position for RPDO4 \[counts\]; `None`: not sent.
+    target_counts: Option<i32>,
     measurement: NodeMeasurement,
     last_raw_position: Option<i32>,
+    /// NMT state as last seen (heartbeat, PDOs, NMT start sent, EMCY of a
+    /// communication fault); `None` after a reset until the next heartbeat.
+    nmt: Option<NmtState>,
 }
 
 /// The SDO writes of the configuration phase: (index, sub, value, size).
@@ -308,6 +313,8 @@ pub struct Master {
     config: MasterConfig,
     slots: [Option<Slot>; MAX_NODES],
     cycle: u64,
+    /// Which drives sent process data at this cycle's SYNC ([`Master::sends_tpdos`]).
+    tpdos_expected: [bool; MAX_NODES],
     sync_counter: u8,
     next_heartbeat_ns: Option<u64>,
     started: bool,
@@ -329,14 +336,17 @@ impl Master {
                 last_heartbeat_ns: None,
                 controlword: 0,
                 command_mv: (0, 0),
+                target_counts: None,
                 measurement: NodeMeasurement::default(),
                 last_raw_position: None,
+                nmt: None,
             });
         }
         Self {
             config,
             slots,
             cycle: 0,
+            tpdos_expected: [false; MAX_NODES],
             sync_counter: 0,
             next_heartbeat_ns: None,
             started: false,
@@ -376,6 +386,43 @@ impl Master {
         self.slot(drive_idx).map(|s| &s.measurement)
     }
 
+    /// NMT state of drive `drive_idx` as last seen on the bus, `None` if unknown.
+    pub fn nmt_state(&self, drive_idx: usize) -> Option<NmtState> {
+        self.slot(drive_idx).and_then(|s| s.nmt)
+    }
+
+    /// Whether drive `drive_idx` sends process data at each SYNC: NMT operational and
+    /// started (enabling, enabled, or faulted while still operational).
+    pub fn sends_tpdos(&self, drive_idx: usize) -> bool {
+        self.slot(drive_idx).is_some_and(|s| {
+            s.nmt == Some(NmtState::Operational)
+                && matches!(
+                    s.phase,
+                    NodePhase::Enabling | NodePhase::OperationEnabled | NodePhase::Faulted
+                )
+        })
+    }
+
+    /// Whether every drive that sent process data at this cycle's SYNC and still does
+    /// ([`sends_tpdos`](Self::sends_tpdos)) delivered its TPDO1 and TPDO2 after the SYNC,
+    /// and at least one did (a drive NMT-started during the cycle answers the next). Unlike
+    /// [`cycle_complete`](Self::cycle_complete) a cycle with a faulted or recovering
+    /// drive counts: its measurement is there, its voltage is zero.
+    pub fn cycle_measured(&self) -> bool {
+        let mut n_measured = 0;
+        for (idx, slot) in self.slots.iter().enumerate() {
+            let Some(slot) = slot else { continue };
+            let fresh = slot.measurement.status_cycle == self.cycle
+                && slot.measurement.current_cycle == self.cycle;
+            if fresh {
+                n_measured += 1;
+            } else if self.tpdos_expected[idx] && self.sends_tpdos(idx) {
+                return false;
+            }
+        }
+        self.cycle > 0 && n_measured > 0
+    }
+
     /// Whether every drive is operation enabled.
     pub fn all_enabled(&self) -> bool {
         self.slots
@@ -407,6 +454,16 @@ impl Master {
         }
     }
 
+    /// Sets the target position 0x607A of drive `drive_idx` (the controller's reference
+    /// for its axis), sent as RPDO4 before the voltage by the next
+    /// [`send_commands`](Self::send_commands); NaN sends none.
+    pub fn set_target_position(&mut self, drive_idx: usize, position_m: f64) {
+        let scaling = self.config.scaling;
+        if let Some(slot) = self.slot_mut(drive_idx) {
+            slot.target_counts = scaling.metres_to_bus(position_m);
+        }
+    }
+
     /// Restarts the boot of drive `drive_idx` (NMT reset communication, configuration,
     /// NMT start, fault reset, enable).
     pub fn recover(&mut self, drive_idx: usize, now_ns: u64) {
@@ -417,7 +474,26 @@ impl Master {
         enter(slot, NodePhase::WaitBootUp, now_ns);
         slot.retries = 0;
         slot.last_heartbeat_ns = None;
+        slot.nmt = None;
         self.tx.push(nmt(NmtCommand::ResetCommunication, node));
+    }
+
+    /// Recovers a [`NodePhase::Faulted`] drive that is still NMT operational without a
+    /// reboot: back to enabling, where the next statusword gets a fault reset (rising
+    /// bit 7) or the controlwords that lead to operation enabled. Its TPDOs keep coming,
+    /// so the cycle goes on meanwhile. Returns `false` (and does nothing) if the drive is
+    /// not faulted or not operational; use [`recover`](Self::recover) then.
+    pub fn reset_fault(&mut self, drive_idx: usize, now_ns: u64) -> bool {
+        let Some(slot) = self.slot_mut(drive_idx) else {
+            return false;
+        };
+        if slot.phase != NodePhase::Faulted || slot.nmt != Some(NmtState::Operational) {
+            return false;
+        }
+        enter(slot, NodePhase::Enabling, now_ns);
+        // Without the reset bit, so the fault reset is a rising edge.
+        slot.controlword = 0;
+        true
     }
 
     /// Starts a cycle at `now_ns`: SYNC, then heartbeat, boot steps and timeouts.
@@ -432,6 +508,9 @@ impl Master {
             self.next_heartbeat_ns = (period_ns > 0).then_some(now_ns);
         }
         self.cycle = self.cycle.wrapping_add(1);
+        for idx in 0..MAX_NODES {
+            self.tpdos_expected[idx] = self.sends_tpdos(idx);
+        }
         let counter = self.config.sync_counter_overflow.map(|overflow| {
             let overflow = overflow.clamp(2, MAX_SYNC_COUNTER);
             self.sync_counter = if self.sync_counter >= overflow {
@@ -467,10 +546,20 @@ impl Master {
         }
     }
 
-    /// Sends this cycle's voltage RPDOs (drives in operation enabled only).
+    /// Sends this cycle's RPDOs to the drives in operation enabled: the target position
+    /// (RPDO4, if set) first, so it is there when the voltage (RPDO2) completes the cycle.
     pub fn send_commands(&mut self, out: &mut impl FnMut(CanFrame)) {
         for slot in self.slots.iter().flatten() {
             if slot.phase == NodePhase::OperationEnabled {
+                if let Some(target_position_counts) = slot.target_counts {
+                    out(Message::Rpdo {
+                        node: slot.node,
+                        pdo: RxPdo::TargetPosition {
+                            target_position_counts,
+                        },
+                    }
+                    .encode());
+                }
                 out(Message::Rpdo {
                     node: slot.node,
                     pdo: RxPdo::Voltage {
@@ -513,6 +602,12 @@ impl Master {
                     self.events
                         .push_overwrite(MasterEvent::Emergency { node, emcy });
                     if emcy.error_code != 0 {
+                        // A communication fault takes the drive to pre-operational.
+                        if emcy.error_register & crate::drive::error_register::COMMUNICATION != 0 {
+                            if let Some(slot) = self.slots[slot_idx].as_mut() {
+                                slot.nmt = Some(NmtState::PreOperational);
+                            }
+                        }
                         self.fault(slot_idx, None);
                     }
                 }
@@ -561,7 +656,17 @@ impl Master {
             return;
         };
         slot.last_heartbeat_ns = Some(now_ns);
+        slot.nmt = Some(if state == NmtState::BootUp {
+            NmtState::PreOperational
+        } else {
+            state
+        });
         if state != NmtState::BootUp {
+            // An enabled drive that reports it left operational (stopped by someone else,
+            // or locally) gets no more PDOs through: it needs a recovery.
+            if slot.phase == NodePhase::OperationEnabled && state != NmtState::Operational {
+                self.fault(slot_idx, None);
+            }
             return;
         }
         self.events.push_overwrite(MasterEvent::BootUp { node });
@@ -604,6 +709,7 @@ impl Master {
                     // reset (if needed) is a rising edge.
                     slot.controlword = 0;
                     slot.last_heartbeat_ns = Some(now_ns);
+                    slot.nmt = Some(NmtState::Operational);
                     self.tx.push(nmt(NmtCommand::Start, node));
                     self.events.push_overwrite(MasterEvent::Started { node });
                 }
@@ -630,6 +736,8 @@ impl Master {
         let Some(slot) = self.slots[slot_idx].as_mut() else {
             return;
         };
+        // PDOs are only sent in NMT operational.
+        slot.nmt = Some(NmtState::Operational);
         match pdo {
             TxPdo::StatusPosition {
                 statusword,
@@ -764,6 +872,7 @@ fn enter(slot: &mut Slot, phase: NodePhase, now_ns: u64) {
     slot.retries = 0;
     if phase != NodePhase::OperationEnabled {
         slot.command_mv = (0, 0);
+        slot.target_counts = None;
     }
 }
 

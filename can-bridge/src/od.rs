@@ -37,6 +37,9 @@ pub mod index {
     pub const VOLTAGE_COMMAND: u16 = 0x2000;
     /// Current actual (sub 1 d, sub 2 q) [‰ of rated current], manufacturer-specific.
     pub const CURRENT_ACTUAL_DQ: u16 = 0x2001;
+    /// Simulated fault, manufacturer-specific: writing a non-zero EMCY code raises an
+    /// external fault with that code (fault injection for tests); reads 0.
+    pub const SIMULATED_FAULT: u16 = 0x2002;
     /// Position encoder resolution [counts/m], manufacturer-specific.
     pub const COUNTS_PER_METRE: u16 = 0x2010;
     /// Error code (CiA 402).
@@ -55,6 +58,9 @@ pub mod index {
     pub const POSITION_ACTUAL: u16 = 0x6064;
     /// Velocity actual value [counts/s].
     pub const VELOCITY_ACTUAL: u16 = 0x606C;
+    /// Target position \[counts\] (carries the controller's reference; the direct
+    /// voltage mode does not use it).
+    pub const TARGET_POSITION: u16 = 0x607A;
     /// Target torque [‰ of rated torque].
     pub const TARGET_TORQUE: u16 = 0x6071;
     /// Motor rated current \[mA\].
@@ -74,7 +80,7 @@ pub const RPDO_MAPPING: [&[u32]; 4] = [
     &[0x6040_0010],
     &[0x2000_0120, 0x2000_0220],
     &[0x6071_0010, 0x6060_0008],
-    &[],
+    &[0x607A_0020],
 ];
 /// Fixed TPDO1..4 mapping entries (0x1A00..0x1A03).
 pub const TPDO_MAPPING: [&[u32]; 4] = [
@@ -83,7 +89,7 @@ pub const TPDO_MAPPING: [&[u32]; 4] = [
     &[0x6061_0008, 0x603F_0010],
     &[],
 ];
-/// RPDO transmission types: 255, applied on reception (RPDO4 unused).
+/// RPDO transmission types: 255, applied on reception.
 pub const RPDO_TRANSMISSION_TYPE: [u8; 4] = [255, 255, 255, 255];
 /// TPDO transmission types: 1 = every SYNC; 0 = at a SYNC when the content changed.
 pub const TPDO_TRANSMISSION_TYPE: [u8; 4] = [1, 1, 0, 1];
@@ -290,6 +296,7 @@ const OBJECT_NAMES: &[(u16, &str)] = &[
     (0x1A03, "TPDO4 mapping parameter"),
     (0x2000, "Direct voltage command"),
     (0x2001, "Current actual dq"),
+    (0x2002, "Simulated fault"),
     (0x2010, "Position encoder resolution"),
     (0x603F, "Error code"),
     (0x6040, "Controlword"),
@@ -299,6 +306,7 @@ const OBJECT_NAMES: &[(u16, &str)] = &[
     (0x6061, "Modes of operation display"),
     (0x6064, "Position actual value"),
     (0x606C, "Velocity actual value"),
+    (0x607A, "Target position"),
     (0x6071, "Target torque"),
     (0x6075, "Motor rated current"),
     (0x6076, "Motor rated torque"),
@@ -489,6 +497,7 @@ impl ObjectDictionary {
         b.ro(0x2001, 0, "Highest sub-index supported", U8, 2);
         b.add_mapped(0x2001, 1, "Current actual d [permille]", I16, Ro, 0);
         b.add_mapped(0x2001, 2, "Current actual q [permille]", I16, Ro, 0);
+        b.add(0x2002, 0, "Simulated fault (EMCY code)", U16, Rw, 0);
         b.ro(
             0x2010,
             0,
@@ -527,6 +536,7 @@ impl ObjectDictionary {
         );
         b.add_mapped(0x6064, 0, "Position actual value", I32, Ro, 0);
         b.add_mapped(0x606C, 0, "Velocity actual value", I32, Ro, 0);
+        b.add_mapped(0x607A, 0, "Target position", I32, Rw, 0);
         let max_torque = i64::from(params.max_torque_permille.max(0));
         let entry = b.add_mapped(0x6071, 0, "Target torque", I16, Rw, 0);
         entry.min = -max_torque;
@@ -886,7 +896,8 @@ mod tests {
         let mut od = od();
         assert_eq!(od.get(0x1400, 1), Some(0x204));
         assert_eq!(od.get(0x1800, 1), Some(0x4000_0184));
-        assert_eq!(od.get(0x1403, 1), Some(0x8000_0504));
+        assert_eq!(od.get(0x1403, 1), Some(0x504));
+        assert_eq!(od.get(0x1803, 1), Some(0xC000_0484));
         od.write(0x1017, 0, &[1, 0, 0, 0], Some(2)).unwrap();
         od.write(0x6040, 0, &[6, 0, 0, 0], Some(2)).unwrap();
         od.reset_communication();

@@ -250,7 +250,7 @@ fn malformed_frame_flood_is_counted_and_dropped_while_the_cycle_goes_on() {
         CanFrame::new(0x301, &[1, 2, 3]).unwrap(), // RPDO2, wrong DLC
         CanFrame::new(0x123, &[0; 8]).unwrap(),    // unknown COB-ID
         CanFrame::new(0x301, &i32::MAX.to_le_bytes().repeat(2)).unwrap(), // > 300 V
-        CanFrame::new(0x501, &[0; 8]).unwrap(),    // RPDO4, not mapped
+        CanFrame::new(0x481, &[0; 8]).unwrap(),    // TPDO4, not mapped
         CanFrame::new(0x000, &[0x99, 1]).unwrap(), // bad NMT command
     ];
     for _ in 0..100 {
@@ -363,4 +363,228 @@ fn nmt_stop_quick_stops_an_enabled_drive_and_silences_its_pdos() {
     assert_eq!(rig.drives[0].n_syncs(), before);
     // RPDOs are refused in stopped and counted.
     assert!(rig.drives[0].counters().get(DropReason::WrongNmtState) >= 1);
+}
+
+fn simulated_fault_sdo(node: u8, error_code: u16) -> CanFrame {
+    Message::SdoRequest {
+        node: common::node(node),
+        request: can_bridge::frame::SdoRequest::Download {
+            index: can_bridge::od::index::SIMULATED_FAULT,
+            sub: 0,
+            data: u32::from(error_code).to_le_bytes(),
+            size: Some(2),
+        },
+    }
+    .encode()
+}
+
+#[test]
+fn drive_fault_mid_run_is_answered_with_zero_voltage_and_fault_reset_recovers_it() {
+    use can_bridge::bus::EndpointId;
+    use can_bridge::role::drive_sim::CycleAnswer;
+
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let volts = [VoltageCommand {
+        ud_v: 1.0,
+        uq_v: 5.0,
+    }; 2];
+    // Boot: before the run started every node's RPDO is awaited, enabled or not.
+    assert!(CycleAnswer::at_sync(&rig.drives, false).needs_rpdo(0));
+    for _ in 0..5 {
+        let answer = CycleAnswer::at_sync(&rig.drives, true);
+        rig.cycle(&volts);
+        assert!(rig.master.cycle_complete() && answer.complete(&rig.drives));
+    }
+    assert_eq!(rig.drives[0].voltage_command().uq_v, 5.0);
+
+    // Without the master's RPDOs the cycle stays open: the plant is not answered early.
+    rig.send_commands = false;
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert!(!answer.complete(&rig.drives));
+    rig.send_commands = true;
+
+    // Node 1 faults (SDO to 0x2002) just before a SYNC it was expected to answer.
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    assert!(answer.needs_rpdo(0) && answer.needs_rpdo(1));
+    let fault_ns = rig.now_ns;
+    rig.bus
+        .send(EndpointId(0), simulated_fault_sdo(1, 0xFF01), rig.now_ns);
+    rig.cycle(&volts);
+    assert_eq!(rig.drives[0].power_state(), PowerState::FaultReactionActive);
+    assert_eq!(emcy_codes_after(&rig, fault_ns), [(fault_ns, 1, 0xFF01)]);
+    assert_eq!(
+        rig.drives[0]
+            .od()
+            .get(can_bridge::od::index::SIMULATED_FAULT, 0),
+        Some(0)
+    );
+    assert_eq!(rig.drives[0].voltage_command(), VoltageCommand::default());
+    assert_eq!(rig.drives[1].voltage_command().uq_v, 5.0);
+    // The master got no RPDO2 out to node 1, yet the cycle is answered (zero for it).
+    assert!(answer.complete(&rig.drives) && answer.faulted(&rig.drives[0]));
+    assert_eq!(rig.master.phase(0), Some(NodePhase::Faulted));
+    assert!(!rig.master.cycle_complete());
+    // Its TPDOs go on (still NMT operational), so the master's cycle has data.
+    assert!(rig.master.cycle_measured());
+    assert_eq!(rig.master.nmt_state(0), Some(NmtState::Operational));
+
+    // Fault reset without a reboot; the other drive keeps its voltage throughout.
+    assert!(
+        !rig.master.reset_fault(1, rig.now_ns),
+        "node 2 is not faulted"
+    );
+    assert!(rig.master.reset_fault(0, rig.now_ns));
+    let mut n_cycles = 0;
+    while rig.master.phase(0) != Some(NodePhase::OperationEnabled) && n_cycles < 100 {
+        let answer = CycleAnswer::at_sync(&rig.drives, true);
+        // Node 1's RPDO is awaited again only once it is enabled (the master then sees
+        // that in this cycle's TPDO1 and sends it one).
+        assert_eq!(answer.needs_rpdo(0), rig.drives[0].output_enabled());
+        assert!(answer.needs_rpdo(1));
+        rig.cycle(&volts);
+        assert!(answer.complete(&rig.drives));
+        assert!(rig.master.cycle_measured());
+        assert_eq!(rig.drives[1].voltage_command().uq_v, 5.0);
+        n_cycles += 1;
+    }
+    // Stop hold 10 ms at a 1 ms cycle, then fault reset, shutdown, switch on, enable.
+    assert!((10..30).contains(&n_cycles), "{n_cycles} cycles to recover");
+    assert_eq!(
+        rig.drives[0].od().get(can_bridge::od::index::ERROR_CODE, 0),
+        Some(0)
+    );
+    rig.cycle(&volts);
+    assert!(rig.master.cycle_complete());
+    assert_eq!(rig.drives[0].voltage_command().uq_v, 5.0);
+
+    // Both drives faulted: the cycle is answered at its SYNC, all zero.
+    rig.bus
+        .send(EndpointId(0), simulated_fault_sdo(1, 0xFF02), rig.now_ns);
+    rig.bus
+        .send(EndpointId(0), simulated_fault_sdo(2, 0xFF02), rig.now_ns);
+    rig.cycle(&volts);
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    assert!(!answer.needs_rpdo(0) && !answer.needs_rpdo(1));
+    assert!(answer.complete(&rig.drives));
+    assert!(rig.master.cycle_measured());
+}
+
+#[test]
+fn reference_travels_as_target_position_0x607a_before_the_voltage_each_cycle() {
+    use can_bridge::role::drive_sim::CycleAnswer;
+
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let volts = [VoltageCommand::default(); 2];
+    // No reference set: no RPDO4, the drive-sim knows no reference.
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert_eq!(answer.target_counts(0, &rig.drives[0]), None);
+
+    // 1.23456 mm at 10^7 counts/m; a negative one on drive 2.
+    rig.master.set_target_position(0, 0.001_234_56);
+    rig.master.set_target_position(1, -0.25);
+    let since = rig.now_ns;
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert_eq!(answer.target_counts(0, &rig.drives[0]), Some(12_346));
+    assert_eq!(answer.target_counts(1, &rig.drives[1]), Some(-2_500_000));
+    assert_eq!(
+        rig.drives[0]
+            .od()
+            .get(can_bridge::od::index::TARGET_POSITION, 0),
+        Some(12_346)
+    );
+    // On the wire: RPDO4 0x501 (DLC 4) right before RPDO2 0x301 of the same node.
+    let ids: Vec<u16> = rig
+        .trace
+        .iter()
+        .filter(|(t, _)| *t >= since)
+        .map(|(_, f)| f.id())
+        .filter(|id| (0x300..0x600).contains(id))
+        .collect();
+    assert_eq!(ids, [0x501, 0x301, 0x502, 0x302]);
+
+    // NaN (an axis without reference) sends none.
+    rig.master.set_target_position(0, f64::NAN);
+    let answer = CycleAnswer::at_sync(&rig.drives, true);
+    rig.cycle(&volts);
+    assert_eq!(answer.target_counts(0, &rig.drives[0]), None);
+    assert_eq!(answer.target_counts(1, &rig.drives[1]), Some(-2_500_000));
+}
+
+#[test]
+fn derived_velocity_reaches_the_master_in_tpdo2() {
+    use can_bridge::role::drive_sim::EncoderVelocity;
+
+    let mut rig = Rig::new(&[1], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let mut velocity = EncoderVelocity::default();
+    let volts = [VoltageCommand::default()];
+    // 1 mm/s at 10^7 counts/m: 10 counts per 1 ms sample.
+    for seq in 0..5u64 {
+        let counts = 7_000 + 10 * seq as i64;
+        let v = velocity.update(seq, seq * 1_000_000, counts);
+        rig.set_measurement(
+            0,
+            DriveMeasurement {
+                position_counts: counts,
+                velocity_counts_per_s: v,
+                ..DriveMeasurement::default()
+            },
+        );
+        rig.cycle(&volts);
+    }
+    let m = rig.master.measurement(0).unwrap();
+    assert_eq!(m.velocity_counts_per_s, 10_000);
+    assert_eq!(m.position_counts, 7_040);
+}
+
+#[test]
+fn drive_stopped_by_someone_else_is_faulted_by_its_heartbeat_and_rebooted_while_the_other_runs() {
+    use can_bridge::bus::EndpointId;
+    use can_bridge::frame::{NmtCommand, NmtTarget};
+
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    assert!(rig.boot(200) < 200, "boot");
+    let volts = [VoltageCommand {
+        ud_v: 0.0,
+        uq_v: 2.0,
+    }; 2];
+    rig.cycle(&volts);
+    let stop = Message::Nmt {
+        command: NmtCommand::Stop,
+        target: NmtTarget::Node(common::node(1)),
+    }
+    .encode();
+    // From a third party (endpoint 9): the master does not know of it.
+    rig.bus.send(EndpointId(9), stop, rig.now_ns);
+    let mut n_cycles = 0;
+    while rig.master.phase(0) == Some(NodePhase::OperationEnabled) && n_cycles < 200 {
+        rig.cycle(&volts);
+        n_cycles += 1;
+    }
+    // Its next heartbeat (50 ms period as configured by the master) says stopped.
+    assert!(n_cycles <= 52, "{n_cycles} cycles until the fault");
+    assert_eq!(rig.master.phase(0), Some(NodePhase::Faulted));
+    assert_eq!(rig.master.nmt_state(0), Some(NmtState::Stopped));
+    assert!(
+        !rig.master.reset_fault(0, rig.now_ns),
+        "stopped: needs a reboot"
+    );
+    // Node 2 carries the cycle meanwhile (until the heartbeat the roles wait for node 1's
+    // TPDOs, which the rig does not).
+    rig.cycle(&volts);
+    assert!(rig.master.cycle_measured() && !rig.master.cycle_complete());
+    rig.master.recover(0, rig.now_ns);
+    let mut n_boot = 0;
+    while rig.master.phase(0) != Some(NodePhase::OperationEnabled) && n_boot < 200 {
+        rig.cycle(&volts);
+        assert!(rig.master.cycle_measured());
+        n_boot += 1;
+    }
+    assert!(n_boot < 200, "node 1 did not come back");
+    assert_eq!(rig.drives[1].voltage_command().uq_v, 2.0);
 }

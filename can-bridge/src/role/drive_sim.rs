@@ -1,7 +1,9 @@
 //! The drive-sim role: each simulated motor of a plant-server instance as a CANopen drive.
 //!
-//! Per SYNC: the latest Sample goes out as TPDOs (position, currents, statusword); once
-//! every node's voltage RPDO of that cycle has arrived, one Command with all of them is
+//! Per SYNC: the latest Sample goes out as TPDOs (position, velocity derived from the
+//! encoder, currents, statusword); once the voltage RPDOs that answer the cycle have
+//! arrived ([`CycleAnswer`]: a faulted node answers zero voltage instead), one Command
+//! with all of them and each node's target position as the reference of its axis is
 //! published into the plant's shared memory, answering the Sample the TPDOs carried, with
 //! the id and drive mask of the scenario's controller this bridge replaces.
 //!
@@ -22,10 +24,14 @@ use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
 use super::{BusPlan, BusPort, RoleError};
 use crate::drive::{DriveConfig, DriveMeasurement, DriveNode};
 use crate::frame::{cob, CanFrame};
+use crate::master::MAX_NODES;
 
 /// What a drive-sim run did.
 #[derive(Debug, Clone, Default)]
 pub struct DriveSimSummary {
+    /// Commands in which at least one node answered zero voltage because it was not
+    /// operation enabled at the SYNC (fault reaction, recovery) after the run started.
+    pub n_fault_commands: u64,
     /// SYNCs handed to the nodes.
     pub n_syncs: u64,
     /// Commands published.
@@ -49,10 +55,121 @@ struct Bridge<'a> {
     answered_seq: Option<u64>,
     /// A SYNC waiting for a fresh Sample, with its arrival time.
     held_sync: Option<(CanFrame, u64)>,
-    /// State of the present bus cycle: the Sample its TPDOs carried and each node's RPDO
-    /// count at its SYNC; `None` once answered.
-    cycle: Option<(Sample, u64, [u64; MAX_DRIVES])>,
+    /// The present bus cycle; `None` once answered.
+    cycle: Option<BusCycle>,
+    /// Whether a Command was published: from then on a node that is not operation
+    /// enabled at a SYNC answers zero voltage instead of holding the plant.
+    started: bool,
+    /// Nodes answering zero voltage for a fault (for one log line per episode).
+    faulted: [bool; MAX_DRIVES],
+    /// Velocity of each node's axis from successive Samples.
+    velocity: [EncoderVelocity; MAX_NODES],
     summary: DriveSimSummary,
+}
+
+/// Velocity actual 0x606C of one drive, derived as a drive does from its encoder: the
+/// change in encoder counts between successive Samples over the change in their
+/// `sim_time_ns`, in counts/s. The first Sample gives 0; a repeated Sample (a SYNC with no
+/// new plant cycle) keeps the last value; a skipped one is spanned by its real time step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EncoderVelocity {
+    /// (seq, sim_time_ns, counts) of the last Sample.
+    last: Option<(u64, u64, i64)>,
+    velocity_counts_per_s: f64,
+}
+
+impl EncoderVelocity {
+    /// Takes one Sample's encoder reading; returns the velocity \[counts/s\].
+    pub fn update(&mut self, seq: u64, sim_time_ns: u64, counts: i64) -> f64 {
+        match self.last {
+            Some((last_seq, _, _)) if last_seq == seq => return self.velocity_counts_per_s,
+            Some((_, last_ns, last_counts)) if sim_time_ns > last_ns => {
+                let delta_counts = counts.wrapping_sub(last_counts) as f64;
+                self.velocity_counts_per_s = delta_counts * 1e9 / (sim_time_ns - last_ns) as f64;
+            }
+            // First Sample, or time did not advance (a new run): no velocity yet.
+            _ => self.velocity_counts_per_s = 0.0,
+        }
+        self.last = Some((seq, sim_time_ns, counts));
+        self.velocity_counts_per_s
+    }
+
+    /// The last velocity \[counts/s\].
+    pub fn counts_per_s(&self) -> f64 {
+        self.velocity_counts_per_s
+    }
+}
+
+/// One bus cycle as the drive-sim sees it.
+#[derive(Debug, Clone, Copy)]
+struct BusCycle {
+    /// The Sample its TPDOs carried.
+    sample: Sample,
+    /// When its SYNC arrived \[ns\].
+    sync_ns: u64,
+    /// Which RPDOs answer it.
+    answer: CycleAnswer,
+}
+
+/// The drive-sim's rule for when a bus cycle is answered, i.e. when its Command goes to
+/// the plant: once every voltage RPDO that answers the cycle arrived.
+///
+/// Before the run started (no Command published yet: boot) that is every node's, so the
+/// plant waits at its first Sample until all drives are enabled. From then on it is the
+/// RPDO of each node that was operation enabled at the SYNC and still is: a node in fault
+/// reaction, fault or recovery gets no voltages from the master, and the Command carries
+/// zero voltage for it (the fault reaction) instead of stalling the plant. With every
+/// node faulted the cycle is answered at its SYNC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CycleAnswer {
+    started: bool,
+    rpdos: [u64; MAX_NODES],
+    targets: [u64; MAX_NODES],
+    needs_rpdo: [bool; MAX_NODES],
+}
+
+impl CycleAnswer {
+    /// The cycle whose SYNC `nodes` (at most [`MAX_NODES`]) just received; `started`:
+    /// whether a Command was published before.
+    pub fn at_sync(nodes: &[DriveNode], started: bool) -> Self {
+        let mut answer = Self {
+            started,
+            rpdos: [0; MAX_NODES],
+            targets: [0; MAX_NODES],
+            needs_rpdo: [false; MAX_NODES],
+        };
+        for (idx, node) in nodes.iter().enumerate().take(MAX_NODES) {
+            answer.rpdos[idx] = node.n_voltage_rpdos();
+            answer.targets[idx] = node.n_target_rpdos();
+            answer.needs_rpdo[idx] = !started || node.output_enabled();
+        }
+        answer
+    }
+
+    /// Whether node `node_idx`'s voltage RPDO answers the cycle (as of the SYNC).
+    pub fn needs_rpdo(&self, node_idx: usize) -> bool {
+        self.needs_rpdo.get(node_idx).copied().unwrap_or(false)
+    }
+
+    /// Whether `node` is answered with zero voltage because of a fault (the run started
+    /// and it does not apply voltage).
+    pub fn faulted(&self, node: &DriveNode) -> bool {
+        self.started && !node.output_enabled()
+    }
+
+    /// The target position 0x607A `node` (index `node_idx`) received in this cycle
+    /// \[counts\]; `None` if none came (the reference is not known then).
+    pub fn target_counts(&self, node_idx: usize, node: &DriveNode) -> Option<i32> {
+        let at_sync = self.targets.get(node_idx).copied()?;
+        (node.n_target_rpdos() > at_sync).then(|| node.target_position_counts())
+    }
+
+    /// Whether the cycle can be answered now.
+    pub fn complete(&self, nodes: &[DriveNode]) -> bool {
+        nodes.iter().enumerate().take(MAX_NODES).all(|(idx, node)| {
+            !self.needs_rpdo[idx] || node.n_voltage_rpdos() > self.rpdos[idx] || self.faulted(node)
+        })
+    }
 }
 
 /// Runs the drive-sim until the plant's end-of-run Sample or `stop`.
@@ -68,7 +185,13 @@ pub fn run(
     let services = HilServices::<ipc::Service>::open(&node, instance)?;
     let sample_rx = services.sample_subscriber()?;
     let command_tx = services.command_publisher()?;
-    let port = BusPort::open(iface, "can-bridge drive-sim", log, bitrate_bps)?;
+    let port = BusPort::open(
+        iface,
+        "can-bridge drive-sim",
+        log,
+        bitrate_bps,
+        plan.emulate_bitrate,
+    )?;
 
     // The nodes power up when the plant is there, so the master's boot finds a plant.
     let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
@@ -89,10 +212,10 @@ pub fn run(
     };
     // Lockstep has no wall-clock cycle: the watchdogs only catch a master that is gone.
     let watchdog_ns = if plan.lockstep {
-        u64::from(plan.lockstep_watchdog_ms()) * 1_000_000
+        u64::from(plan.lockstep_watchdog_ms())
     } else {
-        (20 * plan.period_ns).max(20_000_000)
-    };
+        u64::from(plan.realtime_watchdog_ms())
+    } * 1_000_000;
     let now = monotonic_ns();
     let nodes = plan
         .nodes
@@ -117,14 +240,18 @@ pub fn run(
         answered_seq: None,
         held_sync: None,
         cycle: None,
+        started: false,
+        faulted: [false; MAX_DRIVES],
+        velocity: [EncoderVelocity::default(); MAX_NODES],
         summary: DriveSimSummary::default(),
     };
     let result = bridge.run(stop);
     bridge.port.finish()?;
     eprintln!(
-        "can-bridge drive-sim: {} SYNCs, {} commands, {} stale SYNCs, {} frames dropped by the nodes; {}",
+        "can-bridge drive-sim: {} SYNCs, {} commands, {} with zero voltage for faulted nodes, {} stale SYNCs, {} frames dropped by the nodes; {}",
         bridge.summary.n_syncs,
         bridge.summary.n_commands,
+        bridge.summary.n_fault_commands,
         bridge.summary.n_stale_syncs,
         bridge.summary.n_dropped,
         bridge.port.summary(bitrate_bps)
@@ -143,7 +270,7 @@ impl Bridge<'_> {
             while let Some(sample) = self.sample_rx.try_receive()? {
                 if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
                     self.summary.plant_fault = sample.status & wire::SAMPLE_FAULT != 0;
-                    return Ok(());
+                    return self.announce_end();
                 }
                 self.latest = Some(sample);
             }
@@ -168,8 +295,47 @@ impl Bridge<'_> {
                 }
                 None => {}
             }
-            self.poll_nodes(monotonic_ns())?;
+            let now = monotonic_ns();
+            self.poll_nodes(now)?;
+            // A node may have faulted since the SYNC: its RPDO no longer comes.
+            self.maybe_answer(now)?;
+            self.check_stopped()?;
         }
+    }
+
+    /// After the run started, every node NMT-stopped means the master gave up: the run
+    /// cannot go on, and holding the plant would only stall it.
+    fn check_stopped(&mut self) -> Result<(), RoleError> {
+        if self.started
+            && self
+                .nodes
+                .iter()
+                .all(|n| n.nmt_state() == crate::frame::NmtState::Stopped)
+        {
+            // Heartbeats saying so at once, so the master ends too instead of waiting.
+            self.announce_end()?;
+            return Err(RoleError::DriveFault(
+                "can-bridge drive-sim: the master stopped every node (NMT stop): \
+                 a drive fault could not be recovered, the run ends"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The plant ended the run: every node reports NMT stopped in a heartbeat at once,
+    /// which tells the master (whose cycle count may differ in realtime) that the run is
+    /// over.
+    fn announce_end(&mut self) -> Result<(), RoleError> {
+        for idx in 0..self.nodes.len() {
+            let heartbeat = crate::frame::Message::Heartbeat {
+                node: self.nodes[idx].node_id(),
+                state: crate::frame::NmtState::Stopped,
+            }
+            .encode();
+            self.port.send(&heartbeat)?;
+        }
+        Ok(())
     }
 
     /// Whether the latest Sample has not been answered yet.
@@ -208,17 +374,20 @@ impl Bridge<'_> {
         if !self.fresh() {
             self.summary.n_stale_syncs += 1;
         }
-        let mut rpdos = [0u64; MAX_DRIVES];
         for (node_idx, node) in self.nodes.iter_mut().enumerate() {
             let drive = self.plan.drives[node_idx];
+            let position_counts = if drive < MAX_ENCODERS {
+                sample.encoder_counts[drive]
+            } else {
+                0
+            };
+            // The Sample carries no velocity: differentiate the encoder, as a drive does.
+            let velocity_counts_per_s = self.velocity.get_mut(node_idx).map_or(0.0, |v| {
+                v.update(sample.seq, sample.sim_time_ns, position_counts)
+            });
             let measurement = DriveMeasurement {
-                position_counts: if drive < MAX_ENCODERS {
-                    sample.encoder_counts[drive]
-                } else {
-                    0
-                },
-                // The Sample carries no velocity; 0x606C stays 0.
-                velocity_counts_per_s: 0.0,
+                position_counts,
+                velocity_counts_per_s,
                 current_d_a: sample.current_d_a.get(drive).copied().unwrap_or(0.0),
                 current_q_a: sample.current_q_a.get(drive).copied().unwrap_or(0.0),
                 status_flags: if sample.status & wire::SAMPLE_SATURATED != 0 {
@@ -232,25 +401,28 @@ impl Bridge<'_> {
                 self.summary.n_dropped += 1;
                 self.port.warn_dropped(&err, now);
             }
-            rpdos[node_idx] = node.n_voltage_rpdos();
         }
         self.summary.n_syncs += 1;
-        self.cycle = Some((sample, now, rpdos));
+        self.cycle = Some(BusCycle {
+            sample,
+            sync_ns: now,
+            answer: CycleAnswer::at_sync(&self.nodes, self.started),
+        });
         self.port.end_cycle(self.plan.period_ns);
         self.poll_nodes(now)
     }
 
     /// Publishes the Command once every node's voltage RPDO of this cycle has arrived.
     fn maybe_answer(&mut self, now: u64) -> Result<(), RoleError> {
-        let Some((sample, sync_ns, rpdos)) = self.cycle else {
+        let Some(BusCycle {
+            sample,
+            sync_ns,
+            answer,
+        }) = self.cycle
+        else {
             return Ok(());
         };
-        let all_arrived = self
-            .nodes
-            .iter()
-            .enumerate()
-            .all(|(idx, node)| node.n_voltage_rpdos() > rpdos[idx]);
-        if !all_arrived || self.latest.is_none() {
+        if !answer.complete(&self.nodes) || self.latest.is_none() {
             return Ok(());
         }
         let mut command = Command {
@@ -262,16 +434,47 @@ impl Bridge<'_> {
             drive_mask: self.plan.drive_mask,
             ..Command::default()
         };
+        let mut any_faulted = false;
         for (node_idx, node) in self.nodes.iter().enumerate() {
             let drive = self.plan.drives[node_idx];
             let voltage = node.voltage_command();
             command.ud_v[drive] = voltage.ud_v;
             command.uq_v[drive] = voltage.uq_v;
+            // The reference of drive d's axis came as its target position.
+            if let (Some(counts), Some(reference)) = (
+                answer.target_counts(node_idx, node),
+                command.reference_m.get_mut(drive),
+            ) {
+                *reference = self.plan.scaling.counts_to_metres(i64::from(counts));
+            }
+            let faulted = answer.faulted(node);
+            any_faulted |= faulted;
+            if faulted != self.faulted[node_idx] {
+                self.faulted[node_idx] = faulted;
+                if faulted {
+                    eprintln!(
+                        "can-bridge drive-sim: node {} not operation enabled ({}): answering the plant with zero voltage from sample {}",
+                        node.node_id(),
+                        node.power_state(),
+                        sample.seq
+                    );
+                } else {
+                    eprintln!(
+                        "can-bridge drive-sim: node {} operation enabled again at sample {}",
+                        node.node_id(),
+                        sample.seq
+                    );
+                }
+            }
+        }
+        if any_faulted {
+            self.summary.n_fault_commands += 1;
         }
         command.tx_ns = monotonic_ns().max(now);
         self.command_tx
             .send(&command, self.services.command_subscriber_count())?;
         self.answered_seq = Some(sample.seq);
+        self.started = true;
         self.cycle = None;
         self.summary.n_commands += 1;
         Ok(())
@@ -296,5 +499,28 @@ impl Bridge<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn encoder_velocity_is_counts_over_sim_time_between_samples() {
+        let mut v = EncoderVelocity::default();
+        // 1 kHz samples, 0.25 m/s at 10^7 counts/m = 2 500 counts per sample.
+        assert_eq!(v.update(0, 0, 1_000), 0.0, "first sample: no velocity yet");
+        assert_eq!(v.update(1, 1_000_000, 3_500), 2_500_000.0);
+        // The same Sample again (a SYNC without a new plant cycle) keeps the value.
+        assert_eq!(v.update(1, 1_000_000, 3_500), 2_500_000.0);
+        // A skipped Sample: two periods, 3 000 counts backwards.
+        assert_eq!(v.update(3, 3_000_000, 500), -1_500_000.0);
+        assert_eq!(v.counts_per_s(), -1_500_000.0);
+        // Standing still.
+        assert_eq!(v.update(4, 4_000_000, 500), 0.0);
+        // Time going backwards (a new run) restarts the estimate.
+        assert_eq!(v.update(0, 0, 9_999), 0.0);
+        assert_eq!(v.update(1, 100_000, 10_000), 10_000.0);
     }
 }

@@ -45,6 +45,30 @@ q = [500.0, 500.0, 1.0, 1.0, 0.1, 0.1]
 r = 0.02
 "#;
 
+/// The same loop in realtime at 200 Hz for 3 s. The law needs about that rate to be
+/// stable (at 50 Hz the plant diverges); the emulated VM does not hold it with four
+/// processes (its plant ticks are tens of ms late, most cycles miss their deadline), so
+/// the case checks that the loop survives that and converges, not that it keeps time.
+const REALTIME_HZ: f64 = 200.0;
+const REALTIME_CYCLES: u64 = 600;
+
+fn realtime_scenario() -> String {
+    // Waits that sleep and no CPU pinning: spinning processes on the VM's two emulated
+    // CPUs starve each other.
+    SCENARIO
+        .replace(
+            "startup_timeout_s = 20.0",
+            "startup_timeout_s = 20.0\nplant_wait = \"block\"\ncontroller_wait = \"block\"\n\
+             spin_tail_us = 0\ndeadline_fraction = 0.95\nrt = { pin = false }",
+        )
+        .replace("mode = \"lockstep\"", "mode = \"realtime\"")
+        .replace("rate_hz = 1000.0", &format!("rate_hz = {REALTIME_HZ:.1}"))
+        .replace(
+            "duration_s = 0.3",
+            &format!("duration_s = {:.1}", REALTIME_CYCLES as f64 / REALTIME_HZ),
+        )
+}
+
 const STEP_M: f64 = 0.001;
 const N_CYCLES: u64 = 300;
 
@@ -116,147 +140,572 @@ impl Drop for Proc {
     }
 }
 
+/// The four processes of one closed loop over vcan0, started.
+struct Loop {
+    started: Instant,
+    dir: PathBuf,
+    log: String,
+    plant: Proc,
+    others: Vec<Proc>,
+}
+
+/// What a finished loop left: exit codes, outputs, the plant's JSON report.
+struct Finished {
+    loop_time: Duration,
+    plant_code: Option<i32>,
+    report_text: String,
+    plant_err: String,
+    others: Vec<(&'static str, Option<i32>, String, String)>,
+    log: String,
+    dir: PathBuf,
+}
+
+impl Loop {
+    /// Starts the loop; `bridge_args` go to both CAN roles.
+    fn start(scenario_text: &str, name: &str, bridge_args: &[&str]) -> Result<Self, String> {
+        let hil = hil_path()?;
+        let tag = format!("{}-{:x}", std::process::id(), rand_tag());
+        let plant_instance = format!("{name}-{tag}");
+        let bus_instance = format!("{name}-{tag}-bus");
+        let dir = std::env::temp_dir().join(format!("gantry-{name}-{tag}"));
+        std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+        let scenario = dir.join("scenario.toml");
+        std::fs::write(&scenario, scenario_text).map_err(|e| e.to_string())?;
+        let scenario = scenario.to_string_lossy().into_owned();
+        let log = dir.join("drive-sim.log").to_string_lossy().into_owned();
+
+        let started = Instant::now();
+        let plant = Proc::spawn(
+            "plant-server",
+            &hil,
+            &[
+                "plant-server",
+                "--scenario",
+                &scenario,
+                "--instance",
+                &plant_instance,
+                "--json",
+            ],
+        )?;
+        let with = |args: &[&'static str]| -> Vec<String> {
+            args.iter()
+                .map(|a| a.to_string())
+                .chain(bridge_args.iter().map(|a| a.to_string()))
+                .collect()
+        };
+        let mut drive_sim_args = with(&["can-bridge", "--role", "drive-sim", "--iface", "vcan0"]);
+        drive_sim_args.extend([
+            "--instance".into(),
+            plant_instance.clone(),
+            "--scenario".into(),
+            scenario.clone(),
+            "--log".into(),
+            log.clone(),
+        ]);
+        let mut master_args = with(&["can-bridge", "--role", "master", "--iface", "vcan0"]);
+        master_args.extend([
+            "--instance".into(),
+            bus_instance.clone(),
+            "--scenario".into(),
+            scenario.clone(),
+        ]);
+        let drive_sim = Proc::spawn("drive-sim", &hil, &as_refs(&drive_sim_args))?;
+        let master = Proc::spawn("master", &hil, &as_refs(&master_args))?;
+        let controller = Proc::spawn(
+            "controller",
+            &hil,
+            &[
+                "controller",
+                "--scenario",
+                &scenario,
+                "--instance",
+                &bus_instance,
+            ],
+        )?;
+        Ok(Self {
+            started,
+            dir,
+            log,
+            plant,
+            others: vec![drive_sim, master, controller],
+        })
+    }
+
+    fn finish(self) -> Finished {
+        let (plant_code, report_text, plant_err) = self.plant.finish(Duration::from_secs(120));
+        let loop_time = self.started.elapsed();
+        let mut others = Vec::new();
+        for p in self.others {
+            let name = p.name;
+            let (code, out, err) = p.finish(Duration::from_secs(10));
+            others.push((name, code, out, err));
+        }
+        Finished {
+            loop_time,
+            plant_code,
+            report_text,
+            plant_err,
+            others,
+            log: self.log,
+            dir: self.dir,
+        }
+    }
+}
+
+impl Finished {
+    fn transcript(&self) -> String {
+        let mut t = format!(
+            "plant-server exit {:?}\n{}\n{}\n",
+            self.plant_code, self.report_text, self.plant_err
+        );
+        for (name, code, out, err) in &self.others {
+            t.push_str(&format!("--- {name} exit {code:?}\n{out}{err}\n"));
+        }
+        t
+    }
+
+    fn check(&self, ok: bool, what: &str) -> CaseResult {
+        if ok {
+            Ok(())
+        } else {
+            Err(format!("{what}\n{}", self.transcript()).into())
+        }
+    }
+
+    fn report(&self) -> Result<serde_json::Value, String> {
+        if self.plant_code != Some(0) {
+            return Err(format!("plant-server failed\n{}", self.transcript()));
+        }
+        serde_json::from_str(&self.report_text)
+            .map_err(|e| format!("plant report is not JSON: {e}\n{}", self.transcript()))
+    }
+
+    fn stderr_of(&self, name: &str) -> &str {
+        self.others
+            .iter()
+            .find(|o| o.0 == name)
+            .map_or("", |o| o.3.as_str())
+    }
+
+    /// Checks shared by the lockstep cases: all cycles, no miss, no late or rejected
+    /// command, no fault, both axes toward the step, every process exit 0.
+    /// `max_rms_m`: bound of the rms tracking error (a fault costs some cycles at zero
+    /// voltage).
+    fn check_lockstep_run(
+        &self,
+        n_cycles: u64,
+        max_rms_m: f64,
+    ) -> Result<Vec<f64>, Box<dyn std::error::Error>> {
+        let report = self.report()?;
+        let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
+        self.check(field("cycles").as_u64() == Some(n_cycles), "cycles")?;
+        self.check(
+            field("deadline_misses").as_u64() == Some(0),
+            "deadline misses",
+        )?;
+        self.check(field("late_commands").as_u64() == Some(0), "late commands")?;
+        self.check(
+            field("rejected_commands").as_u64() == Some(0),
+            "rejected commands",
+        )?;
+        self.check(field("fault").is_null(), "plant fault")?;
+        let final_m: Vec<f64> = field("final_position_m")
+            .as_array()
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+            .unwrap_or_default();
+        self.check(
+            final_m.len() == 2
+                && final_m
+                    .iter()
+                    .all(|y| *y > 0.2 * STEP_M && *y < 2.0 * STEP_M),
+            &format!("y1/y2 = {final_m:?} m did not move toward the {STEP_M} m step"),
+        )?;
+        for (name, code, _, _) in &self.others {
+            self.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
+        }
+        // The reference crossed the bus (0x607A): tracking errors are there, and no
+        // larger than a step that the axes follow.
+        let errors = |name: &str| -> Vec<f64> {
+            field(name)
+                .as_array()
+                .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+                .unwrap_or_default()
+        };
+        let (max_err, rms_err) = (
+            errors("max_tracking_error_m"),
+            errors("rms_tracking_error_m"),
+        );
+        self.check(
+            max_err.len() == 2
+                && rms_err.len() == 2
+                && max_err
+                    .iter()
+                    .all(|e| *e > 0.5 * STEP_M && *e <= 1.05 * STEP_M)
+                && rms_err.iter().all(|e| *e > 0.0 && *e < max_rms_m),
+            &format!(
+                "tracking errors max {max_err:?} m, rms {rms_err:?} m: not carried or not small"
+            ),
+        )?;
+        Ok(final_m)
+    }
+}
+
+/// Sends `frame` on `bus` (a third socket on vcan0, opened before the loop started) once
+/// the run is 100 SYNCs past node 1's first voltage RPDO2; returns when (since the loop
+/// started), `None` if it never got there within 60 s.
+fn inject_mid_run(
+    mut bus: can_bridge::io::SocketCanBus,
+    run: &Loop,
+    frame: &can_bridge::frame::CanFrame,
+) -> Result<Option<Duration>, Box<dyn std::error::Error>> {
+    use can_bridge::bus::CanTransport;
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut n_syncs_in_run = None::<u64>;
+    while Instant::now() < give_up {
+        let Some(received) = bus.recv_timeout(Duration::from_millis(50))? else {
+            continue;
+        };
+        match (received.id(), n_syncs_in_run.as_mut()) {
+            (0x301, None) => n_syncs_in_run = Some(0),
+            (0x080, Some(n)) => {
+                *n += 1;
+                if *n == 100 {
+                    bus.send(frame)
+                        .map_err(|e| format!("send {frame:?}: {e}"))?;
+                    return Ok(Some(run.started.elapsed()));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(None)
+}
+
+fn as_refs(args: &[String]) -> Vec<&str> {
+    args.iter().map(String::as_str).collect()
+}
+
+/// The number in `text` right before `suffix` (e.g. "12 recoveries"), if any.
+fn count_before(text: &str, suffix: &str) -> Option<u64> {
+    let at = text.find(suffix)?;
+    text[..at]
+        .trim_end()
+        .rsplit(|c: char| !c.is_ascii_digit())
+        .next()
+        .and_then(|n| n.parse().ok())
+}
+
 /// Plant, drive-sim, master and controller close the loop over vcan0 in lockstep: the plant
 /// runs all 300 cycles with no deadline miss, no late or rejected command and no fault,
 /// both drives move toward the 1 mm step, every process exits 0, and the drive-sim's
 /// candump log holds the cyclic traffic.
 pub fn closed_loop_over_can() -> CaseResult {
-    let hil = hil_path()?;
-    let tag = format!("{}-{:x}", std::process::id(), rand_tag());
-    let plant_instance = format!("canloop-{tag}");
-    let bus_instance = format!("canloop-{tag}-bus");
-    let dir = std::env::temp_dir().join(format!("gantry-canloop-{tag}"));
-    std::fs::create_dir_all(&dir)?;
-    let scenario = dir.join("scenario.toml");
-    std::fs::write(&scenario, SCENARIO)?;
-    let scenario = scenario.to_string_lossy().into_owned();
-    let log = dir.join("drive-sim.log").to_string_lossy().into_owned();
-
-    let started = Instant::now();
-    let plant = Proc::spawn(
-        "plant-server",
-        &hil,
-        &[
-            "plant-server",
-            "--scenario",
-            &scenario,
-            "--instance",
-            &plant_instance,
-            "--json",
-        ],
+    // Both roles emulate the 1 Mbit/s bus timing on vcan.
+    let run = Loop::start(SCENARIO, "canloop", &["--emulate-bitrate"])?.finish();
+    let final_m = run.check_lockstep_run(N_CYCLES, 0.9 * STEP_M)?;
+    let report = run.report()?;
+    let log_text = std::fs::read_to_string(&run.log)?;
+    let n_sync = log_text.lines().filter(|l| l.ends_with(" 080#")).count() as u64;
+    let n_rpdo2 = log_text.lines().filter(|l| l.contains(" 301#")).count() as u64;
+    // The 1 mm reference as 0x607A: 10 000 counts, 10270000 little-endian.
+    let n_rpdo4 = log_text
+        .lines()
+        .filter(|l| l.contains(" 501#10270000"))
+        .count() as u64;
+    run.check(
+        n_sync >= N_CYCLES && n_rpdo2 >= N_CYCLES && n_rpdo4 >= N_CYCLES,
+        &format!(
+            "candump log has {n_sync} SYNCs, {n_rpdo2} RPDO2 and {n_rpdo4} RPDO4 (1 mm) of node 1"
+        ),
     )?;
-    let drive_sim = Proc::spawn(
-        "drive-sim",
-        &hil,
-        &[
-            "can-bridge",
-            "--role",
-            "drive-sim",
-            "--iface",
-            "vcan0",
-            "--instance",
-            &plant_instance,
-            "--scenario",
-            &scenario,
-            "--log",
-            &log,
-        ],
-    )?;
-    let master = Proc::spawn(
-        "master",
-        &hil,
-        &[
-            "can-bridge",
-            "--role",
-            "master",
-            "--iface",
-            "vcan0",
-            "--instance",
-            &bus_instance,
-            "--scenario",
-            &scenario,
-        ],
-    )?;
-    let controller = Proc::spawn(
-        "controller",
-        &hil,
-        &[
-            "controller",
-            "--scenario",
-            &scenario,
-            "--instance",
-            &bus_instance,
-        ],
-    )?;
-
-    let (plant_code, report, plant_err) = plant.finish(Duration::from_secs(120));
-    let loop_time = started.elapsed();
-    let mut others = Vec::new();
-    for p in [drive_sim, master, controller] {
-        let name = p.name;
-        let (code, out, err) = p.finish(Duration::from_secs(10));
-        others.push((name, code, out, err));
+    // Bus load per cycle is reported (mean, p50, p99, max) with the emulated waits. A
+    // cycle's frames (SYNC, two drives' TPDO1/TPDO2/RPDO2/RPDO4) take 915 bits, 92 % of
+    // 1 ms; the heartbeats (50 ms of wall time) add up to ~18 % when lockstep cycles take
+    // tens of ms of wall time, as in the VM.
+    let mut loads = Vec::new();
+    for role in ["drive-sim", "master"] {
+        let err = run.stderr_of(role);
+        let summary = err
+            .lines()
+            .rfind(|l| l.contains("bus load per cycle"))
+            .unwrap_or_default();
+        let p50 = summary
+            .split("p50 ")
+            .nth(1)
+            .and_then(|t| t.split(' ').next())
+            .and_then(|t| t.parse::<f64>().ok());
+        run.check(
+            summary.contains("emulated: frames waited")
+                && summary.contains("p99")
+                && p50.is_some_and(|p| (80.0..120.0).contains(&p)),
+            &format!("{role} summary without emulated bus load: {summary:?}"),
+        )?;
+        let from = summary.find("bus load").unwrap_or(0);
+        loads.push(format!("{role}: {}", &summary[from..]));
     }
-    let transcript = || {
-        let mut t = format!("plant-server exit {plant_code:?}\n{report}\n{plant_err}\n");
-        for (name, code, out, err) in &others {
-            t.push_str(&format!("--- {name} exit {code:?}\n{out}{err}\n"));
-        }
-        t
-    };
-    if plant_code != Some(0) {
-        return Err(format!("plant-server failed\n{}", transcript()).into());
-    }
-    let report: serde_json::Value = serde_json::from_str(&report)
-        .map_err(|e| format!("plant report is not JSON: {e}\n{}", transcript()))?;
+    println!("closed loop over vcan0: bus {loads:?}");
+    println!(
+        "closed loop over vcan0: {N_CYCLES} cycles in {:.2} s wall ({:.0} cycles/s), y = {final_m:?} m, \
+         tracking error max {} rms {} m, plant round trip {}",
+        run.loop_time.as_secs_f64(),
+        N_CYCLES as f64 / run.loop_time.as_secs_f64(),
+        report["max_tracking_error_m"],
+        report["rms_tracking_error_m"],
+        report["round_trip_ns"]
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// The CAN closed loop in realtime at 200 Hz: the plant runs all 600 cycles without a
+/// fault, every process exits 0 (the master learns the end from the drives' NMT-stopped
+/// heartbeats), both axes converge to the step, tracking errors are carried, and late
+/// commands stay below half the cycles and the master's incomplete cycles below their
+/// number. The
+/// plant's deadline misses are printed, not bounded: the emulated VM misses most (the CAN
+/// boot alone takes seconds there). Counts, not timings, are asserted.
+pub fn closed_loop_realtime_over_can() -> CaseResult {
+    let run = Loop::start(&realtime_scenario(), "canrt", &[])?.finish();
+    let report = run.report()?;
     let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
-    let check = |ok: bool, what: &str| -> CaseResult {
-        if ok {
-            Ok(())
-        } else {
-            Err(format!("{what}\n{}", transcript()).into())
-        }
-    };
-    check(field("cycles").as_u64() == Some(N_CYCLES), "cycles")?;
-    check(
-        field("deadline_misses").as_u64() == Some(0),
-        "deadline misses",
-    )?;
-    check(field("late_commands").as_u64() == Some(0), "late commands")?;
-    check(
-        field("rejected_commands").as_u64() == Some(0),
-        "rejected commands",
-    )?;
-    check(field("fault").is_null(), "plant fault")?;
+    let count = |name: &str| field(name).as_u64().unwrap_or(u64::MAX);
+    run.check(field("cycles").as_u64() == Some(REALTIME_CYCLES), "cycles")?;
+    run.check(field("fault").is_null(), "plant fault")?;
+    for (name, code, _, _) in &run.others {
+        run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
+    }
     let final_m: Vec<f64> = field("final_position_m")
         .as_array()
         .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
         .unwrap_or_default();
-    check(
-        final_m.len() == 2
-            && final_m
-                .iter()
-                .all(|y| *y > 0.2 * STEP_M && *y < 2.0 * STEP_M),
-        &format!("y1/y2 = {final_m:?} m did not move toward the {STEP_M} m step"),
+    // 3 s is long enough for the step to settle: within 25 % of it.
+    run.check(
+        final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
+        &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
     )?;
-    for (name, code, _, _) in &others {
-        check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
-    }
-    let log_text = std::fs::read_to_string(&log)?;
-    let n_sync = log_text.lines().filter(|l| l.ends_with(" 080#")).count() as u64;
-    let n_rpdo2 = log_text.lines().filter(|l| l.contains(" 301#")).count() as u64;
-    check(
-        n_sync >= N_CYCLES && n_rpdo2 >= N_CYCLES,
-        &format!("candump log has {n_sync} SYNCs and {n_rpdo2} RPDO2 of node 1"),
+    let rms: Vec<f64> = field("rms_tracking_error_m")
+        .as_array()
+        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+        .unwrap_or_default();
+    run.check(
+        rms.len() == 2 && rms.iter().all(|e| *e > 0.0 && *e < STEP_M),
+        &format!("rms tracking errors {rms:?} m"),
+    )?;
+    let (misses, late, rejected) = (
+        count("deadline_misses"),
+        count("late_commands"),
+        count("rejected_commands"),
+    );
+    let master = run.stderr_of("master");
+    let n_incomplete = count_before(master, "incomplete").unwrap_or(u64::MAX);
+    let n_master_late = count_before(master, "late commands").unwrap_or(u64::MAX);
+    let n_exchanges = count_before(master, "cycles exchanged").unwrap_or(0);
+    // Generous: measured in the emulated VM up to ~115 late and ~200 incomplete of 600.
+    // A master that kept cycling after the plant ended would pass the incomplete bound
+    // within 3 s.
+    let bound = REALTIME_CYCLES / 2;
+    run.check(
+        late <= bound
+            && rejected == 0
+            && n_incomplete <= REALTIME_CYCLES
+            && n_master_late <= bound
+            && n_exchanges >= REALTIME_CYCLES / 20,
+        &format!(
+            "plant: {misses} deadline misses, {late} late, {rejected} rejected commands; \
+             master: {n_exchanges} exchanged, {n_incomplete} incomplete, {n_master_late} late \
+             (bounds: {bound} late, {REALTIME_CYCLES} incomplete, {} exchanged)",
+            REALTIME_CYCLES / 20
+        ),
     )?;
     println!(
-        "closed loop over vcan0: {N_CYCLES} cycles in {:.2} s wall ({:.0} cycles/s), y = {final_m:?} m, \
+        "closed loop realtime over vcan0 at {REALTIME_HZ} Hz: {REALTIME_CYCLES} cycles in {:.2} s wall, \
+         plant {misses} deadline misses, {late} late commands; master {n_exchanges} exchanged, \
+         {n_incomplete} incomplete, {n_master_late} late; y = {final_m:?} m, rms tracking {rms:?} m, \
          plant round trip {}",
-        loop_time.as_secs_f64(),
-        N_CYCLES as f64 / loop_time.as_secs_f64(),
+        run.loop_time.as_secs_f64(),
         report["round_trip_ns"]
     );
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// A drive fault in the middle of a lockstep run over vcan0 does not stall the plant: an
+/// SDO write to node 1's simulated-fault object 0x2002 (from a third socket, once the run
+/// is 100 cycles in) faults the drive; the drive-sim answers the plant with zero voltage
+/// for it meanwhile (counted), the master logs the fault and fault-resets the node, and
+/// the run completes all 300 cycles with no plant fault and both axes toward the step,
+/// in bounded time.
+pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
+    use can_bridge::frame::{Message, NodeId, SdoRequest};
+
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, "canfault", &[])?;
+    let request = Message::SdoRequest {
+        node: NodeId::new(1)?,
+        request: SdoRequest::Download {
+            index: can_bridge::od::index::SIMULATED_FAULT,
+            sub: 0,
+            data: 0xFF01u32.to_le_bytes(),
+            size: Some(2),
+        },
+    };
+    let injected_at = inject_mid_run(bus, &run, &request.encode())?;
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        "the run did not reach 100 cycles: no fault injected",
+    )?;
+    let final_m = run.check_lockstep_run(N_CYCLES, STEP_M)?;
+    let drive_sim = run.stderr_of("drive-sim");
+    let master = run.stderr_of("master");
+    let n_zero = count_before(drive_sim, "with zero voltage for faulted nodes").unwrap_or(0);
+    let n_recoveries = count_before(master, "recoveries").unwrap_or(0);
+    let n_fault_cycles = count_before(master, "with a faulted drive").unwrap_or(0);
+    run.check(
+        drive_sim.contains("external fault 0xff01"),
+        "drive-sim did not log the fault",
+    )?;
+    run.check(
+        master.contains("EMCY 0xff01") && master.contains("fault reset"),
+        "master did not log the EMCY and the fault reset",
+    )?;
+    run.check(
+        (1..=50).contains(&n_zero) && n_recoveries >= 1 && n_fault_cycles >= 1,
+        &format!(
+            "{n_zero} zero-voltage commands, {n_recoveries} recoveries, {n_fault_cycles} fault cycles"
+        ),
+    )?;
+    run.check(
+        drive_sim.contains("operation enabled again"),
+        "node 1 was not enabled again",
+    )?;
+    // Bounded: the unfaulted run takes ~13 s in the emulated VM; a stall would take the
+    // 20 s lockstep timeout per cycle.
+    run.check(
+        run.loop_time < Duration::from_secs(90),
+        &format!("run took {:?}", run.loop_time),
+    )?;
+    println!(
+        "drive fault mid-run over vcan0: injected at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
+         {n_zero} zero-voltage commands, {n_fault_cycles} master cycles with a faulted drive, \
+         {n_recoveries} recoveries, y = {final_m:?} m",
+        injected_at.unwrap_or_default().as_secs_f64(),
+        run.loop_time.as_secs_f64(),
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// A drive stopped by a third party in the middle of a lockstep run (NMT stop to node 1
+/// from another socket, once the run is 100 cycles in): its heartbeat tells the master,
+/// which reboots it (NMT reset communication, configuration, start, enable) while node 2
+/// carries the cycle and the drive-sim answers zero voltage for node 1; the run completes
+/// all 300 cycles with no plant fault.
+pub fn stopped_drive_is_rebooted_mid_run_over_can() -> CaseResult {
+    use can_bridge::frame::{Message, NmtCommand, NmtTarget, NodeId};
+
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, "canstop", &[])?;
+    let stop = Message::Nmt {
+        command: NmtCommand::Stop,
+        target: NmtTarget::Node(NodeId::new(1)?),
+    };
+    let injected_at = inject_mid_run(bus, &run, &stop.encode())?;
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        "the run did not reach 100 cycles: no NMT stop sent",
+    )?;
+    let final_m = run.check_lockstep_run(N_CYCLES, STEP_M)?;
+    let drive_sim = run.stderr_of("drive-sim");
+    let master = run.stderr_of("master");
+    let n_zero = count_before(drive_sim, "with zero voltage for faulted nodes").unwrap_or(0);
+    let n_recoveries = count_before(master, "recoveries").unwrap_or(0);
+    run.check(
+        master.contains("rebooting node 1") && n_recoveries >= 1 && n_zero >= 1,
+        &format!("no reboot of node 1: {n_recoveries} recoveries, {n_zero} zero-voltage commands"),
+    )?;
+    run.check(
+        drive_sim.contains("node 1 operation enabled again"),
+        "node 1 was not enabled again",
+    )?;
+    run.check(
+        run.loop_time < Duration::from_secs(90),
+        &format!("run took {:?}", run.loop_time),
+    )?;
+    println!(
+        "drive stopped mid-run over vcan0: NMT stop at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
+         {n_zero} zero-voltage commands, {n_recoveries} recoveries, y = {final_m:?} m",
+        injected_at.unwrap_or_default().as_secs_f64(),
+        run.loop_time.as_secs_f64(),
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
+/// When recovery is impossible the run ends promptly with a clear fault, never a stall
+/// until the lockstep timeout: every drive is NMT-stopped by a third party mid-run (NMT
+/// stop to all nodes), the drive-sim sees all its nodes stopped and exits with that
+/// error, and the plant ends the run at once with a fault naming the unanswered sample
+/// ("every command publisher ... has gone"), well before its 20 s lockstep timeout.
+pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseResult {
+    use can_bridge::frame::{Message, NmtCommand, NmtTarget};
+
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, "canallstop", &[])?;
+    let stop = Message::Nmt {
+        command: NmtCommand::Stop,
+        target: NmtTarget::All,
+    };
+    let injected_at = inject_mid_run(bus, &run, &stop.encode())?;
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        "the run did not reach 100 cycles: no NMT stop sent",
+    )?;
+    let injected_at = injected_at.unwrap_or_default();
+    let report: serde_json::Value = serde_json::from_str(&run.report_text)
+        .map_err(|e| format!("plant report is not JSON: {e}\n{}", run.transcript()))?;
+    let fault = report["fault"].as_str().unwrap_or_default().to_owned();
+    let cycles = report["cycles"].as_u64().unwrap_or(0);
+    run.check(
+        fault.contains("every command publisher") && (100..N_CYCLES).contains(&cycles),
+        &format!("plant fault {fault:?} after {cycles} cycles"),
+    )?;
+    let drive_sim_code = run
+        .others
+        .iter()
+        .find(|o| o.0 == "drive-sim")
+        .and_then(|o| o.1);
+    run.check(
+        drive_sim_code.is_some_and(|c| c != 0)
+            && run.stderr_of("drive-sim").contains("stopped every node"),
+        &format!("drive-sim exit {drive_sim_code:?} without the stop error"),
+    )?;
+    // Promptly: the plant checks for publishers every 100 ms; the lockstep timeout is 20 s.
+    let after_stop = run.loop_time.saturating_sub(injected_at);
+    // The master ends as well (the drive-sim's stopped heartbeats), without its timeout.
+    let master_code = run
+        .others
+        .iter()
+        .find(|o| o.0 == "master")
+        .and_then(|o| o.1);
+    run.check(
+        master_code == Some(0)
+            && run
+                .stderr_of("master")
+                .contains("every drive reports NMT stopped"),
+        &format!("master exit {master_code:?}"),
+    )?;
+    run.check(
+        after_stop < Duration::from_secs(10),
+        &format!("run ended {after_stop:?} after the NMT stop"),
+    )?;
+    println!(
+        "all drives stopped mid-run over vcan0: plant ended {:.2} s after the NMT stop, after {cycles} cycles, fault {fault:?}",
+        after_stop.as_secs_f64()
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
     Ok(())
 }
 

@@ -48,6 +48,22 @@ const CASES: &[Case] = &[
     ),
     ("closed_loop_over_can", closed_loop::closed_loop_over_can),
     (
+        "drive_fault_mid_run_is_recovered_over_can",
+        closed_loop::drive_fault_mid_run_is_recovered_over_can,
+    ),
+    (
+        "closed_loop_realtime_over_can",
+        closed_loop::closed_loop_realtime_over_can,
+    ),
+    (
+        "stopped_drive_is_rebooted_mid_run_over_can",
+        closed_loop::stopped_drive_is_rebooted_mid_run_over_can,
+    ),
+    (
+        "all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can",
+        closed_loop::all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can,
+    ),
+    (
         "bench_can_reports_vcan_next_to_shm_round_trips",
         bench::bench_can_reports_vcan_next_to_shm_round_trips,
     ),
