@@ -63,6 +63,10 @@ pub struct RunCommandArgs {
     /// Record the run to this MCAP file (a `hil record` child, started before the plant).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// At the end of the run, write the figures of `hil plot` into DIR (from the --record
+    /// file, or from a recording in the working directory if --record is not given).
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
 }
 
 /// Loads the scenario and applies the command-line overrides, then validates everything,
@@ -200,6 +204,8 @@ pub struct RunOutcome {
     pub report: RunReport,
     /// The working directory (scenario and report files).
     pub workdir: PathBuf,
+    /// The figures of `--plot`, if asked for and the run ended with a report.
+    pub plots: Option<anyhow::Result<crate::plot::PlotOutcome>>,
 }
 
 /// Default supervision timeout: startup plus the expected wall time with a wide margin.
@@ -218,16 +224,22 @@ pub fn run_scenario(
     timeout_s: Option<f64>,
     keep_workdir: bool,
 ) -> anyhow::Result<RunOutcome> {
-    run_scenario_recorded(scenario, timeout_s, keep_workdir, None)
+    run_scenario_recorded(scenario, timeout_s, keep_workdir, None, None)
 }
 
-/// [`run_scenario`], with a recorder writing the run to `record` (MCAP) if given.
+/// [`run_scenario`], with a recorder writing the run to `record` (MCAP) if given, and the
+/// figures of that recording written to `plot` (a directory) at the end; with `plot` but no
+/// `record`, the recording goes to the working directory.
 pub fn run_scenario_recorded(
     scenario: &Scenario,
     timeout_s: Option<f64>,
     keep_workdir: bool,
     record: Option<&Path>,
+    plot: Option<&Path>,
 ) -> anyhow::Result<RunOutcome> {
+    if let Some(dir) = plot {
+        crate::plot::prepare_output_dir(dir, "--plot")?;
+    }
     let stop = runtime::signals::install_stop_flag();
     let instance = scenario
         .run
@@ -242,6 +254,9 @@ pub fn run_scenario_recorded(
     let _ = std::fs::remove_file(&report_path);
     std::fs::write(&scenario_path, scenario.to_toml())
         .with_context(|| format!("cannot write {}", scenario_path.display()))?;
+    let record = record
+        .map(Path::to_path_buf)
+        .or_else(|| plot.map(|_| workdir.join("recording.mcap")));
 
     let result = supervise(
         scenario,
@@ -250,7 +265,7 @@ pub fn run_scenario_recorded(
         &report_path,
         timeout_s,
         stop,
-        record,
+        record.as_deref(),
     );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
@@ -265,12 +280,17 @@ pub fn run_scenario_recorded(
         })?;
         serde_json::from_str::<RunReport>(&text).context("cannot parse the plant-server report")
     });
+    let plots = match (&report, plot, &record) {
+        (Ok(_), Some(dir), Some(file)) => Some(crate::plot::plot_recording(file, dir, "--plot")),
+        _ => None,
+    };
     if !keep_workdir {
         let _ = std::fs::remove_dir_all(&workdir);
     }
     Ok(RunOutcome {
         report: report?,
         workdir,
+        plots,
     })
 }
 

@@ -4,6 +4,7 @@
 mod bench;
 mod inspect;
 mod launcher;
+mod plot;
 mod record;
 mod reproduce;
 
@@ -40,6 +41,9 @@ enum Commands {
     Record(record::RecordArgs),
     /// Summarize a recording: duration, messages, sequence gaps, deadline misses, latency.
     Inspect(inspect::InspectArgs),
+    /// Draw a recording as PNG figures: positions, synchronization error, voltages,
+    /// currents, latency histogram, tick lateness.
+    Plot(plot::PlotArgs),
     /// Re-run the plant of a lockstep recording on its commands and check it reproduces the
     /// recorded samples bit for bit.
     Replay(inspect::ReplayArgs),
@@ -134,7 +138,7 @@ struct DesignGslqrArgs {
 fn main() {
     let cli = Cli::parse();
     let code = match cli.command {
-        Commands::Run(args) => run(args.run, args.record),
+        Commands::Run(args) => run(args),
         Commands::Design { law } => design(law),
         Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
         Commands::Bench { what } => exit_code("hil bench", bench(what)),
@@ -146,6 +150,7 @@ fn main() {
         Commands::Record(args) => exit_code("recorder", record::main_with(args)),
         Commands::Inspect(args) => exit_code("hil inspect", inspect::inspect(&args)),
         Commands::Replay(args) => exit_code("hil replay", inspect::replay(&args)),
+        Commands::Plot(args) => exit_code("hil plot", plot::main_with(&args)),
     };
     std::process::exit(code);
 }
@@ -160,13 +165,15 @@ fn exit_code(role: &str, result: anyhow::Result<i32>) -> i32 {
     }
 }
 
-fn run(args: launcher::RunArgs, record: Option<std::path::PathBuf>) -> i32 {
+fn run(command: launcher::RunCommandArgs) -> i32 {
+    let args = command.run;
     let result = launcher::resolve_scenario(&args).and_then(|scenario| {
         launcher::run_scenario_recorded(
             &scenario,
             args.timeout_s,
             args.keep_workdir,
-            record.as_deref(),
+            command.record.as_deref(),
+            command.plot.as_deref(),
         )
     });
     match result {
@@ -187,6 +194,18 @@ fn run(args: launcher::RunArgs, record: Option<std::path::PathBuf>) -> i32 {
                     "hil: working directory kept at {}",
                     outcome.workdir.display()
                 );
+            }
+            if let Some(plots) = outcome.plots {
+                match plots {
+                    Ok(plots) => plots
+                        .lines()
+                        .iter()
+                        .for_each(|l| eprintln!("hil: plot: {l}")),
+                    Err(e) => {
+                        eprintln!("hil: error: {}", runtime::describe_error(e.as_ref()));
+                        return 1;
+                    }
+                }
             }
             if outcome.report.fault.is_some() {
                 3
