@@ -89,7 +89,6 @@ impl PlotOutcome {
 
 /// `hil plot`: writes the figures and prints one line per file; exit code 0.
 pub fn main_with(args: &PlotArgs) -> anyhow::Result<i32> {
-    prepare_output_dir(&args.out, "-o/--out")?;
     let outcome = plot_recording(&args.file, &args.out, "-o/--out")?;
     for line in outcome.lines() {
         println!("plot: {line}");
@@ -109,8 +108,8 @@ pub fn prepare_output_dir(dir: &Path, flag: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Reads `file` and writes every figure into `out_dir` (which must exist); errors about the
-/// directory name `flag`.
+/// Reads `file` and writes every figure into `out_dir`, created once the recording is known
+/// to be usable; errors about the directory name `flag`.
 pub fn plot_recording(file: &Path, out_dir: &Path, flag: &str) -> anyhow::Result<PlotOutcome> {
     register_font()?;
     let mut series = RunSeries::default();
@@ -134,6 +133,7 @@ pub fn plot_recording(file: &Path, out_dir: &Path, flag: &str) -> anyhow::Result
         );
     }
     let layout = ChannelLayout::from_scenario(extras.scenario.as_deref(), file, &series);
+    prepare_output_dir(out_dir, flag)?;
 
     let mut outcome = PlotOutcome::default();
     if let Some(note) = &layout.note {
