@@ -591,8 +591,12 @@ fn draw_time_panel(
             };
             if line_idx == 0 {
                 let color = trace.color;
+                let dashed = trace.dashed;
                 annotation.label(trace.label.clone()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2))
+                    let (w, gap) = if dashed { (1, 10) } else { (2, 0) };
+                    EmptyElement::at((x, y))
+                        + PathElement::new(vec![(0, 0), (7 + gap / 2, 0)], color.stroke_width(w))
+                        + PathElement::new(vec![(7 + gap, 0), (24, 0)], color.stroke_width(w))
                 });
             }
         }
@@ -638,14 +642,8 @@ fn draw_positions(
             .fold(0.0f64, |m, v| m.max(v.abs()));
         let unit = display_unit(&layout.name(idx), max_abs);
         let color = TRACE_COLORS[idx % TRACE_COLORS.len()];
-        let mut traces = vec![Trace {
-            label: format!("{} true", unit.axis),
-            time_s: &series.telemetry_time_s,
-            values: position,
-            scale: unit.scale,
-            color,
-            dashed: false,
-        }];
+        // The reference first, so that the true position is drawn over it.
+        let mut traces = Vec::new();
         let tracked = reference.iter().any(|v| v.is_finite());
         if tracked {
             traces.push(Trace {
@@ -657,6 +655,14 @@ fn draw_positions(
                 dashed: true,
             });
         }
+        traces.push(Trace {
+            label: format!("{} true", unit.axis),
+            time_s: &series.telemetry_time_s,
+            values: position,
+            scale: unit.scale,
+            color,
+            dashed: false,
+        });
         let caption = if tracked {
             unit.axis.clone()
         } else {
