@@ -68,16 +68,19 @@ pub struct PlotOutcome {
     pub written: Vec<PathBuf>,
     /// Figures not written: (file name, reason).
     pub skipped: Vec<(String, String)>,
+    /// What the reader of the figures should know (e.g. generic channel names).
+    pub notes: Vec<String>,
 }
 
 impl PlotOutcome {
-    /// One line per file written or skipped.
+    /// One line per file written or skipped, and one per note.
     pub fn lines(&self) -> Vec<String> {
-        let mut lines: Vec<String> = self
-            .written
-            .iter()
-            .map(|p| format!("wrote {}", p.display()))
-            .collect();
+        let mut lines: Vec<String> = self.notes.iter().map(|n| format!("note: {n}")).collect();
+        lines.extend(
+            self.written
+                .iter()
+                .map(|p| format!("wrote {}", p.display())),
+        );
         lines.extend(
             self.skipped
                 .iter()
@@ -137,9 +140,7 @@ pub fn plot_recording(file: &Path, out_dir: &Path, flag: &str) -> anyhow::Result
 
     let mut outcome = PlotOutcome::default();
     if let Some(note) = &layout.note {
-        outcome
-            .skipped
-            .push(("(channel names)".to_string(), note.clone()));
+        outcome.notes.push(note.clone());
     }
     let figures = Figures {
         out_dir,
@@ -163,7 +164,7 @@ pub fn plot_recording(file: &Path, out_dir: &Path, flag: &str) -> anyhow::Result
     Ok(outcome)
 }
 
-/// A figure: draws into the area below nothing (the whole image).
+/// Draws one figure on the whole image.
 type DrawFigure =
     dyn Fn(&DrawingArea<BitMapBackend, Shift>, &RunSeries, &ChannelLayout) -> anyhow::Result<()>;
 
@@ -1088,6 +1089,28 @@ mod tests {
             (urad.axis.as_str(), urad.unit.as_str()),
             ("theta_x", "µrad")
         );
+    }
+
+    #[test]
+    fn channel_names_and_sync_pair_come_from_the_stored_scenario() {
+        let mut series = RunSeries::default();
+        push_row(&mut series.position_m, 0, &[0.0, 0.0]);
+        let file = Path::new("run.mcap");
+        let gantry6 = Scenario::default_scenario().to_toml();
+        let layout = ChannelLayout::from_scenario(Some(&gantry6), file, &series);
+        assert_eq!(layout.encoder_names, vec!["y1_m", "y2_m"]);
+        assert_eq!(layout.sync_pair, Some((0, 1)));
+        assert_eq!(layout.mode, Some(Mode::Lockstep));
+        assert!(layout.note.is_none());
+
+        let layout = ChannelLayout::from_scenario(None, file, &series);
+        assert_eq!(layout.encoder_names, vec!["encoder1_m", "encoder2_m"]);
+        assert_eq!(layout.sync_pair, None);
+        assert!(layout.note.unwrap().contains("no scenario stored"));
+
+        let layout = ChannelLayout::from_scenario(Some("[run]\nrate_hz = -1"), file, &series);
+        assert_eq!(layout.sync_pair, None);
+        assert!(layout.note.unwrap().contains("run.mcap"));
     }
 
     #[test]
