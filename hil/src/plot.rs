@@ -581,7 +581,12 @@ fn draw_time_panel(
         let style = trace.color.stroke_width(width);
         for (line_idx, line) in lines.into_iter().enumerate() {
             let points = line.into_iter().map(|(t, v)| (t, v * trace.scale));
-            let annotation = if trace.dashed {
+            // A sample between two gaps is no line: a dot, so that it is not lost.
+            let annotation = if points.len() == 1 {
+                chart
+                    .draw_series(points.map(|p| Circle::new(p, 1, trace.color.filled())))
+                    .map_err(plot_error)?
+            } else if trace.dashed {
                 chart
                     .draw_series(DashedLineSeries::new(points, 6, 4, style))
                     .map_err(plot_error)?
