@@ -36,9 +36,9 @@ pub struct PlotArgs {
     pub out: PathBuf,
 }
 
-/// Width of every figure [px].
+/// Width of every figure, in pixels.
 pub const FIGURE_WIDTH_PX: u32 = 1200;
-/// Height of every figure [px].
+/// Height of every figure, in pixels.
 pub const FIGURE_HEIGHT_PX: u32 = 800;
 
 /// Font family name the embedded font is registered under; plotters' default text style
