@@ -391,10 +391,18 @@ fn supervise(
         }
         if let Some(rec) = recorder.as_mut() {
             if let (Some(status), None) = (rec.poll()?, plant_status) {
-                crashed.get_or_insert(format!(
-                    "recorder exited before the run ended ({})",
-                    describe(status)
-                ));
+                // Like a controller, the recorder leaves with code 0 after the end-of-run
+                // sample, and on a loaded machine that can be before the plant-server is
+                // reaped: only a failure, or a clean exit 2 s before the plant's, is a crash.
+                let early_clean_exit = status.success()
+                    && *clean_exit_at.get_or_insert_with(Instant::now) + Duration::from_secs(2)
+                        < Instant::now();
+                if !status.success() || early_clean_exit {
+                    crashed.get_or_insert(format!(
+                        "recorder exited before the run ended ({})",
+                        describe(status)
+                    ));
+                }
             }
         }
         if let Some(message) = crashed {
