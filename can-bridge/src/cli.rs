@@ -46,6 +46,11 @@ pub struct Args {
     /// (sent or received), as a real bus would; for vcan, which has no timing.
     #[arg(long)]
     pub emulate_bitrate: bool,
+    /// The bus is the clock: the master sends SYNC every period of `run.rate_hz` in realtime
+    /// while the plant runs in lockstep (`run.mode = "lockstep"`) and steps once per bus
+    /// cycle, as a plant behind drives under a real CANopen master. Give it to both roles.
+    #[arg(long)]
+    pub bus_clock: bool,
 }
 
 /// Runs the bridge; returns the process exit code (3: the run ended with a plant fault).
@@ -62,6 +67,12 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     }
     let mut plan = BusPlan::new(&scenario, args.controller_index)?;
     plan.emulate_bitrate = args.emulate_bitrate;
+    if args.bus_clock && !plan.lockstep {
+        anyhow::bail!(
+            "--bus-clock: the plant must run in lockstep (run.mode = \"lockstep\") to be clocked by the bus; the scenario says realtime"
+        );
+    }
+    plan.bus_clock = args.bus_clock;
     let (bits, budget_ns) = plan.cycle_budget(crate::timing::BusTiming::new(args.bitrate));
     if budget_ns > plan.period_ns {
         eprintln!(

@@ -211,7 +211,8 @@ pub fn run(
         sample_rx.block(Duration::from_millis(20))?;
     };
     // Lockstep has no wall-clock cycle: the watchdogs only catch a master that is gone.
-    let watchdog_ns = if plan.lockstep {
+    // Clocked by the bus, SYNC comes every period: realtime watchdogs.
+    let watchdog_ns = if plan.unpaced() {
         u64::from(plan.lockstep_watchdog_ms())
     } else {
         u64::from(plan.realtime_watchdog_ms())

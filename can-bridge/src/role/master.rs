@@ -11,6 +11,8 @@
 //! timeout; in realtime cycles are paced by the period, the TPDOs must arrive within half
 //! of it and the Command within `run.deadline_fraction` of it, else the last voltages are
 //! held (counted). Drives that fault, reboot or go silent are recovered automatically.
+//! With `--bus-clock` (a lockstep plant clocked by the bus) the master behaves as in
+//! realtime: the plant then steps once per SYNC, a cycle later, whatever the bus carried.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -92,7 +94,7 @@ pub fn run(
     let mut config = MasterConfig::new(&plan.nodes)
         .map_err(|e| RoleError::Scenario(format!("CAN master: {e}")))?;
     config.scaling = plan.scaling;
-    if plan.lockstep {
+    if plan.unpaced() {
         // Lockstep has no wall-clock cycle, and a loaded (emulated) machine stalls a
         // process for longer than the 150 ms default now and then: the heartbeats then
         // only catch a side that is gone.
@@ -197,7 +199,7 @@ impl Bridge<'_> {
             // (not only in a complete cycle) keeps late TPDOs from being taken for the
             // next cycle's.
             let expected = self.started_nodes();
-            let tpdo_deadline = if self.plan.lockstep {
+            let tpdo_deadline = if self.plan.unpaced() {
                 start.saturating_add(self.plan.startup_timeout_ns)
             } else if booting {
                 start + period.max(MIN_BOOT_CYCLE_NS) / 2
@@ -221,7 +223,7 @@ impl Bridge<'_> {
                     self.summary.n_fault_cycles += 1;
                 }
                 self.exchange(start)?;
-            } else if running && self.plan.lockstep {
+            } else if running && self.plan.unpaced() {
                 // In lockstep each bus cycle answers one plant cycle; without any drive's
                 // process data this one cannot be matched to the plant's.
                 return Err(RoleError::DriveFault(format!(
@@ -236,7 +238,7 @@ impl Bridge<'_> {
                 // Keep the enabled drives' RPDO watchdogs fed (the voltages held). In
                 // lockstep only while some drive is not enabled yet: RPDOs to all drives
                 // would make the drive-sim answer a plant cycle with no controller output.
-                if !self.plan.lockstep || !self.master.all_enabled() {
+                if !self.plan.unpaced() || !self.master.all_enabled() {
                     let mut out = Vec::with_capacity(8);
                     self.master.send_commands(&mut |frame| out.push(frame));
                     for frame in &out {
@@ -252,7 +254,7 @@ impl Bridge<'_> {
             // Pacing: realtime by the period, boot by at least 1 ms, lockstep not at all.
             let cycle_ns = if !self.master.all_enabled() {
                 period.max(MIN_BOOT_CYCLE_NS)
-            } else if self.plan.lockstep {
+            } else if self.plan.unpaced() {
                 0
             } else {
                 period
@@ -364,7 +366,7 @@ impl Bridge<'_> {
             }
             let now = monotonic_ns();
             if now >= deadline_ns {
-                if self.plan.lockstep {
+                if self.plan.unpaced() {
                     return Err(RoleError::Timeout(format!(
                         "lockstep: the drives' TPDOs of bus cycle {cycle} did not arrive within {} s",
                         self.plan.startup_timeout_ns as f64 * 1e-9
@@ -409,7 +411,7 @@ impl Bridge<'_> {
         let sample = self.sample(seq);
         self.sample_tx
             .send(&sample, self.services.sample_subscriber_count())?;
-        let deadline = if self.plan.lockstep {
+        let deadline = if self.plan.unpaced() {
             monotonic_ns().saturating_add(self.plan.startup_timeout_ns)
         } else {
             start + (self.plan.deadline_fraction * self.plan.period_ns as f64) as u64
@@ -458,7 +460,7 @@ impl Bridge<'_> {
                     self.master.set_target_position(node_idx, reference_m);
                 }
             }
-            None if self.plan.lockstep => {
+            None if self.plan.unpaced() => {
                 return Err(RoleError::Timeout(format!(
                     "lockstep: no Command for Sample {seq} within {} s",
                     self.plan.startup_timeout_ns as f64 * 1e-9

@@ -93,6 +93,10 @@ pub struct BusPlan {
     /// Whether the roles delay their frames by their frame time at the bitrate (for a
     /// bus without timing of its own, like vcan); off unless `--emulate-bitrate`.
     pub emulate_bitrate: bool,
+    /// Whether the bus is the clock (`--bus-clock`): the master paces SYNC at the period in
+    /// realtime while the plant runs in lockstep and steps once per bus cycle, as a plant
+    /// behind drives under a real CANopen master would. Off unless asked for.
+    pub bus_clock: bool,
 }
 
 impl BusPlan {
@@ -145,7 +149,14 @@ impl BusPlan {
             startup_timeout_ns: (scenario.run.startup_timeout_s * 1e9) as u64,
             deadline_fraction: scenario.run.deadline_fraction,
             emulate_bitrate: false,
+            bus_clock: false,
         })
+    }
+
+    /// Whether the bus runs without wall-clock pacing: a lockstep plant that the bus does
+    /// not clock. Then every wait is bounded only by the startup timeout.
+    pub fn unpaced(&self) -> bool {
+        self.lockstep && !self.bus_clock
     }
 
     /// Heartbeat and SYNC/RPDO watchdog timeout in lockstep \[ms\]: the startup timeout

@@ -529,6 +529,69 @@ pub fn closed_loop_realtime_over_can() -> CaseResult {
     Ok(())
 }
 
+/// The bus as the clock (`--bus-clock`): the master sends SYNC every 5 ms in realtime and
+/// the lockstep plant steps once per bus cycle, so Samples are fresh at each SYNC instead
+/// of waiting for it on an unrelated clock. Every plant cycle is answered (no miss, no late
+/// command), the gantry converges, and the master exchanges most bus cycles.
+pub fn closed_loop_bus_clocked_over_can() -> CaseResult {
+    let scenario = realtime_scenario().replace("mode = \"realtime\"", "mode = \"lockstep\"");
+    let run = Loop::start(&scenario, "canbc", &["--bus-clock"])?.finish();
+    let report = run.report()?;
+    let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
+    run.check(field("cycles").as_u64() == Some(REALTIME_CYCLES), "cycles")?;
+    run.check(field("fault").is_null(), "plant fault")?;
+    for (name, code, _, _) in &run.others {
+        run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
+    }
+    let final_m: Vec<f64> = field("final_position_m")
+        .as_array()
+        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+        .unwrap_or_default();
+    run.check(
+        final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
+        &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
+    )?;
+    let master = run.stderr_of("master");
+    let n_incomplete = count_before(master, "incomplete").unwrap_or(u64::MAX);
+    let n_master_late = count_before(master, "late commands").unwrap_or(u64::MAX);
+    let n_exchanges = count_before(master, "cycles exchanged").unwrap_or(0);
+    // Clocked by the bus, the plant has no deadline of its own: every plant cycle is
+    // answered by the Command of its bus cycle, none is missed or late (a realtime plant on
+    // its own clock misses most deadlines here, see closed_loop_realtime_over_can).
+    let count = |name: &str| field(name).as_u64().unwrap_or(u64::MAX);
+    let round_trips = report["round_trip_ns"]["count"].as_u64().unwrap_or(0);
+    run.check(
+        count("deadline_misses") == 0
+            && count("late_commands") == 0
+            && count("rejected_commands") == 0
+            && round_trips == REALTIME_CYCLES,
+        &format!(
+            "plant: {} deadline misses, {} late, {} rejected, {round_trips} round trips",
+            count("deadline_misses"),
+            count("late_commands"),
+            count("rejected_commands")
+        ),
+    )?;
+    // Generous bounds for the emulated VM (counts, not timing): most bus cycles carry a
+    // fresh Sample and its Command.
+    run.check(
+        n_exchanges >= REALTIME_CYCLES / 2 && n_master_late <= REALTIME_CYCLES / 4,
+        &format!(
+            "master: {n_exchanges} exchanged, {n_incomplete} incomplete, {n_master_late} late"
+        ),
+    )?;
+    println!(
+        "closed loop clocked by the bus over vcan0 at {REALTIME_HZ} Hz: {REALTIME_CYCLES} plant cycles in {:.2} s wall; \
+         master {n_exchanges} exchanged, {n_incomplete} incomplete, {n_master_late} late; y = {final_m:?} m, \
+         rms tracking {}, plant round trip {}",
+        run.loop_time.as_secs_f64(),
+        report["rms_tracking_error_m"],
+        report["round_trip_ns"]
+    );
+    let _ = std::fs::remove_dir_all(&run.dir);
+    Ok(())
+}
+
 /// A drive fault in the middle of a lockstep run over vcan0 does not stall the plant: an
 /// SDO write to node 1's simulated-fault object 0x2002 (from a third socket, once the run
 /// is 100 cycles in) faults the drive; the drive-sim answers the plant with zero voltage

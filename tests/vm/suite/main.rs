@@ -56,6 +56,10 @@ const CASES: &[Case] = &[
         closed_loop::closed_loop_realtime_over_can,
     ),
     (
+        "closed_loop_bus_clocked_over_can",
+        closed_loop::closed_loop_bus_clocked_over_can,
+    ),
+    (
         "stopped_drive_is_rebooted_mid_run_over_can",
         closed_loop::stopped_drive_is_rebooted_mid_run_over_can,
     ),
