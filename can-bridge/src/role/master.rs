@@ -33,6 +33,10 @@ use crate::units::Scaling;
 const MIN_BOOT_CYCLE_NS: u64 = 1_000_000;
 /// A drive in trouble is rebooted at most this often.
 const RECOVER_INTERVAL_NS: u64 = 200_000_000;
+/// A drive that reports NMT stopped is left alone this long before it is rebooted: the
+/// drive-sim ends a run by stopping every node one heartbeat after the other, and
+/// rebooting the first before the last arrived would hide the end of the run.
+const STOP_GRACE_NS: u64 = 300_000_000;
 /// Recoveries of one drive in a row that do not bring it back to operation enabled
 /// before the master gives up and ends the run.
 const MAX_RECOVERY_ATTEMPTS: u32 = 3;
@@ -66,6 +70,8 @@ struct Bridge<'a> {
     command_rx: Receiver<ipc::Service, Command>,
     services: HilServices<ipc::Service>,
     last_recover_ns: [u64; MAX_DRIVES],
+    /// Since when each drive reports NMT stopped.
+    stopped_since_ns: [Option<u64>; MAX_DRIVES],
     /// Recoveries per drive since it was last operation enabled.
     attempts: [u32; MAX_DRIVES],
     summary: MasterSummary,
@@ -132,6 +138,7 @@ pub fn run(
         command_rx,
         services,
         last_recover_ns: [0; MAX_DRIVES],
+        stopped_since_ns: [None; MAX_DRIVES],
         attempts: [0; MAX_DRIVES],
         summary: MasterSummary::default(),
     };
@@ -514,6 +521,14 @@ impl Bridge<'_> {
     fn recover_failed(&mut self, now: u64) -> Result<(), RoleError> {
         let running = self.summary.n_exchanges > 0;
         for idx in 0..self.plan.nodes.len() {
+            if self.master.nmt_state(idx) == Some(NmtState::Stopped) {
+                let since = *self.stopped_since_ns[idx].get_or_insert(now);
+                if now.saturating_sub(since) < STOP_GRACE_NS {
+                    continue;
+                }
+            } else {
+                self.stopped_since_ns[idx] = None;
+            }
             let troubled = matches!(
                 self.master.phase(idx),
                 Some(NodePhase::Faulted | NodePhase::Lost | NodePhase::Failed)
