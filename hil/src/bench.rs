@@ -6,14 +6,19 @@
 //!   shared-memory seqlock (the physical limit).
 //! - `hil bench loop`: the full closed loop (`hil run`) at several realtime rates, plus
 //!   lockstep throughput.
+//! - `hil bench scaling`: round trip and CPU against the number of controller processes
+//!   (fan-out over our runtime) and against the payload size (iceoryx2 zero-copy vs a Unix
+//!   stream socket).
 //!
 //! Benchmarks print what they measure; nothing here asserts on timing.
 
 mod closed_loop;
+mod scaling;
 mod seqlock;
 mod transport;
 
 pub use closed_loop::{run_loop, LoopArgs};
+pub use scaling::{run_payload_peer, run_scaling, PayloadPeerArgs, ScalingArgs};
 pub use transport::{run_peer, run_transport, PeerArgs, TransportArgs};
 
 /// CPU time this process has used so far, all threads [ns] (CLOCK_PROCESS_CPUTIME_ID).

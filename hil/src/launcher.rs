@@ -300,6 +300,13 @@ fn supervise(
         )?),
         None => None,
     };
+    // On a terminal, a progress bar with live round-trip figures (one more telemetry
+    // subscriber; the plant waits for it too). Dropped, and so cleared, when this returns.
+    let progress = crate::progress::Progress::start_on_terminal(
+        instance,
+        scenario.n_cycles(),
+        scenario.run.mode == Mode::Realtime,
+    );
     let mut children = vec![spawn(
         "plant-server",
         &[
@@ -312,6 +319,8 @@ fn supervise(
             report_path.display().to_string(),
             "--expect-recorders".into(),
             usize::from(recorder.is_some()).to_string(),
+            "--expect-monitors".into(),
+            usize::from(progress.is_some()).to_string(),
         ],
     )?];
     for (idx, c) in scenario.controllers.iter().enumerate() {

@@ -4,6 +4,7 @@
 mod bench;
 mod inspect;
 mod launcher;
+mod progress;
 mod record;
 mod reproduce;
 
@@ -100,9 +101,15 @@ enum BenchCommand {
     Transport(bench::TransportArgs),
     /// The closed loop at several realtime rates, and lockstep throughput.
     Loop(bench::LoopArgs),
-    /// The answering process of `hil bench transport`.
+    /// Round trip and CPU against the number of controller processes and the payload size.
+    Scaling(bench::ScalingArgs),
+    /// The answering process of `hil bench transport` and of the controller rows of
+    /// `hil bench scaling`.
     #[command(hide = true)]
     Peer(bench::PeerArgs),
+    /// The echoing process of the payload rows of `hil bench scaling`.
+    #[command(name = "payload-peer", hide = true)]
+    PayloadPeer(bench::PayloadPeerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -287,6 +294,8 @@ fn bench(what: BenchCommand) -> anyhow::Result<i32> {
         BenchCommand::Transport(args) => return bench::run_transport(&args),
         BenchCommand::Loop(args) => return bench::run_loop(&args),
         BenchCommand::Peer(args) => return bench::run_peer(&args),
+        BenchCommand::Scaling(args) => return bench::run_scaling(&args),
+        BenchCommand::PayloadPeer(args) => return bench::run_payload_peer(&args),
         BenchCommand::Model { steps } => {
             println!("| model | ns per RK4 step | % of a core at 20 kHz x 4 substeps |");
             println!("| --- | --- | --- |");

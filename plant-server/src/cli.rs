@@ -27,6 +27,10 @@ pub struct Args {
     /// Recorders that must connect before the first cycle.
     #[arg(long, default_value_t = 0)]
     pub expect_recorders: usize,
+    /// Telemetry-only subscribers (a progress display) that must connect before the first
+    /// cycle.
+    #[arg(long, default_value_t = 0)]
+    pub expect_monitors: usize,
 }
 
 /// Runs the plant-server; returns the process exit code.
@@ -48,6 +52,7 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     let options = ServerOptions {
         instance,
         expect_recorders: args.expect_recorders,
+        expect_monitors: args.expect_monitors,
     };
     let report = server::run::<ipc::Service>(&scenario, &options, stop)?;
     let json = serde_json::to_string_pretty(&report)?;

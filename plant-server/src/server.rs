@@ -31,6 +31,9 @@ pub struct ServerOptions {
     pub instance: String,
     /// Recorders that must be connected before the first cycle.
     pub expect_recorders: usize,
+    /// Telemetry-only subscribers (the launcher's progress display) that must be connected
+    /// before the first cycle.
+    pub expect_monitors: usize,
 }
 
 /// Why the plant-server could not run.
@@ -505,9 +508,9 @@ fn wait_for_peers<S: Service>(
                 n_controllers + options.expect_recorders,
             ),
             (
-                "telemetry subscribers (recorders)",
+                "telemetry subscribers (recorders and monitors)",
                 services.telemetry_subscriber_count(),
-                options.expect_recorders,
+                options.expect_recorders + options.expect_monitors,
             ),
         ];
         let missing = checks.iter().find(|(_, have, want)| have < want);

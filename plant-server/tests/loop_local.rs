@@ -31,6 +31,7 @@ fn run_with(
     let options = ServerOptions {
         instance: instance.to_string(),
         expect_recorders: 0,
+        expect_monitors: 0,
     };
     thread::scope(|scope| {
         let inst = instance.to_string();

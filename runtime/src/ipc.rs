@@ -266,6 +266,14 @@ impl<S: Service> HilServices<S> {
         ))
     }
 
+    /// A telemetry subscriber for a monitor (a progress display): the deepest buffer, no
+    /// event listener. The plant counts a publish that finds its buffer full as
+    /// undelivered, so its owner must drain it at least every
+    /// `MAX_SUBSCRIBER_BUFFER` cycles.
+    pub fn telemetry_monitor(&self) -> Result<Receiver<S, Telemetry>, IpcError> {
+        Receiver::new_without_event(&self.telemetry, &self.names.telemetry, MAX_SUBSCRIBER_BUFFER)
+    }
+
     /// Number of subscribers currently connected to the telemetry topic.
     pub fn telemetry_subscriber_count(&self) -> usize {
         self.telemetry.dynamic_config().number_of_subscribers()
@@ -364,6 +372,11 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
                 .map_err(|e| self.transfer_error("notify", e.to_string()))?;
         }
         Ok(delivered)
+    }
+
+    /// Service name.
+    pub fn service(&self) -> &str {
+        &self.service
     }
 
     fn transfer_error(&self, op: &'static str, reason: String) -> IpcError {

@@ -119,7 +119,8 @@ const ALL_TRANSPORTS: [Transport; 8] = [
 ];
 
 impl Transport {
-    fn name(self) -> &'static str {
+    /// Name in tables and on the command line.
+    pub(super) fn name(self) -> &'static str {
         match self {
             Self::Seqlock => "seqlock",
             Self::Iceoryx2Poll => "iceoryx2-poll",
@@ -133,7 +134,7 @@ impl Transport {
     }
 
     /// The wait strategy of a `hil-*` row.
-    fn wait_strategy(self) -> Option<WaitStrategy> {
+    pub(super) fn wait_strategy(self) -> Option<WaitStrategy> {
         match self {
             Self::HilSpin => Some(WaitStrategy::Spin),
             Self::HilSpinThenBlock => Some(WaitStrategy::SpinThenBlock { spin_us: 50 }),
@@ -204,7 +205,7 @@ pub trait Endpoint<Tx, Rx> {
 // ---------------------------------------------------------------------------------------
 // Our runtime's path.
 
-struct HilEndpoint<Tx, Rx>
+pub(super) struct HilEndpoint<Tx, Rx>
 where
     Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
     Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
@@ -213,11 +214,14 @@ where
     sender: Sender<ipc::Service, Tx>,
     receiver: Receiver<ipc::Service, Rx>,
     strategy: WaitStrategy,
+    /// Subscribers every send must reach (the peers).
+    n_receivers: usize,
     _services: HilServices<ipc::Service>,
     _node: Node<ipc::Service>,
 }
 
-fn hil_parent(
+/// The measuring side of a `hil-*` row: publishes Samples, receives Commands.
+pub(super) fn hil_parent(
     instance: &str,
     strategy: WaitStrategy,
 ) -> anyhow::Result<HilEndpoint<Sample, Command>> {
@@ -227,6 +231,7 @@ fn hil_parent(
         sender: services.sample_publisher()?,
         receiver: services.command_subscriber()?,
         strategy,
+        n_receivers: 1,
         _services: services,
         _node: node,
     })
@@ -242,9 +247,22 @@ fn hil_peer(
         sender: services.command_publisher()?,
         receiver: services.sample_subscriber()?,
         strategy,
+        n_receivers: 1,
         _services: services,
         _node: node,
     })
+}
+
+impl<Tx, Rx> HilEndpoint<Tx, Rx>
+where
+    Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
+    Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    /// Every send must reach `n_receivers` subscribers (fan-out to several peers).
+    pub(super) fn with_receivers(mut self, n_receivers: usize) -> Self {
+        self.n_receivers = n_receivers;
+        self
+    }
 }
 
 impl<Tx, Rx> Endpoint<Tx, Rx> for HilEndpoint<Tx, Rx>
@@ -253,10 +271,12 @@ where
     Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
     fn send(&mut self, value: &Tx) -> anyhow::Result<()> {
-        if self.sender.send(value, 1)? < 1 {
+        let delivered = self.sender.send(value, self.n_receivers)?;
+        if delivered < self.n_receivers {
             bail!(
-                "{}: the peer did not get the message",
-                self.receiver.service()
+                "{}: only {delivered} of {} peers got the message",
+                self.sender.service(),
+                self.n_receivers
             );
         }
         Ok(())
@@ -547,27 +567,38 @@ fn pong<E: Endpoint<Command, Sample>>(
 // The measuring process.
 
 /// The peer process; killed and reaped if dropped before it finished.
-struct Peer {
+pub(super) struct Peer {
     child: Child,
     stdout: BufReader<ChildStdout>,
     finished: bool,
 }
 
 impl Peer {
-    fn spawn(
+    /// Starts `hil bench peer` answering on `transport`.
+    pub(super) fn spawn(
         transport: Transport,
         rendezvous: &str,
         warmup: u64,
         cpu: Option<usize>,
     ) -> anyhow::Result<Self> {
+        let mut args: Vec<String> = ["bench", "peer", "--transport", transport.name()]
+            .into_iter()
+            .map(String::from)
+            .collect();
+        args.extend(["--rendezvous".to_string(), rendezvous.to_string()]);
+        args.extend(["--warmup".to_string(), warmup.to_string()]);
+        args.extend(cpu.map(|cpu| format!("--cpu={cpu}")));
+        Self::spawn_with(&args)
+    }
+
+    /// Starts this executable with `args` as a peer that prints `ready` and, at the end,
+    /// `cpu_ns N` on its stdout.
+    pub(super) fn spawn_with(args: &[String]) -> anyhow::Result<Self> {
         use std::os::unix::process::CommandExt;
         let exe = std::env::current_exe().context("cannot find the hil executable")?;
         let mut command = std::process::Command::new(&exe);
         command
-            .args(["bench", "peer", "--transport", transport.name()])
-            .args(["--rendezvous", rendezvous])
-            .args(["--warmup", &warmup.to_string()])
-            .args(cpu.map(|cpu| format!("--cpu={cpu}")))
+            .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
@@ -590,7 +621,7 @@ impl Peer {
     }
 
     /// Reads the next line and returns what follows `key`.
-    fn expect_line(&mut self, key: &str) -> anyhow::Result<String> {
+    pub(super) fn expect_line(&mut self, key: &str) -> anyhow::Result<String> {
         let mut line = String::new();
         self.stdout.read_line(&mut line)?;
         match line.strip_prefix(key) {
@@ -600,7 +631,7 @@ impl Peer {
     }
 
     /// Waits for the peer's CPU time and its exit.
-    fn finish(mut self) -> anyhow::Result<u64> {
+    pub(super) fn finish(mut self) -> anyhow::Result<u64> {
         let cpu = self.expect_line("cpu_ns ")?;
         let status = self.child.wait()?;
         self.finished = true;
@@ -944,7 +975,7 @@ fn render(table: &TransportTable) -> String {
 }
 
 /// Pins the calling thread (the whole process when single-threaded) to `cpu`.
-fn pin_to_cpu(cpu: usize) -> anyhow::Result<()> {
+pub(super) fn pin_to_cpu(cpu: usize) -> anyhow::Result<()> {
     // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET and sched_setaffinity get a
     // valid pointer to it and its size.
     let rc = unsafe {
