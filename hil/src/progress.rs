@@ -100,9 +100,8 @@ impl LiveFigures {
         self.cycles_done = telemetry.seq + 1;
         let missed = telemetry.flags & TELEMETRY_DEADLINE_MISS != 0;
         if !missed && telemetry.command_arrival_ns != 0 {
-            self.round_trip.record(
-                telemetry.command_arrival_ns as i64 - telemetry.sample_publish_ns as i64,
-            );
+            self.round_trip
+                .record(telemetry.command_arrival_ns as i64 - telemetry.sample_publish_ns as i64);
         }
         if realtime {
             self.tick_lateness.record(telemetry.tick_lateness_ns);
@@ -170,7 +169,9 @@ impl Progress {
                 let result = thread.join();
                 match result {
                     Ok(Err(e)) => Err(e),
-                    _ => Err(anyhow::anyhow!("the progress thread ended before subscribing")),
+                    _ => Err(anyhow::anyhow!(
+                        "the progress thread ended before subscribing"
+                    )),
                 }
             }
         }
@@ -226,23 +227,24 @@ fn display(
         .progress_chars("=> "),
     );
     let mut figures = LiveFigures::default();
-    let started = Instant::now();
-    let mut last_draw = started;
+    let mut first_record_at: Option<Instant> = None;
+    let mut last_draw = Instant::now();
     bar.set_message(figures.lines(realtime));
     loop {
         let stopping = stop.load(Ordering::Relaxed);
         let mut n_drained = 0u64;
         // After the plant has gone the topic may report errors; what was shown stays shown.
         while let Ok(Some(telemetry)) = receiver.try_receive() {
+            first_record_at.get_or_insert_with(Instant::now);
             figures.record(&telemetry, realtime);
             n_drained += 1;
         }
         if last_draw.elapsed() >= REDRAW_PERIOD {
             bar.set_position(figures.cycles_done);
-            bar.set_prefix(format!(
-                "{:.0}/s",
-                figures.cycles_done as f64 / started.elapsed().as_secs_f64()
-            ));
+            if let Some(first) = first_record_at {
+                let elapsed_s = first.elapsed().as_secs_f64().max(1e-3);
+                bar.set_prefix(format!("{:.0}/s", figures.cycles_done as f64 / elapsed_s));
+            }
             bar.set_message(figures.lines(realtime));
             last_draw = Instant::now();
         }

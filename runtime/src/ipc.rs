@@ -271,7 +271,11 @@ impl<S: Service> HilServices<S> {
     /// undelivered, so its owner must drain it at least every
     /// `MAX_SUBSCRIBER_BUFFER` cycles.
     pub fn telemetry_monitor(&self) -> Result<Receiver<S, Telemetry>, IpcError> {
-        Receiver::new_without_event(&self.telemetry, &self.names.telemetry, MAX_SUBSCRIBER_BUFFER)
+        Receiver::new_without_event(
+            &self.telemetry,
+            &self.names.telemetry,
+            MAX_SUBSCRIBER_BUFFER,
+        )
     }
 
     /// Number of subscribers currently connected to the telemetry topic.

@@ -105,12 +105,14 @@ pub struct Percentiles {
 }
 
 impl Percentiles {
-    /// One line in the style of cyclictest: `min/p50/p90/p99/p99.9/max` in microseconds.
+    /// One line in the style of cyclictest and rmw_iceoryx2's benchmark:
+    /// `min/avg/p50/p90/p99/p99.9/max` in microseconds.
     pub fn line_us(&self) -> String {
         let us = |v: u64| v as f64 / 1000.0;
         format!(
-            "min {:>8.1}  p50 {:>8.1}  p90 {:>8.1}  p99 {:>8.1}  p99.9 {:>8.1}  max {:>9.1} us",
+            "min {:>8.1}  avg {:>8.1}  p50 {:>8.1}  p90 {:>8.1}  p99 {:>8.1}  p99.9 {:>8.1}  max {:>9.1} us",
             us(self.min),
+            self.mean / 1000.0,
             us(self.p50),
             us(self.p90),
             us(self.p99),
@@ -188,6 +190,20 @@ mod tests {
         assert!((499_000..=501_000).contains(&s.p50), "p50 {}", s.p50);
         assert!((989_000..=991_000).contains(&s.p99), "p99 {}", s.p99);
         assert!(s.max >= 999_000);
+    }
+
+    #[test]
+    fn the_report_line_gives_min_avg_percentiles_and_max_in_us() {
+        let mut h = LatencyHistogram::new();
+        for v in [1_000, 2_000, 3_000, 10_000] {
+            h.record(v);
+        }
+        let line = h.summary().line_us();
+        assert!(
+            line.starts_with("min      1.0  avg      4.0  p50      2.0"),
+            "{line}"
+        );
+        assert!(line.ends_with("max      10.0 us"), "{line}");
     }
 
     #[test]

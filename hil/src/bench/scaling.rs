@@ -44,7 +44,6 @@ pub const PAYLOAD_SIZES: [usize; 5] = [128, 1024, 8192, 65536, 524288];
 /// Most controller processes: the sample topic has room for `runtime::ipc::MAX_SUBSCRIBERS`.
 const MAX_CONTROLLERS: usize = runtime::ipc::MAX_SUBSCRIBERS;
 
-
 /// `hil bench scaling` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ScalingArgs {
@@ -62,7 +61,11 @@ pub struct ScalingArgs {
     #[arg(long, default_value = "hil-predictive")]
     pub wait: Transport,
     /// Payload sizes [bytes], comma-separated, each one of 128, 1024, 8192, 65536, 524288.
-    #[arg(long, value_delimiter = ',', default_value = "128,1024,8192,65536,524288")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "128,1024,8192,65536,524288"
+    )]
     pub bytes: Vec<usize>,
     /// Print JSON (`controllers` rows: n_controllers, p50_ns, ..., cpu_s; `payload` rows:
     /// bytes, transport, p50_ns, ..., cpu_s).
@@ -265,7 +268,9 @@ impl PayloadEndpoint for UdsStreamEndpoint {
     }
 
     fn receive(&mut self) -> anyhow::Result<u64> {
-        self.stream.read_exact(&mut self.rx).context("uds receive")?;
+        self.stream
+            .read_exact(&mut self.rx)
+            .context("uds receive")?;
         payload_seq(&self.rx)
     }
 }
@@ -357,8 +362,8 @@ fn measure_uds(n_bytes: usize, warmup: u64, iterations: u64) -> anyhow::Result<M
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let path = dir.join("payload.sock");
     let result = (|| {
-        let listener = UnixListener::bind(&path)
-            .with_context(|| format!("cannot bind {}", path.display()))?;
+        let listener =
+            UnixListener::bind(&path).with_context(|| format!("cannot bind {}", path.display()))?;
         let mut peer = Peer::spawn_with(&payload_peer_args(
             PayloadTransport::Uds,
             n_bytes,
