@@ -134,6 +134,18 @@ fn payload_seq(payload: &[u8]) -> anyhow::Result<u64> {
     Ok(head)
 }
 
+/// Median time to write a payload of `n_bytes` with [`fill_payload`] [ns].
+fn median_fill_ns(n_bytes: usize) -> u64 {
+    let mut payload = vec![0u8; n_bytes];
+    let mut histogram = LatencyHistogram::new();
+    for seq in 0..1000u64 {
+        let start_ns = monotonic_ns();
+        fill_payload(std::hint::black_box(&mut payload), seq);
+        histogram.record((monotonic_ns() - start_ns) as i64);
+    }
+    histogram.summary().p50
+}
+
 /// One side of a payload ping-pong.
 trait PayloadEndpoint {
     fn send(&mut self, seq: u64) -> anyhow::Result<()>;
@@ -593,6 +605,11 @@ struct PayloadRow {
     transport: &'static str,
     #[serde(flatten)]
     figures: Figures,
+    /// Median time to write one payload of this size in this process (what every producer
+    /// pays, whatever the transport; a round trip writes two) [ns].
+    fill_ns: u64,
+    /// p50 minus two payload writes: what the transport itself costs [ns].
+    p50_minus_fill_ns: u64,
     /// p50 divided by the same transport's p50 at the smallest size measured.
     p50_over_smallest: f64,
 }
@@ -669,6 +686,7 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
 
     let mut payload = Vec::new();
     for &n_bytes in &args.bytes {
+        let fill_ns = median_fill_ns(n_bytes);
         for transport in [PayloadTransport::Iceoryx2, PayloadTransport::Uds] {
             progress(format!("{n_bytes} B over {}", transport.name()));
             let measured = match transport {
@@ -678,10 +696,13 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
                 PayloadTransport::Uds => measure_uds(n_bytes, warmup, iterations),
             }
             .with_context(|| format!("{n_bytes} B over {}", transport.name()))?;
+            let figures = Figures::new(&measured);
             payload.push(PayloadRow {
                 bytes: n_bytes,
                 transport: transport.name(),
-                figures: Figures::new(&measured),
+                fill_ns,
+                p50_minus_fill_ns: figures.p50_ns.saturating_sub(2 * fill_ns),
+                figures,
                 p50_over_smallest: 0.0,
             });
         }
@@ -753,18 +774,25 @@ fn render(table: &ScalingTable) -> String {
              stream socket (copies, blocking)\n\n",
         );
         out.push_str(
-            "| bytes | transport | p50 | p90 | p99 | p99.9 | max | avg | CPU s | CPU cores | CPU us/rt | p50 / smallest |\n",
+            "| bytes | transport | p50 | p90 | p99 | p99.9 | max | avg | CPU s | CPU cores | CPU us/rt | p50 / smallest | write | p50 - 2 writes |\n",
         );
-        out.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        out.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
         for row in &table.payload {
             out.push_str(&format!(
-                "| {} | {} | {} | {:.2} |\n",
+                "| {} | {} | {} | {:.2} | {} | {} |\n",
                 row.bytes,
                 row.transport,
                 row.figures.cells(),
-                row.p50_over_smallest
+                row.p50_over_smallest,
+                us(row.fill_ns),
+                us(row.p50_minus_fill_ns)
             ));
         }
+        out.push_str(
+            "\nwrite = median time to write one payload in this process (both sides write one \
+             per round trip, whatever the transport);\np50 - 2 writes = what the transport \
+             itself adds\n",
+        );
     }
     out
 }
