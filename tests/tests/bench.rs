@@ -1,0 +1,81 @@
+//! `hil bench scaling` end to end: the controller fan-out and the payload ping-pong run as
+//! real processes and report every round trip; bad flags are errors naming the flag. No
+//! timing is asserted (figures are printed, not tested).
+
+use tests::{hil, json};
+
+#[test]
+fn scaling_bench_measures_every_round_trip_of_each_row_and_all_processes_cpu() {
+    let out = hil(&[
+        "bench",
+        "scaling",
+        "--json",
+        "--iterations",
+        "200",
+        "--warmup",
+        "20",
+        "--controllers",
+        "1,4",
+        "--bytes",
+        "128,524288",
+    ]);
+    assert!(
+        out.status.success(),
+        "hil bench scaling failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = json(&out);
+    let controllers = table["controllers"].as_array().expect("controllers rows");
+    let n_controllers: Vec<u64> = controllers
+        .iter()
+        .map(|r| r["n_controllers"].as_u64().unwrap())
+        .collect();
+    assert_eq!(n_controllers, [1, 4]);
+    let payload = table["payload"].as_array().expect("payload rows");
+    let sizes: Vec<(u64, &str)> = payload
+        .iter()
+        .map(|r| {
+            (
+                r["bytes"].as_u64().unwrap(),
+                r["transport"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        sizes,
+        [
+            (128, "iceoryx2"),
+            (128, "uds"),
+            (524288, "iceoryx2"),
+            (524288, "uds")
+        ]
+    );
+    for row in controllers.iter().chain(payload) {
+        assert_eq!(row["samples"], 200, "every round trip recorded: {row}");
+        assert!(row["cpu_s"].as_f64().unwrap() > 0.0, "CPU counted: {row}");
+        assert!(row["min_ns"].as_u64().unwrap() <= row["p50_ns"].as_u64().unwrap());
+        assert!(row["p50_ns"].as_u64().unwrap() <= row["max_ns"].as_u64().unwrap());
+    }
+}
+
+#[test]
+fn scaling_bench_rejects_bad_flags_naming_them() {
+    for (args, needle) in [
+        (&["--controllers", "0"][..], "--controllers"),
+        (&["--controllers", "9"][..], "--controllers"),
+        (&["--bytes", "100"][..], "--bytes"),
+        (&["--wait", "uds"][..], "--wait"),
+        (&["--iterations", "0"][..], "--iterations"),
+    ] {
+        let mut full = vec!["bench", "scaling"];
+        full.extend_from_slice(args);
+        let out = hil(&full);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} was accepted");
+        assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+        assert!(
+            stderr.contains(needle),
+            "{args:?}: {needle} not in {stderr}"
+        );
+    }
+}
