@@ -16,6 +16,8 @@ use anyhow::{bail, Context};
 use runtime::report::RunReport;
 use runtime::scenario::{Mode, Scenario};
 
+use crate::progress::{Display, Progress};
+
 /// `hil run` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -218,7 +220,15 @@ pub fn run_scenario(
     timeout_s: Option<f64>,
     keep_workdir: bool,
 ) -> anyhow::Result<RunOutcome> {
-    run_scenario_recorded(scenario, timeout_s, keep_workdir, None)
+    run_scenario_with(scenario, timeout_s, keep_workdir, None, Display::OnTerminal)
+}
+
+/// [`run_scenario`] without the progress display, for benchmarks.
+pub fn run_scenario_without_display(
+    scenario: &Scenario,
+    timeout_s: Option<f64>,
+) -> anyhow::Result<RunOutcome> {
+    run_scenario_with(scenario, timeout_s, false, None, Display::Never)
 }
 
 /// [`run_scenario`], with a recorder writing the run to `record` (MCAP) if given.
@@ -227,6 +237,22 @@ pub fn run_scenario_recorded(
     timeout_s: Option<f64>,
     keep_workdir: bool,
     record: Option<&Path>,
+) -> anyhow::Result<RunOutcome> {
+    run_scenario_with(
+        scenario,
+        timeout_s,
+        keep_workdir,
+        record,
+        Display::OnTerminal,
+    )
+}
+
+fn run_scenario_with(
+    scenario: &Scenario,
+    timeout_s: Option<f64>,
+    keep_workdir: bool,
+    record: Option<&Path>,
+    display: Display,
 ) -> anyhow::Result<RunOutcome> {
     let stop = runtime::signals::install_stop_flag();
     let instance = scenario
@@ -251,6 +277,7 @@ pub fn run_scenario_recorded(
         timeout_s,
         stop,
         record,
+        display,
     );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
@@ -282,6 +309,7 @@ fn supervise(
     timeout_s: Option<f64>,
     stop: &std::sync::atomic::AtomicBool,
     record: Option<&Path>,
+    display: Display,
 ) -> anyhow::Result<()> {
     let scenario_arg = scenario_path.display().to_string();
     // The recorder subscribes before the plant starts; the plant waits for it before cycle 0.
@@ -302,11 +330,14 @@ fn supervise(
     };
     // On a terminal, a progress bar with live round-trip figures (one more telemetry
     // subscriber; the plant waits for it too). Dropped, and so cleared, when this returns.
-    let progress = crate::progress::Progress::start_on_terminal(
-        instance,
-        scenario.n_cycles(),
-        scenario.run.mode == Mode::Realtime,
-    );
+    let progress = match display {
+        Display::OnTerminal => Progress::start_on_terminal(
+            instance,
+            scenario.n_cycles(),
+            scenario.run.mode == Mode::Realtime,
+        ),
+        Display::Never => None,
+    };
     let mut children = vec![spawn(
         "plant-server",
         &[

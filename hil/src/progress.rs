@@ -1,6 +1,7 @@
-//! The progress display of `hil run` (and of `hil reproduce` and `hil bench loop`, which run
-//! through the same launcher): on a terminal, a bar of cycles done out of the total and
-//! live cyclictest-style lines of the round trip and, in realtime mode, the tick lateness.
+//! The progress display of `hil run` (and of `hil reproduce`, which runs through the same
+//! launcher; benchmarks run without it): on a terminal, a bar of cycles done out of the
+//! total and live cyclictest-style lines of the round trip and, in realtime mode, the tick
+//! lateness.
 //! When stderr is not a terminal nothing is created and nothing is printed.
 //!
 //! The figures come from the plant's Telemetry topic, read by one more subscriber in a
@@ -70,7 +71,8 @@ impl LiveStats {
 
     /// One line in the style of cyclictest:
     /// `round trip    C:   123456 Min    1.2 Act    2.3 Avg    2.0 Max    40.1 us`
-    /// (79 columns up to a maximum of 10 s, so it fits an 80-column terminal).
+    /// (at most 79 columns while Min, Act and Avg stay below 100 ms and Max below 10 s, so
+    /// it fits an 80-column terminal).
     pub fn line(&self, label: &str) -> String {
         let us = |v: f64| v / 1000.0;
         format!(
@@ -119,6 +121,15 @@ impl LiveFigures {
         }
         text
     }
+}
+
+/// Whether a run shows the progress display.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Display {
+    /// When stderr is a terminal (`hil run`, `hil reproduce`).
+    OnTerminal,
+    /// Never: benchmarks, whose figures one more subscriber and thread would change.
+    Never,
 }
 
 /// The running display; dropping it stops the thread and clears the bar.
@@ -296,8 +307,16 @@ mod tests {
         );
         stats.record(-500);
         assert!(stats.line("x").contains("Min    0.0 Act    0.0"));
-        stats.record(9_999_999_999);
-        assert!(stats.line("tick lateness").len() <= 79);
+        // Up to 100 ms for Min, Act and Avg and 10 s for Max, a line fits 80 columns.
+        let widest = LiveStats {
+            count: 99_999_999,
+            min_ns: 99_999_000,
+            act_ns: 99_999_000,
+            max_ns: 9_999_999_000,
+            sum_ns: 99_999_000 * 99_999_999,
+        };
+        let line = widest.line("tick lateness");
+        assert_eq!(line.len(), 79, "{line}");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use runtime::scenario::Mode;
 use serde::Serialize;
 
 use super::us;
-use crate::launcher::{resolve_scenario, run_scenario, RunArgs};
+use crate::launcher::{resolve_scenario, run_scenario_without_display, RunArgs};
 
 /// A miss rate below this counts as holding the rate.
 const MAX_MISS_RATE: f64 = 1e-4;
@@ -79,7 +79,7 @@ fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result
         keep_workdir: false,
     };
     let scenario = resolve_scenario(&args)?;
-    Ok(run_scenario(&scenario, None, false)?.report)
+    Ok(run_scenario_without_display(&scenario, None)?.report)
 }
 
 /// `hil bench loop`.
