@@ -276,8 +276,7 @@ fn run_scenario_with(
         &report_path,
         timeout_s,
         stop,
-        record,
-        display,
+        Observers { record, display },
     );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
@@ -301,6 +300,15 @@ fn run_scenario_with(
     })
 }
 
+/// What watches a run besides the plant and the controllers.
+#[derive(Debug, Clone, Copy)]
+struct Observers<'a> {
+    /// Record the run to this MCAP file (a `hil record` child).
+    record: Option<&'a Path>,
+    /// Whether to show the progress display.
+    display: Display,
+}
+
 fn supervise(
     scenario: &Scenario,
     instance: &str,
@@ -308,9 +316,9 @@ fn supervise(
     report_path: &Path,
     timeout_s: Option<f64>,
     stop: &std::sync::atomic::AtomicBool,
-    record: Option<&Path>,
-    display: Display,
+    observers: Observers<'_>,
 ) -> anyhow::Result<()> {
+    let Observers { record, display } = observers;
     let scenario_arg = scenario_path.display().to_string();
     // The recorder subscribes before the plant starts; the plant waits for it before cycle 0.
     let mut recorder = match record {
