@@ -16,6 +16,8 @@ use anyhow::{bail, Context};
 use runtime::report::RunReport;
 use runtime::scenario::{Mode, Scenario};
 
+use crate::progress::{Display, Progress};
+
 /// `hil run` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -224,7 +226,22 @@ pub fn run_scenario(
     timeout_s: Option<f64>,
     keep_workdir: bool,
 ) -> anyhow::Result<RunOutcome> {
-    run_scenario_recorded(scenario, timeout_s, keep_workdir, None, None)
+    run_scenario_with(
+        scenario,
+        timeout_s,
+        keep_workdir,
+        None,
+        None,
+        Display::OnTerminal,
+    )
+}
+
+/// [`run_scenario`] without the progress display, for benchmarks.
+pub fn run_scenario_without_display(
+    scenario: &Scenario,
+    timeout_s: Option<f64>,
+) -> anyhow::Result<RunOutcome> {
+    run_scenario_with(scenario, timeout_s, false, None, None, Display::Never)
 }
 
 /// [`run_scenario`], with a recorder writing the run to `record` (MCAP) if given, and the
@@ -236,6 +253,24 @@ pub fn run_scenario_recorded(
     keep_workdir: bool,
     record: Option<&Path>,
     plot: Option<&Path>,
+) -> anyhow::Result<RunOutcome> {
+    run_scenario_with(
+        scenario,
+        timeout_s,
+        keep_workdir,
+        record,
+        plot,
+        Display::OnTerminal,
+    )
+}
+
+fn run_scenario_with(
+    scenario: &Scenario,
+    timeout_s: Option<f64>,
+    keep_workdir: bool,
+    record: Option<&Path>,
+    plot: Option<&Path>,
+    display: Display,
 ) -> anyhow::Result<RunOutcome> {
     if let Some(dir) = plot {
         crate::plot::prepare_output_dir(dir, "--plot")?;
@@ -265,7 +300,10 @@ pub fn run_scenario_recorded(
         &report_path,
         timeout_s,
         stop,
-        record.as_deref(),
+        Observers {
+            record: record.as_deref(),
+            display,
+        },
     );
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
@@ -294,6 +332,15 @@ pub fn run_scenario_recorded(
     })
 }
 
+/// What watches a run besides the plant and the controllers.
+#[derive(Debug, Clone, Copy)]
+struct Observers<'a> {
+    /// Record the run to this MCAP file (a `hil record` child).
+    record: Option<&'a Path>,
+    /// Whether to show the progress display.
+    display: Display,
+}
+
 fn supervise(
     scenario: &Scenario,
     instance: &str,
@@ -301,8 +348,9 @@ fn supervise(
     report_path: &Path,
     timeout_s: Option<f64>,
     stop: &std::sync::atomic::AtomicBool,
-    record: Option<&Path>,
+    observers: Observers<'_>,
 ) -> anyhow::Result<()> {
+    let Observers { record, display } = observers;
     let scenario_arg = scenario_path.display().to_string();
     // The recorder subscribes before the plant starts; the plant waits for it before cycle 0.
     let mut recorder = match record {
@@ -320,6 +368,16 @@ fn supervise(
         )?),
         None => None,
     };
+    // On a terminal, a progress bar with live round-trip figures (one more telemetry
+    // subscriber; the plant waits for it too). Dropped, and so cleared, when this returns.
+    let progress = match display {
+        Display::OnTerminal => Progress::start_on_terminal(
+            instance,
+            scenario.n_cycles(),
+            scenario.run.mode == Mode::Realtime,
+        ),
+        Display::Never => None,
+    };
     let mut children = vec![spawn(
         "plant-server",
         &[
@@ -332,6 +390,8 @@ fn supervise(
             report_path.display().to_string(),
             "--expect-recorders".into(),
             usize::from(recorder.is_some()).to_string(),
+            "--expect-monitors".into(),
+            usize::from(progress.is_some()).to_string(),
         ],
     )?];
     for (idx, c) in scenario.controllers.iter().enumerate() {

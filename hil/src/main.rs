@@ -5,6 +5,7 @@ mod bench;
 mod inspect;
 mod launcher;
 mod plot;
+mod progress;
 mod record;
 mod reproduce;
 
@@ -107,12 +108,18 @@ enum BenchCommand {
     /// Round trip of a CANopen bus cycle over SocketCAN (SYNC to the last TPDO, and the
     /// full cycle) next to the shared-memory round trip, in one run.
     Can(bench::CanArgs),
-    /// The answering process of `hil bench transport`.
+    /// Round trip and CPU against the number of controller processes and the payload size.
+    Scaling(bench::ScalingArgs),
+    /// The answering process of `hil bench transport` and of the controller rows of
+    /// `hil bench scaling`.
     #[command(hide = true)]
     Peer(bench::PeerArgs),
     /// The drive-node and shared-memory answering process of `hil bench can`.
     #[command(name = "can-peer", hide = true)]
     CanPeer(bench::CanPeerArgs),
+    /// The echoing process of the payload rows of `hil bench scaling`.
+    #[command(name = "payload-peer", hide = true)]
+    PayloadPeer(bench::PayloadPeerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -314,6 +321,8 @@ fn bench(what: BenchCommand) -> anyhow::Result<i32> {
         BenchCommand::Peer(args) => return bench::run_peer(&args),
         BenchCommand::Can(args) => return bench::run_can(&args),
         BenchCommand::CanPeer(args) => return bench::run_can_peer(&args),
+        BenchCommand::Scaling(args) => return bench::run_scaling(&args),
+        BenchCommand::PayloadPeer(args) => return bench::run_payload_peer(&args),
         BenchCommand::Model { steps } => {
             println!("| model | ns per RK4 step | % of a core at 20 kHz x 4 substeps |");
             println!("| --- | --- | --- |");

@@ -31,6 +31,7 @@ fn run_with(
     let options = ServerOptions {
         instance: instance.to_string(),
         expect_recorders: 0,
+        expect_monitors: 0,
     };
     thread::scope(|scope| {
         let inst = instance.to_string();
@@ -144,6 +145,7 @@ fn lockstep_run_ends_with_a_fault_when_every_command_publisher_has_gone() {
     let options = ServerOptions {
         instance: instance.clone(),
         expect_recorders: 0,
+        expect_monitors: 0,
     };
     let report = thread::scope(|scope| {
         let inst = instance.clone();

@@ -119,7 +119,8 @@ const ALL_TRANSPORTS: [Transport; 8] = [
 ];
 
 impl Transport {
-    fn name(self) -> &'static str {
+    /// Name in tables and on the command line.
+    pub(super) fn name(self) -> &'static str {
         match self {
             Self::Seqlock => "seqlock",
             Self::Iceoryx2Poll => "iceoryx2-poll",
@@ -133,7 +134,7 @@ impl Transport {
     }
 
     /// The wait strategy of a `hil-*` row.
-    fn wait_strategy(self) -> Option<WaitStrategy> {
+    pub(super) fn wait_strategy(self) -> Option<WaitStrategy> {
         match self {
             Self::HilSpin => Some(WaitStrategy::Spin),
             Self::HilSpinThenBlock => Some(WaitStrategy::SpinThenBlock { spin_us: 50 }),
@@ -213,10 +214,13 @@ where
     sender: Sender<ipc::Service, Tx>,
     receiver: Receiver<ipc::Service, Rx>,
     strategy: WaitStrategy,
+    /// Subscribers every send must reach (the peers).
+    n_receivers: usize,
     _services: HilServices<ipc::Service>,
     _node: Node<ipc::Service>,
 }
 
+/// The measuring side of a `hil-*` row: publishes Samples, receives Commands.
 pub(super) fn hil_parent(
     instance: &str,
     strategy: WaitStrategy,
@@ -227,6 +231,7 @@ pub(super) fn hil_parent(
         sender: services.sample_publisher()?,
         receiver: services.command_subscriber()?,
         strategy,
+        n_receivers: 1,
         _services: services,
         _node: node,
     })
@@ -242,9 +247,22 @@ pub(super) fn hil_peer(
         sender: services.command_publisher()?,
         receiver: services.sample_subscriber()?,
         strategy,
+        n_receivers: 1,
         _services: services,
         _node: node,
     })
+}
+
+impl<Tx, Rx> HilEndpoint<Tx, Rx>
+where
+    Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
+    Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    /// Every send must reach `n_receivers` subscribers (fan-out to several peers).
+    pub(super) fn with_receivers(mut self, n_receivers: usize) -> Self {
+        self.n_receivers = n_receivers;
+        self
+    }
 }
 
 impl<Tx, Rx> Endpoint<Tx, Rx> for HilEndpoint<Tx, Rx>
@@ -253,10 +271,12 @@ where
     Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
     fn send(&mut self, value: &Tx) -> anyhow::Result<()> {
-        if self.sender.send(value, 1)? < 1 {
+        let delivered = self.sender.send(value, self.n_receivers)?;
+        if delivered < self.n_receivers {
             bail!(
-                "{}: the peer did not get the message",
-                self.receiver.service()
+                "{}: only {delivered} of {} peers got the message",
+                self.sender.service(),
+                self.n_receivers
             );
         }
         Ok(())
@@ -554,7 +574,8 @@ pub(super) struct Peer {
 }
 
 impl Peer {
-    fn spawn(
+    /// Starts `hil bench peer` answering on `transport`.
+    pub(super) fn spawn(
         transport: Transport,
         rendezvous: &str,
         warmup: u64,
@@ -615,6 +636,13 @@ impl Peer {
         let cpu = self.expect_line("cpu_ns ")?;
         cpu.parse::<u64>()
             .with_context(|| format!("bench peer sent CPU time {cpu:?}"))
+    }
+
+    /// Reads the peer's last `cpu_ns` line and waits for its exit.
+    pub(super) fn cpu_and_finish(mut self) -> anyhow::Result<u64> {
+        let cpu = self.cpu_ns()?;
+        self.finish()?;
+        Ok(cpu)
     }
 
     /// Waits for the peer's exit.
@@ -969,7 +997,7 @@ fn render(table: &TransportTable) -> String {
 }
 
 /// Pins the calling thread (the whole process when single-threaded) to `cpu`.
-fn pin_to_cpu(cpu: usize) -> anyhow::Result<()> {
+pub(super) fn pin_to_cpu(cpu: usize) -> anyhow::Result<()> {
     // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET and sched_setaffinity get a
     // valid pointer to it and its size.
     let rc = unsafe {
