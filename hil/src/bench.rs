@@ -37,6 +37,19 @@ fn process_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// The 1, 5 and 15 minute load averages (`/proc/loadavg`), for the table headers; empty
+/// if unreadable.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|text| {
+            text.split_whitespace()
+                .take(3)
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .unwrap_or_default()
+}
+
 /// Microseconds with one decimal, for table cells.
 fn us(value_ns: u64) -> String {
     format!("{:.1}", value_ns as f64 / 1000.0)

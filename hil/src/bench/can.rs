@@ -583,14 +583,7 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
     let timing = BusTiming::new(args.bitrate);
     let mut bus = BenchBus::new(open_bus(&args.iface)?);
     bus.drain()?;
-    let load_average = std::fs::read_to_string("/proc/loadavg")
-        .map(|text| {
-            text.split_whitespace()
-                .take(3)
-                .collect::<Vec<_>>()
-                .join(" ")
-        })
-        .unwrap_or_default();
+    let load_average = super::load_average();
     let instance = runtime::names::unique_instance("bench-can");
     let shm_wait = default_controller_wait();
     let result = (|| -> anyhow::Result<(Measured, CanMeasured, MasterRig)> {

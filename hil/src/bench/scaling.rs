@@ -658,14 +658,7 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
             eprintln!("hil bench scaling: {what} ({warmup} + {iterations} round trips)");
         }
     };
-    let load_average = std::fs::read_to_string("/proc/loadavg")
-        .map(|text| {
-            text.split_whitespace()
-                .take(3)
-                .collect::<Vec<_>>()
-                .join(" ")
-        })
-        .unwrap_or_default();
+    let load_average = super::load_average();
 
     let mut controllers = Vec::new();
     for &n in &args.controllers {

@@ -864,14 +864,7 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
         iterations: args.iterations,
         peer_cpu,
     };
-    let load_average = std::fs::read_to_string("/proc/loadavg")
-        .map(|text| {
-            text.split_whitespace()
-                .take(3)
-                .collect::<Vec<_>>()
-                .join(" ")
-        })
-        .unwrap_or_default();
+    let load_average = super::load_average();
     let transports: Vec<Transport> = ALL_TRANSPORTS
         .into_iter()
         .filter(|t| args.only.is_empty() || args.only.contains(t))

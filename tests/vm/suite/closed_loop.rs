@@ -309,10 +309,7 @@ impl Finished {
             "rejected commands",
         )?;
         self.check(field("fault").is_null(), "plant fault")?;
-        let final_m: Vec<f64> = field("final_position_m")
-            .as_array()
-            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-            .unwrap_or_default();
+        let final_m: Vec<f64> = numbers(&report, "final_position_m");
         self.check(
             final_m.len() == 2
                 && final_m
@@ -325,12 +322,7 @@ impl Finished {
         }
         // The reference crossed the bus (0x607A): tracking errors are there, and no
         // larger than a step that the axes follow.
-        let errors = |name: &str| -> Vec<f64> {
-            field(name)
-                .as_array()
-                .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-                .unwrap_or_default()
-        };
+        let errors = |name: &str| -> Vec<f64> { numbers(&report, name) };
         let (max_err, rms_err) = (
             errors("max_tracking_error_m"),
             errors("rms_tracking_error_m"),
@@ -386,6 +378,15 @@ fn as_refs(args: &[String]) -> Vec<&str> {
 }
 
 /// The number in `text` right before `suffix` (e.g. "12 recoveries"), if any.
+/// The numbers of the report's array `name` (nulls and a missing key give fewer).
+fn numbers(report: &serde_json::Value, name: &str) -> Vec<f64> {
+    report
+        .get(name)
+        .and_then(serde_json::Value::as_array)
+        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+        .unwrap_or_default()
+}
+
 fn count_before(text: &str, suffix: &str) -> Option<u64> {
     let at = text.find(suffix)?;
     text[..at]
@@ -474,19 +475,13 @@ pub fn closed_loop_realtime_over_can() -> CaseResult {
     for (name, code, _, _) in &run.others {
         run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
     }
-    let final_m: Vec<f64> = field("final_position_m")
-        .as_array()
-        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-        .unwrap_or_default();
+    let final_m: Vec<f64> = numbers(&report, "final_position_m");
     // 3 s is long enough for the step to settle: within 25 % of it.
     run.check(
         final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
         &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
     )?;
-    let rms: Vec<f64> = field("rms_tracking_error_m")
-        .as_array()
-        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-        .unwrap_or_default();
+    let rms: Vec<f64> = numbers(&report, "rms_tracking_error_m");
     run.check(
         rms.len() == 2 && rms.iter().all(|e| *e > 0.0 && *e < STEP_M),
         &format!("rms tracking errors {rms:?} m"),
@@ -543,10 +538,7 @@ pub fn closed_loop_bus_clocked_over_can() -> CaseResult {
     for (name, code, _, _) in &run.others {
         run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
     }
-    let final_m: Vec<f64> = field("final_position_m")
-        .as_array()
-        .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-        .unwrap_or_default();
+    let final_m: Vec<f64> = numbers(&report, "final_position_m");
     run.check(
         final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
         &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
