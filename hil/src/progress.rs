@@ -5,13 +5,12 @@
 //! When stderr is not a terminal nothing is created and nothing is printed.
 //!
 //! The figures come from the plant's Telemetry topic, read by one more subscriber in a
-//! thread of the launcher. The plant counts a publish that finds a subscriber's buffer full
-//! as undelivered, so that subscriber must never fall behind: it gets the deepest buffer
-//! (`runtime::ipc::MAX_SUBSCRIBER_BUFFER`: 24 ms at 335 000 lockstep cycles/s, the fastest
-//! run measured here) and the thread drains it every [`DRAIN_PERIOD`], ten times more often
-//! than the buffer needs. Only a launcher kept off the CPU for longer than the buffer holds
-//! could make the plant count undelivered messages (which the report would then show). It
-//! has no event listener, so the plant's send costs one more slot write and no wake-up.
+//! thread of the launcher. It gets the deepest buffer (`runtime::ipc::MAX_SUBSCRIBER_BUFFER`:
+//! 24 ms at 335 000 lockstep cycles/s, the fastest run measured here) and the thread drains
+//! it every [`DRAIN_PERIOD`], ten times more often than the buffer needs. A launcher kept
+//! off the CPU for longer loses display updates, nothing else: the plant does not count a
+//! monitor among the subscribers a Telemetry publish must reach (`--expect-monitors`), so
+//! the report's undelivered messages stay about data consumers. It has no event listener, so the plant's send costs one more slot write and no wake-up.
 //! The plant waits for it before cycle 0 (`plant-server --expect-monitors 1`), so the
 //! counts start at the first cycle.
 

@@ -36,6 +36,16 @@ pub struct ServerOptions {
     pub expect_monitors: usize,
 }
 
+/// How many telemetry subscribers a publish must reach to count as delivered: all but the
+/// monitors (the launcher's progress display). A monitor that falls behind loses display
+/// updates, not data, so it must not show up as undelivered messages in the report; a
+/// recorder that loses a message finds the gap in the sequence numbers itself and fails.
+fn telemetry_expected<S: Service>(services: &HilServices<S>, options: &ServerOptions) -> usize {
+    services
+        .telemetry_subscriber_count()
+        .saturating_sub(options.expect_monitors)
+}
+
 /// Why the plant-server could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -354,7 +364,7 @@ pub fn run<S: Service>(
             // Fault reaction: zero voltage (recorded as applied), then the run ends.
             cycle_flags |= wire::TELEMETRY_FAULT;
             telemetry.flags = cycle_flags;
-            telemetry_tx.send(&telemetry, services.telemetry_subscriber_count())?;
+            telemetry_tx.send(&telemetry, telemetry_expected(&services, options))?;
             cycles_done = seq + 1;
             break;
         }
@@ -391,7 +401,7 @@ pub fn run<S: Service>(
         telemetry.applied_ud_v = v.ud_v;
         telemetry.applied_uq_v = v.uq_v;
         telemetry.flags = cycle_flags;
-        telemetry_tx.send(&telemetry, services.telemetry_subscriber_count())?;
+        telemetry_tx.send(&telemetry, telemetry_expected(&services, options))?;
         track(&mut tracking, &telemetry, info.n_encoders, info.sync_pair);
 
         prev_flags = 0;

@@ -181,3 +181,74 @@ fn lockstep_run_ends_with_a_fault_when_every_command_publisher_has_gone() {
         "{fault}"
     );
 }
+
+/// Runs `n_cycles` with a constant command while `recorders` full recorders and `monitors`
+/// telemetry monitors are connected and never drained (their buffers fill up).
+fn run_with_idle_observers(
+    n_cycles: u32,
+    instance: &str,
+    recorders: usize,
+    monitors: usize,
+) -> runtime::report::RunReport {
+    let node = runtime::ipc::create_node::<local::Service>(instance, "observers").unwrap();
+    let services = HilServices::<local::Service>::open(&node, instance).unwrap();
+    let _recorders: Vec<_> = (0..recorders)
+        .map(|_| services.recorder_subscribers().unwrap())
+        .collect();
+    let _monitors: Vec<_> = (0..monitors)
+        .map(|_| services.telemetry_monitor().unwrap())
+        .collect();
+    let s = scenario(n_cycles, 20.0);
+    let stop = AtomicBool::new(false);
+    let options = ServerOptions {
+        instance: instance.to_string(),
+        expect_recorders: recorders,
+        expect_monitors: monitors,
+    };
+    thread::scope(|scope| {
+        let inst = instance.to_string();
+        let controller = scope.spawn(move || {
+            let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
+            let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
+            let rx = services.sample_subscriber().unwrap();
+            let mut tx = services.command_publisher().unwrap();
+            loop {
+                let Some(sample) = receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
+                else {
+                    continue;
+                };
+                if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
+                    return;
+                }
+                let mut cmd = constant(0.0);
+                cmd.sample_seq = sample.seq;
+                tx.send(&cmd, 1).unwrap();
+            }
+        });
+        let report = server::run::<local::Service>(&s, &options, &stop).unwrap();
+        controller.join().unwrap();
+        report
+    })
+}
+
+/// More cycles than a subscriber buffer holds (`MAX_SUBSCRIBER_BUFFER` = 8192).
+const OVERFLOW_CYCLES: u32 = 9_000;
+
+#[test]
+fn a_stalled_recorder_shows_as_undelivered_messages() {
+    let report = run_with_idle_observers(OVERFLOW_CYCLES, "local-stalled-rec", 1, 0);
+    assert_eq!(report.cycles, OVERFLOW_CYCLES as u64);
+    // Samples and telemetry beyond the buffer did not reach the recorder: counted.
+    assert!(
+        report.undelivered_messages >= 2 * (OVERFLOW_CYCLES as u64 - 8192),
+        "undelivered {}",
+        report.undelivered_messages
+    );
+}
+
+#[test]
+fn a_stalled_progress_monitor_does_not_count_as_undelivered() {
+    let report = run_with_idle_observers(OVERFLOW_CYCLES, "local-stalled-mon", 0, 1);
+    assert_eq!(report.cycles, OVERFLOW_CYCLES as u64);
+    assert_eq!(report.undelivered_messages, 0);
+}

@@ -267,9 +267,8 @@ impl<S: Service> HilServices<S> {
     }
 
     /// A telemetry subscriber for a monitor (a progress display): the deepest buffer, no
-    /// event listener. The plant counts a publish that finds its buffer full as
-    /// undelivered, so its owner must drain it at least every
-    /// `MAX_SUBSCRIBER_BUFFER` cycles.
+    /// event listener. Its owner should drain it at least every `MAX_SUBSCRIBER_BUFFER`
+    /// cycles, else it misses updates (the plant does not count monitors as undelivered).
     pub fn telemetry_monitor(&self) -> Result<Receiver<S, Telemetry>, IpcError> {
         Receiver::new_without_event(
             &self.telemetry,
