@@ -105,11 +105,8 @@ pub fn run<S: Service>(
 ) -> Result<ControllerSummary, ControllerError> {
     let (mut law, reference) = build_for_scenario(scenario, index)?;
     let config = &scenario.controllers[index];
-    let strategy = config
-        .wait
-        .as_deref()
-        .map(WaitStrategy::parse)
-        .unwrap_or_else(|| WaitStrategy::parse(&scenario.run.controller_wait))
+    let strategy = scenario
+        .controller_wait(index, runtime::scenario::available_cpus())
         .unwrap_or(WaitStrategy::Spin);
     let node_name = format!("controller-{}", config.id);
     let node = runtime::ipc::create_node::<S>(instance, &node_name)?;

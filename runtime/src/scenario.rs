@@ -138,7 +138,42 @@ fn default_plant_wait() -> String {
     "spin-then-block:200".to_string()
 }
 fn default_controller_wait() -> String {
-    "predictive:150:300".to_string()
+    AUTO_WAIT.to_string()
+}
+
+/// `run.controller_wait = "auto"` (the default): [`AUTO_WAIT_SPINNING`] when the plant and
+/// every controller can each have a CPU of their own, else `block`. Measured on two cores
+/// (`hil bench scaling`): with one controller the predictive wait gives a 1.5 us round
+/// trip; with two or more, spinning controllers take the CPU from the processes they wait
+/// for and the round trip jumps to about 1 ms, while blocking waits stay near 30 us.
+pub const AUTO_WAIT: &str = "auto";
+/// What `auto` resolves to when every process has a CPU.
+pub const AUTO_WAIT_SPINNING: &str = "predictive:150:300";
+
+/// Parses a controller wait strategy, resolving `auto` for `n_controllers` controller
+/// processes plus the plant on `n_cpus` CPUs.
+pub fn resolve_controller_wait(
+    spec: &str,
+    n_controllers: usize,
+    n_cpus: usize,
+) -> Result<WaitStrategy, String> {
+    if spec.trim() == AUTO_WAIT {
+        let spec = if n_controllers < n_cpus {
+            AUTO_WAIT_SPINNING
+        } else {
+            "block"
+        };
+        return WaitStrategy::parse(spec);
+    }
+    WaitStrategy::parse(spec)
+}
+
+/// CPUs online (at least 1). Not this process's affinity: a controller that is already
+/// pinned to one CPU still shares the machine's CPUs with the plant and the others.
+pub fn available_cpus() -> usize {
+    // SAFETY: sysconf has no preconditions.
+    let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    usize::try_from(online).unwrap_or(1).max(1)
 }
 fn default_spin_tail_us() -> u64 {
     40
@@ -332,7 +367,8 @@ impl Scenario {
             crate::names::validate_instance(instance).map_err(|m| invalid("run.instance", m))?;
         }
         WaitStrategy::parse(&run.plant_wait).map_err(|m| invalid("run.plant_wait", m))?;
-        WaitStrategy::parse(&run.controller_wait).map_err(|m| invalid("run.controller_wait", m))?;
+        resolve_controller_wait(&run.controller_wait, 1, 1)
+            .map_err(|m| invalid("run.controller_wait", m))?;
         if let Some(p) = run.rt.fifo_priority {
             if !(1..=99).contains(&p) {
                 return Err(invalid(
@@ -417,10 +453,21 @@ impl Scenario {
                 owned |= 1 << d;
             }
             if let Some(wait) = &c.wait {
-                WaitStrategy::parse(wait).map_err(|m| invalid(&field("wait"), m))?;
+                resolve_controller_wait(wait, 1, 1).map_err(|m| invalid(&field("wait"), m))?;
             }
         }
         Ok(())
+    }
+
+    /// The wait strategy of controller `index` (its own `wait`, else `run.controller_wait`),
+    /// with `auto` resolved for this scenario's controllers on `n_cpus` CPUs.
+    pub fn controller_wait(&self, index: usize, n_cpus: usize) -> Result<WaitStrategy, String> {
+        let spec = self
+            .controllers
+            .get(index)
+            .and_then(|c| c.wait.as_deref())
+            .unwrap_or(&self.run.controller_wait);
+        resolve_controller_wait(spec, self.controllers.len(), n_cpus)
     }
 
     /// Number of cycles of the run.
@@ -490,5 +537,33 @@ mod tests {
         let err = Scenario::parse(&text, "x.toml").unwrap_err().to_string();
         assert!(err.contains("controller[1].drives"), "{err}");
         assert!(err.contains("already owns"), "{err}");
+    }
+
+    #[test]
+    fn auto_controller_wait_spins_only_when_every_process_has_a_cpu() {
+        let spinning = WaitStrategy::parse(AUTO_WAIT_SPINNING).unwrap();
+        assert_eq!(resolve_controller_wait("auto", 1, 2), Ok(spinning));
+        assert_eq!(
+            resolve_controller_wait("auto", 2, 2),
+            Ok(WaitStrategy::Block)
+        );
+        assert_eq!(resolve_controller_wait("auto", 3, 4), Ok(spinning));
+        assert_eq!(
+            resolve_controller_wait("auto", 4, 4),
+            Ok(WaitStrategy::Block)
+        );
+        // An explicit strategy is kept whatever the machine.
+        assert_eq!(
+            resolve_controller_wait("spin", 4, 1),
+            Ok(WaitStrategy::Spin)
+        );
+        let mut s = Scenario::default_scenario();
+        assert_eq!(s.run.controller_wait, AUTO_WAIT);
+        assert_eq!(s.controller_wait(0, 2), Ok(spinning));
+        s.controllers[0].wait = Some("block".to_string());
+        assert_eq!(s.controller_wait(0, 64), Ok(WaitStrategy::Block));
+        s.run.controller_wait = "predictive:x".to_string();
+        let err = s.validate("x.toml").unwrap_err().to_string();
+        assert!(err.contains("run.controller_wait"), "{err}");
     }
 }

@@ -151,12 +151,12 @@ impl Transport {
     }
 }
 
-/// The wait strategy controllers use unless a scenario says otherwise.
+/// The wait strategy a single controller uses unless a scenario says otherwise (the
+/// default scenario's one controller on at least two CPUs, as the benchmarks measure).
 pub(super) fn default_controller_wait() -> WaitStrategy {
-    let text = runtime::scenario::Scenario::default_scenario()
-        .run
-        .controller_wait;
-    WaitStrategy::parse(&text).expect("the default scenario is validated")
+    runtime::scenario::Scenario::default_scenario()
+        .controller_wait(0, 2)
+        .expect("the default scenario is validated")
 }
 
 /// Marker for wire types that may be copied as raw bytes.
