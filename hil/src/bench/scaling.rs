@@ -2,8 +2,7 @@
 //! controller processes and with the payload size.
 //!
 //! Part 1, controllers: one process publishes a Sample through our runtime's real path
-//! (`HilServices`, `Sender::send`, `wait::receive_next` with the default controller wait
-//! strategy) and N `hil bench peer` processes (the controllers) each answer it with a
+//! (`HilServices`, `Sender::send`, `wait::receive_next` with the `--wait` strategy) and N `hil bench peer` processes (the controllers) each answer it with a
 //! Command. The round trip ends when all N answers have arrived. This is a fan-out
 //! ping-pong, not `hil run`: the scenario format gives each controller its own drives and the
 //! plants have two or three drives, so four controllers on one plant cannot be expressed.
@@ -57,7 +56,8 @@ pub struct ScalingArgs {
     #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
     pub controllers: Vec<usize>,
     /// Wait strategy of the publisher and the controllers: one of the `hil-*` transports of
-    /// `hil bench transport` (the default controller strategy is predictive).
+    /// `hil bench transport` (`hil-predictive` is what `run.controller_wait = "auto"` picks
+    /// when every process has a CPU, `hil-block` what it picks otherwise).
     #[arg(long, default_value = "hil-predictive")]
     pub wait: Transport,
     /// Payload sizes [bytes], comma-separated, each one of 128, 1024, 8192, 65536, 524288.
