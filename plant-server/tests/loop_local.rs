@@ -27,14 +27,23 @@ fn run_with(
     instance: &str,
     script: impl Fn(u64) -> Vec<Command> + Send + 'static,
 ) -> runtime::report::RunReport {
-    let stop = AtomicBool::new(false);
     let options = ServerOptions {
         instance: instance.to_string(),
         expect_recorders: 0,
         expect_monitors: 0,
     };
+    run_with_options(scenario, &options, script)
+}
+
+/// [`run_with`] with the plant-server's `options`.
+fn run_with_options(
+    scenario: &Scenario,
+    options: &ServerOptions,
+    script: impl Fn(u64) -> Vec<Command> + Send + 'static,
+) -> runtime::report::RunReport {
+    let stop = AtomicBool::new(false);
     thread::scope(|scope| {
-        let inst = instance.to_string();
+        let inst = options.instance.clone();
         let controller = scope.spawn(move || {
             let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
             let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
@@ -54,7 +63,7 @@ fn run_with(
                 }
             }
         });
-        let report = server::run::<local::Service>(scenario, &options, &stop).unwrap();
+        let report = server::run::<local::Service>(scenario, options, &stop).unwrap();
         controller.join().unwrap();
         report
     })
@@ -198,37 +207,12 @@ fn run_with_idle_observers(
     let _monitors: Vec<_> = (0..monitors)
         .map(|_| services.telemetry_monitor().unwrap())
         .collect();
-    let s = scenario(n_cycles, 20.0);
-    let stop = AtomicBool::new(false);
     let options = ServerOptions {
         instance: instance.to_string(),
         expect_recorders: recorders,
         expect_monitors: monitors,
     };
-    thread::scope(|scope| {
-        let inst = instance.to_string();
-        let controller = scope.spawn(move || {
-            let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
-            let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
-            let rx = services.sample_subscriber().unwrap();
-            let mut tx = services.command_publisher().unwrap();
-            loop {
-                let Some(sample) = receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
-                else {
-                    continue;
-                };
-                if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
-                    return;
-                }
-                let mut cmd = constant(0.0);
-                cmd.sample_seq = sample.seq;
-                tx.send(&cmd, 1).unwrap();
-            }
-        });
-        let report = server::run::<local::Service>(&s, &options, &stop).unwrap();
-        controller.join().unwrap();
-        report
-    })
+    run_with_options(&scenario(n_cycles, 20.0), &options, |_| vec![constant(0.0)])
 }
 
 /// More cycles than a subscriber buffer holds (`MAX_SUBSCRIBER_BUFFER` = 8192).
