@@ -33,7 +33,7 @@ use runtime::stats::{LatencyHistogram, Percentiles};
 use runtime::wire::{Sample, SAMPLE_END_OF_RUN};
 use serde::Serialize;
 
-use super::transport::{hil_parent, Endpoint, Peer, Transport, RECEIVE_TIMEOUT_NS};
+use super::transport::{hil_parent, poll_iceoryx2, Endpoint, Peer, Transport, RECEIVE_TIMEOUT_NS};
 use super::{process_cpu_ns, us};
 
 /// Payload sizes the benchmark is compiled for [bytes] (iceoryx2 payloads are fixed-size
@@ -235,22 +235,11 @@ impl<const N: usize> PayloadEndpoint for ZeroCopyEndpoint<N> {
     }
 
     fn receive(&mut self) -> anyhow::Result<u64> {
-        let give_up_ns = monotonic_ns() + RECEIVE_TIMEOUT_NS;
-        let mut n_polls = 0u32;
-        loop {
-            if let Some(sample) = self
-                .subscriber
-                .receive()
-                .map_err(|e| anyhow!("iceoryx2 receive failed: {e:?}"))?
-            {
-                return payload_seq(sample.payload());
-            }
-            n_polls = n_polls.wrapping_add(1);
-            if n_polls & 1023 == 0 && monotonic_ns() > give_up_ns {
-                bail!("iceoryx2 ({N} bytes): no message within 5 s");
-            }
-            std::hint::spin_loop();
-        }
+        poll_iceoryx2(
+            &self.subscriber,
+            || format!("iceoryx2 ({N} bytes)"),
+            |payload: &[u8; N]| payload_seq(payload),
+        )
     }
 }
 

@@ -371,22 +371,43 @@ where
     }
 
     fn receive(&mut self) -> anyhow::Result<Rx> {
-        let give_up_ns = monotonic_ns() + RECEIVE_TIMEOUT_NS;
-        let mut n_polls = 0u32;
-        loop {
-            if let Some(sample) = self
-                .subscriber
-                .receive()
-                .map_err(|e| anyhow!("iceoryx2 receive failed: {e:?}"))?
-            {
-                return Ok(*sample.payload());
-            }
-            n_polls = n_polls.wrapping_add(1);
-            if n_polls & 1023 == 0 && monotonic_ns() > give_up_ns {
-                bail!("iceoryx2: no message within 5 s");
-            }
-            std::hint::spin_loop();
+        poll_iceoryx2(
+            &self.subscriber,
+            || "iceoryx2".to_string(),
+            |payload| Ok(*payload),
+        )
+    }
+}
+
+/// Busy-polls `subscriber` until a message arrives and returns `take(payload)`; an error
+/// naming `what()` after [`RECEIVE_TIMEOUT_NS`] (built only then: no allocation while
+/// measuring).
+pub(super) fn poll_iceoryx2<T, R>(
+    subscriber: &Subscriber<ipc::Service, T, ()>,
+    what: impl Fn() -> String,
+    take: impl Fn(&T) -> anyhow::Result<R>,
+) -> anyhow::Result<R>
+where
+    T: core::fmt::Debug + ZeroCopySend + 'static,
+{
+    let give_up_ns = monotonic_ns() + RECEIVE_TIMEOUT_NS;
+    let mut n_polls = 0u32;
+    loop {
+        if let Some(sample) = subscriber
+            .receive()
+            .map_err(|e| anyhow!("{} receive failed: {e:?}", what()))?
+        {
+            return take(sample.payload());
         }
+        n_polls = n_polls.wrapping_add(1);
+        if n_polls & 1023 == 0 && monotonic_ns() > give_up_ns {
+            bail!(
+                "{}: no message within {} s",
+                what(),
+                RECEIVE_TIMEOUT_NS / 1_000_000_000
+            );
+        }
+        std::hint::spin_loop();
     }
 }
 
