@@ -284,31 +284,30 @@ fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Prints a command's result: as pretty JSON with `--json`, else as `render` makes it.
+pub(crate) fn print_table<T: serde::Serialize>(
+    table: &T,
+    json: bool,
+    render: impl FnOnce(&T) -> String,
+) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(table)?);
+    } else {
+        print!("{}", render(table));
+    }
+    Ok(())
+}
+
 fn reproduce(seed: ReproduceCommand) -> anyhow::Result<i32> {
     match seed {
         ReproduceCommand::Seed000 { rate_hz, json } => {
-            let table = reproduce::seed000(rate_hz)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&table)?);
-            } else {
-                print!("{}", table.render_markdown());
-            }
+            print_table(&reproduce::seed000(rate_hz)?, json, |t| t.render_markdown())?;
         }
         ReproduceCommand::Seed002 { rate_hz, json } => {
-            let table = reproduce::seed002(rate_hz)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&table)?);
-            } else {
-                print!("{}", table.render_markdown());
-            }
+            print_table(&reproduce::seed002(rate_hz)?, json, |t| t.render_markdown())?;
         }
         ReproduceCommand::Seed003 { rate_hz, json } => {
-            let table = reproduce::seed003(rate_hz)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&table)?);
-            } else {
-                print!("{}", table.render_markdown());
-            }
+            print_table(&reproduce::seed003(rate_hz)?, json, |t| t.render_markdown())?;
         }
     }
     Ok(0)

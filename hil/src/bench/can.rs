@@ -689,11 +689,7 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
         unsupported_frames: rig.bus.n_unsupported,
         rows,
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&table)?);
-    } else {
-        print!("{}", render(&table));
-    }
+    crate::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

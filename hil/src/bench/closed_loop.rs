@@ -134,11 +134,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         lockstep_cycles: lockstep.cycles,
         lockstep_cycles_per_s: lockstep.cycles_per_s,
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&table)?);
-    } else {
-        print!("{}", render(&table));
-    }
+    crate::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

@@ -714,11 +714,7 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
         controllers,
         payload,
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&table)?);
-    } else {
-        print!("{}", render(&table));
-    }
+    crate::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

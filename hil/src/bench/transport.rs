@@ -954,11 +954,7 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
         best_p999_wait: best_by(|r| r.p999_ns),
         rows,
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&table)?);
-    } else {
-        print!("{}", render(&table));
-    }
+    crate::print_table(&table, args.json, render)?;
     Ok(0)
 }
 
