@@ -287,6 +287,47 @@ impl Finished {
             .map_or("", |o| o.3.as_str())
     }
 
+    fn exit_code_of(&self, name: &str) -> Option<i32> {
+        self.others.iter().find(|o| o.0 == name).and_then(|o| o.1)
+    }
+
+    /// Every process other than the plant exited with 0.
+    fn check_exit_codes(&self) -> CaseResult {
+        for (name, code, _, _) in &self.others {
+            self.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
+        }
+        Ok(())
+    }
+
+    /// The master's summary: cycles exchanged, incomplete, late commands.
+    fn master_counts(&self) -> (u64, u64, u64) {
+        let master = self.stderr_of("master");
+        (
+            count_before(master, "cycles exchanged").unwrap_or(0),
+            count_before(master, "incomplete").unwrap_or(u64::MAX),
+            count_before(master, "late commands").unwrap_or(u64::MAX),
+        )
+    }
+
+    /// Checks shared by the 200 Hz cases: `n_cycles` plant cycles, no fault, every process
+    /// exit 0, both axes within 25 % of the step (3 s is long enough for it to settle).
+    /// Returns the report and the final positions.
+    fn check_settled(
+        &self,
+        n_cycles: u64,
+    ) -> Result<(serde_json::Value, Vec<f64>), Box<dyn std::error::Error>> {
+        let report = self.report()?;
+        self.check(report["cycles"].as_u64() == Some(n_cycles), "cycles")?;
+        self.check(report["fault"].is_null(), "plant fault")?;
+        self.check_exit_codes()?;
+        let final_m = numbers(&report, "final_position_m");
+        self.check(
+            final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
+            &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
+        )?;
+        Ok((report, final_m))
+    }
+
     /// Checks shared by the lockstep cases: all cycles, no miss, no late or rejected
     /// command, no fault, both axes toward the step, every process exit 0.
     /// `max_rms_m`: bound of the rms tracking error (a fault costs some cycles at zero
@@ -317,9 +358,7 @@ impl Finished {
                     .all(|y| *y > 0.2 * STEP_M && *y < 2.0 * STEP_M),
             &format!("y1/y2 = {final_m:?} m did not move toward the {STEP_M} m step"),
         )?;
-        for (name, code, _, _) in &self.others {
-            self.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
-        }
+        self.check_exit_codes()?;
         // The reference crossed the bus (0x607A): tracking errors are there, and no
         // larger than a step that the axes follow.
         let errors = |name: &str| -> Vec<f64> { numbers(&report, name) };
@@ -371,6 +410,25 @@ fn inject_mid_run(
         }
     }
     Ok(None)
+}
+
+/// Runs the lockstep [`SCENARIO`] loop as `name` and sends `message` from a third socket on
+/// vcan0 once it is 100 cycles in (see [`inject_mid_run`]); returns the finished loop and
+/// when `message` went out (since the loop started). `what` names it if it never did.
+fn run_injecting(
+    name: &str,
+    message: &can_bridge::frame::Message,
+    what: &str,
+) -> Result<(Finished, Duration), Box<dyn std::error::Error>> {
+    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
+    let run = Loop::start(SCENARIO, name, &[])?;
+    let injected_at = inject_mid_run(bus, &run, &message.encode())?;
+    let run = run.finish();
+    run.check(
+        injected_at.is_some(),
+        &format!("the run did not reach 100 cycles: no {what} sent"),
+    )?;
+    Ok((run, injected_at.unwrap_or_default()))
 }
 
 fn as_refs(args: &[String]) -> Vec<&str> {
@@ -467,20 +525,8 @@ pub fn closed_loop_over_can() -> CaseResult {
 /// boot alone takes seconds there). Counts, not timings, are asserted.
 pub fn closed_loop_realtime_over_can() -> CaseResult {
     let run = Loop::start(&realtime_scenario(), "canrt", &[])?.finish();
-    let report = run.report()?;
-    let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
-    let count = |name: &str| field(name).as_u64().unwrap_or(u64::MAX);
-    run.check(field("cycles").as_u64() == Some(REALTIME_CYCLES), "cycles")?;
-    run.check(field("fault").is_null(), "plant fault")?;
-    for (name, code, _, _) in &run.others {
-        run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
-    }
-    let final_m: Vec<f64> = numbers(&report, "final_position_m");
-    // 3 s is long enough for the step to settle: within 25 % of it.
-    run.check(
-        final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
-        &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
-    )?;
+    let (report, final_m) = run.check_settled(REALTIME_CYCLES)?;
+    let count = |name: &str| report[name].as_u64().unwrap_or(u64::MAX);
     let rms: Vec<f64> = numbers(&report, "rms_tracking_error_m");
     run.check(
         rms.len() == 2 && rms.iter().all(|e| *e > 0.0 && *e < STEP_M),
@@ -491,10 +537,7 @@ pub fn closed_loop_realtime_over_can() -> CaseResult {
         count("late_commands"),
         count("rejected_commands"),
     );
-    let master = run.stderr_of("master");
-    let n_incomplete = count_before(master, "incomplete").unwrap_or(u64::MAX);
-    let n_master_late = count_before(master, "late commands").unwrap_or(u64::MAX);
-    let n_exchanges = count_before(master, "cycles exchanged").unwrap_or(0);
+    let (n_exchanges, n_incomplete, n_master_late) = run.master_counts();
     // Generous: measured in the emulated VM up to ~115 late and ~200 incomplete of 600.
     // A master that kept cycling after the plant ended would pass the incomplete bound
     // within 3 s.
@@ -531,26 +574,12 @@ pub fn closed_loop_realtime_over_can() -> CaseResult {
 pub fn closed_loop_bus_clocked_over_can() -> CaseResult {
     let scenario = realtime_scenario().replace("mode = \"realtime\"", "mode = \"lockstep\"");
     let run = Loop::start(&scenario, "canbc", &["--bus-clock"])?.finish();
-    let report = run.report()?;
-    let field = |name: &str| report.get(name).cloned().unwrap_or(serde_json::Value::Null);
-    run.check(field("cycles").as_u64() == Some(REALTIME_CYCLES), "cycles")?;
-    run.check(field("fault").is_null(), "plant fault")?;
-    for (name, code, _, _) in &run.others {
-        run.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
-    }
-    let final_m: Vec<f64> = numbers(&report, "final_position_m");
-    run.check(
-        final_m.len() == 2 && final_m.iter().all(|y| (y - STEP_M).abs() < 0.25 * STEP_M),
-        &format!("y1/y2 = {final_m:?} m did not converge to the {STEP_M} m step"),
-    )?;
-    let master = run.stderr_of("master");
-    let n_incomplete = count_before(master, "incomplete").unwrap_or(u64::MAX);
-    let n_master_late = count_before(master, "late commands").unwrap_or(u64::MAX);
-    let n_exchanges = count_before(master, "cycles exchanged").unwrap_or(0);
+    let (report, final_m) = run.check_settled(REALTIME_CYCLES)?;
+    let (n_exchanges, n_incomplete, n_master_late) = run.master_counts();
     // Clocked by the bus, the plant has no deadline of its own: every plant cycle is
     // answered by the Command of its bus cycle, none is missed or late (a realtime plant on
     // its own clock misses most deadlines here, see closed_loop_realtime_over_can).
-    let count = |name: &str| field(name).as_u64().unwrap_or(u64::MAX);
+    let count = |name: &str| report[name].as_u64().unwrap_or(u64::MAX);
     let round_trips = report["round_trip_ns"]["count"].as_u64().unwrap_or(0);
     run.check(
         count("deadline_misses") == 0
@@ -593,8 +622,6 @@ pub fn closed_loop_bus_clocked_over_can() -> CaseResult {
 pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
     use can_bridge::frame::{Message, NodeId, SdoRequest};
 
-    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
-    let run = Loop::start(SCENARIO, "canfault", &[])?;
     let request = Message::SdoRequest {
         node: NodeId::new(1)?,
         request: SdoRequest::Download {
@@ -604,12 +631,7 @@ pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
             size: Some(2),
         },
     };
-    let injected_at = inject_mid_run(bus, &run, &request.encode())?;
-    let run = run.finish();
-    run.check(
-        injected_at.is_some(),
-        "the run did not reach 100 cycles: no fault injected",
-    )?;
+    let (run, injected_at) = run_injecting("canfault", &request, "fault (SDO write to 0x2002)")?;
     let final_m = run.check_lockstep_run(N_CYCLES, STEP_M)?;
     let drive_sim = run.stderr_of("drive-sim");
     let master = run.stderr_of("master");
@@ -644,7 +666,7 @@ pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
         "drive fault mid-run over vcan0: injected at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
          {n_zero} zero-voltage commands, {n_fault_cycles} master cycles with a faulted drive, \
          {n_recoveries} recoveries, y = {final_m:?} m",
-        injected_at.unwrap_or_default().as_secs_f64(),
+        injected_at.as_secs_f64(),
         run.loop_time.as_secs_f64(),
     );
     let _ = std::fs::remove_dir_all(&run.dir);
@@ -659,18 +681,11 @@ pub fn drive_fault_mid_run_is_recovered_over_can() -> CaseResult {
 pub fn stopped_drive_is_rebooted_mid_run_over_can() -> CaseResult {
     use can_bridge::frame::{Message, NmtCommand, NmtTarget, NodeId};
 
-    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
-    let run = Loop::start(SCENARIO, "canstop", &[])?;
     let stop = Message::Nmt {
         command: NmtCommand::Stop,
         target: NmtTarget::Node(NodeId::new(1)?),
     };
-    let injected_at = inject_mid_run(bus, &run, &stop.encode())?;
-    let run = run.finish();
-    run.check(
-        injected_at.is_some(),
-        "the run did not reach 100 cycles: no NMT stop sent",
-    )?;
+    let (run, injected_at) = run_injecting("canstop", &stop, "NMT stop")?;
     let final_m = run.check_lockstep_run(N_CYCLES, STEP_M)?;
     let drive_sim = run.stderr_of("drive-sim");
     let master = run.stderr_of("master");
@@ -691,7 +706,7 @@ pub fn stopped_drive_is_rebooted_mid_run_over_can() -> CaseResult {
     println!(
         "drive stopped mid-run over vcan0: NMT stop at {:.2} s, {N_CYCLES} cycles in {:.2} s wall, \
          {n_zero} zero-voltage commands, {n_recoveries} recoveries, y = {final_m:?} m",
-        injected_at.unwrap_or_default().as_secs_f64(),
+        injected_at.as_secs_f64(),
         run.loop_time.as_secs_f64(),
     );
     let _ = std::fs::remove_dir_all(&run.dir);
@@ -706,19 +721,11 @@ pub fn stopped_drive_is_rebooted_mid_run_over_can() -> CaseResult {
 pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseResult {
     use can_bridge::frame::{Message, NmtCommand, NmtTarget};
 
-    let bus = can_bridge::io::SocketCanBus::open("vcan0")?;
-    let run = Loop::start(SCENARIO, "canallstop", &[])?;
     let stop = Message::Nmt {
         command: NmtCommand::Stop,
         target: NmtTarget::All,
     };
-    let injected_at = inject_mid_run(bus, &run, &stop.encode())?;
-    let run = run.finish();
-    run.check(
-        injected_at.is_some(),
-        "the run did not reach 100 cycles: no NMT stop sent",
-    )?;
-    let injected_at = injected_at.unwrap_or_default();
+    let (run, injected_at) = run_injecting("canallstop", &stop, "NMT stop")?;
     let report: serde_json::Value = serde_json::from_str(&run.report_text)
         .map_err(|e| format!("plant report is not JSON: {e}\n{}", run.transcript()))?;
     let fault = report["fault"].as_str().unwrap_or_default().to_owned();
@@ -727,11 +734,7 @@ pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseRe
         fault.contains("every command publisher") && (100..N_CYCLES).contains(&cycles),
         &format!("plant fault {fault:?} after {cycles} cycles"),
     )?;
-    let drive_sim_code = run
-        .others
-        .iter()
-        .find(|o| o.0 == "drive-sim")
-        .and_then(|o| o.1);
+    let drive_sim_code = run.exit_code_of("drive-sim");
     run.check(
         drive_sim_code.is_some_and(|c| c != 0)
             && run.stderr_of("drive-sim").contains("stopped every node"),
@@ -740,11 +743,7 @@ pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseRe
     // Promptly: the plant checks for publishers every 100 ms; the lockstep timeout is 20 s.
     let after_stop = run.loop_time.saturating_sub(injected_at);
     // The master ends as well (the drive-sim's stopped heartbeats), without its timeout.
-    let master_code = run
-        .others
-        .iter()
-        .find(|o| o.0 == "master")
-        .and_then(|o| o.1);
+    let master_code = run.exit_code_of("master");
     run.check(
         master_code == Some(0)
             && run
