@@ -106,7 +106,7 @@ pub fn run<S: Service>(
     let (mut law, reference) = build_for_scenario(scenario, index)?;
     let config = &scenario.controllers[index];
     let strategy = scenario
-        .controller_wait(index, runtime::scenario::available_cpus())
+        .controller_wait(index, runtime::clock::online_cpus())
         .unwrap_or(WaitStrategy::Spin);
     let node_name = format!("controller-{}", config.id);
     let node = runtime::ipc::create_node::<S>(instance, &node_name)?;

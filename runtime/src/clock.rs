@@ -136,13 +136,20 @@ pub enum Role {
     Other,
 }
 
+/// CPUs online (at least 1). Not this process's affinity: a process that is already
+/// pinned to one CPU still shares the machine's CPUs with the others of the run.
+pub fn online_cpus() -> usize {
+    // SAFETY: sysconf takes a constant and touches no memory.
+    let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    usize::try_from(online).unwrap_or(1).max(1)
+}
+
 /// The CPU a role is pinned to, if any.
 pub fn role_cpu(config: &RtConfig, role: Role) -> Option<usize> {
     if config.cpu.is_some() {
         return config.cpu;
     }
-    // SAFETY: sysconf takes a constant and touches no memory.
-    let n_cpus = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    let n_cpus = online_cpus();
     if !config.pin || n_cpus < 2 {
         return None;
     }
@@ -232,8 +239,7 @@ mod tests {
     fn roles_are_pinned_to_separate_cpus_unless_overridden() {
         let config = RtConfig::default();
         assert!(config.pin);
-        let n_cpus = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) } as usize;
-        if n_cpus >= 2 {
+        if online_cpus() >= 2 {
             assert_eq!(role_cpu(&config, Role::Plant), Some(0));
             assert_eq!(role_cpu(&config, Role::Controller(0)), Some(1));
             assert_ne!(role_cpu(&config, Role::Controller(5)), Some(0));

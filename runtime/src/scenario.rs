@@ -168,13 +168,6 @@ pub fn resolve_controller_wait(
     WaitStrategy::parse(spec)
 }
 
-/// CPUs online (at least 1). Not this process's affinity: a controller that is already
-/// pinned to one CPU still shares the machine's CPUs with the plant and the others.
-pub fn available_cpus() -> usize {
-    // SAFETY: sysconf has no preconditions.
-    let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
-    usize::try_from(online).unwrap_or(1).max(1)
-}
 fn default_spin_tail_us() -> u64 {
     40
 }
