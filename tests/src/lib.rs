@@ -39,6 +39,18 @@ pub fn hil(args: &[&str]) -> Output {
         .expect("start hil")
 }
 
+/// Runs `hil` with `args`, which must fail with an error, not a panic; returns its stderr.
+pub fn hil_fails(args: &[&str]) -> String {
+    let out = hil(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "hil {args:?} succeeded: {stderr}");
+    assert!(
+        !stderr.contains("panicked"),
+        "hil {args:?} panicked: {stderr}"
+    );
+    stderr
+}
+
 /// A unique instance name for one test.
 pub fn instance(test: &str) -> String {
     let nanos = std::time::SystemTime::now()

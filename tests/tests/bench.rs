@@ -2,7 +2,7 @@
 //! real processes and report every round trip; bad flags are errors naming the flag. No
 //! timing is asserted (figures are printed, not tested).
 
-use tests::{hil, json};
+use tests::{hil, hil_fails, json};
 
 #[test]
 fn scaling_bench_measures_every_round_trip_of_each_row_and_all_processes_cpu() {
@@ -69,10 +69,7 @@ fn scaling_bench_rejects_bad_flags_naming_them() {
     ] {
         let mut full = vec!["bench", "scaling"];
         full.extend_from_slice(args);
-        let out = hil(&full);
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{args:?} was accepted");
-        assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+        let stderr = hil_fails(&full);
         assert!(
             stderr.contains(needle),
             "{args:?}: {needle} not in {stderr}"

@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use tests::{hil, instance, leftover_files};
+use tests::{hil, hil_fails, instance, leftover_files};
 
 /// Every figure of a gantry6 run (two synchronized drives), with the colour of its first
 /// trace (`plot::TRACE_COLORS`: axis 1 / drive 1 blue, the sync error red).
@@ -161,17 +161,6 @@ fn run_with_plot_and_plot_of_its_recording_write_the_same_legible_figures() {
 }
 
 /// Runs `hil args`, expects a non-zero exit without a panic, returns stderr.
-fn expect_error(args: &[&str]) -> String {
-    let out = hil(args);
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "hil {args:?} succeeded: {stderr}");
-    assert!(
-        !stderr.contains("panicked"),
-        "hil {args:?} panicked: {stderr}"
-    );
-    stderr
-}
-
 #[test]
 fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
     let base = temp_dir(&instance("plot-bad"));
@@ -180,7 +169,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
     let out_arg = out_dir.to_str().unwrap();
 
     let missing = base.join("missing.mcap");
-    let stderr = expect_error(&["plot", missing.to_str().unwrap(), "-o", out_arg]);
+    let stderr = hil_fails(&["plot", missing.to_str().unwrap(), "-o", out_arg]);
     assert!(
         stderr.contains(&format!("cannot read {}", missing.display())),
         "{stderr}"
@@ -188,7 +177,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
 
     let not_mcap = base.join("notes.mcap");
     std::fs::write(&not_mcap, "not an MCAP file\n").unwrap();
-    let stderr = expect_error(&["plot", not_mcap.to_str().unwrap(), "-o", out_arg]);
+    let stderr = hil_fails(&["plot", not_mcap.to_str().unwrap(), "-o", out_arg]);
     assert!(
         stderr.contains(&format!(
             "{} is not a readable MCAP file",
@@ -218,7 +207,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
         writer.write_to_known_channel(&header, event).unwrap();
         writer.finish().unwrap();
     }
-    let stderr = expect_error(&["plot", events_only.to_str().unwrap(), "-o", out_arg]);
+    let stderr = hil_fails(&["plot", events_only.to_str().unwrap(), "-o", out_arg]);
     assert!(
         stderr.contains(&events_only.display().to_string())
             && stderr.contains("no messages on /telemetry, /sample, /latency"),
@@ -228,7 +217,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
     // An output directory that cannot be created: its parent is a regular file. `hil run
     // --plot` checks it before it starts any process.
     let blocked = not_mcap.join("figures");
-    let stderr = expect_error(&[
+    let stderr = hil_fails(&[
         "run",
         "--duration-s",
         "0.01",
@@ -258,7 +247,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let stderr = expect_error(&[
+    let stderr = hil_fails(&[
         "plot",
         valid.to_str().unwrap(),
         "-o",

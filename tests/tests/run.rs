@@ -3,7 +3,7 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use tests::{alive, children_of, cmdline, hil, hil_bin, instance, json, leftover_files};
+use tests::{alive, children_of, cmdline, hil, hil_bin, hil_fails, instance, json, leftover_files};
 
 fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
     let mut cur = v;
@@ -208,10 +208,7 @@ fn ctrl_c_stops_all_processes() {
 }
 
 fn fails_naming(args: &[&str], needles: &[&str]) {
-    let out = hil(args);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{args:?} succeeded");
-    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+    let stderr = hil_fails(args);
     for needle in needles {
         assert!(
             stderr.contains(needle),
