@@ -317,6 +317,21 @@ impl SocketCanBus {
             Err(e) => Err(recv_error(&self.iface, e)),
         }
     }
+
+    /// Sends `frame`; a full transmit queue (a bus busier than the socket buffer) is
+    /// retried every 20 us for up to 10 ms before it is an error.
+    pub fn send_retrying(&mut self, frame: &CanFrame) -> Result<(), SendOrRecvError> {
+        let mut tries = 0u32;
+        loop {
+            match self.send(frame) {
+                Err(SendOrRecvError::Send(SendError::QueueFull { .. })) if tries < 500 => {
+                    tries += 1;
+                    std::thread::sleep(Duration::from_micros(20));
+                }
+                result => return result,
+            }
+        }
+    }
 }
 
 impl CanTransport for SocketCanBus {

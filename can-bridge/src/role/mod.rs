@@ -263,17 +263,10 @@ impl BusPort {
             self.emulated_wait_ns += done.saturating_sub(now);
             wait_until_ns(done);
         }
-        let mut tries = 0u32;
-        loop {
-            match self.bus.send(frame) {
-                Ok(()) => break,
-                Err(SendOrRecvError::Send(SendError::QueueFull { .. })) if tries < 500 => {
-                    tries += 1;
-                    std::thread::sleep(Duration::from_micros(20));
-                }
-                Err(SendOrRecvError::Send(e)) => return Err(e.into()),
-                Err(SendOrRecvError::Recv(e)) => return Err(RoleError::Recv(e)),
-            }
+        match self.bus.send_retrying(frame) {
+            Ok(()) => {}
+            Err(SendOrRecvError::Send(e)) => return Err(e.into()),
+            Err(SendOrRecvError::Recv(e)) => return Err(RoleError::Recv(e)),
         }
         self.n_sent += 1;
         self.meter.add(frame);

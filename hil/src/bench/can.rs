@@ -32,12 +32,11 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context};
-use can_bridge::bus::CanTransport;
 use can_bridge::drive::{DriveConfig, DriveNode, VoltageCommand};
 use can_bridge::frame::{
     CanFrame, Message, NmtCommand, NmtState, NmtTarget, NodeId, SdoRequest, SdoResponse,
 };
-use can_bridge::io::{RecvError, SendError, SendOrRecvError, SocketCanBus};
+use can_bridge::io::{RecvError, SocketCanBus};
 use can_bridge::master::{Master, MasterConfig, MasterEvent, MAX_NODES};
 use can_bridge::od::index;
 use can_bridge::timing::{frame_bits, BusTiming, Stuffing};
@@ -172,17 +171,7 @@ impl BenchBus {
 
     /// Sends `frame`; a full transmit queue is retried for up to 10 ms.
     fn send(&mut self, frame: &CanFrame) -> anyhow::Result<()> {
-        let mut tries = 0u32;
-        loop {
-            match self.bus.send(frame) {
-                Ok(()) => break,
-                Err(SendOrRecvError::Send(SendError::QueueFull { .. })) if tries < 500 => {
-                    tries += 1;
-                    std::thread::sleep(Duration::from_micros(20));
-                }
-                Err(e) => return Err(e.into()),
-            }
-        }
+        self.bus.send_retrying(frame)?;
         self.cycle_bits += u64::from(frame_bits(frame, Stuffing::Exact));
         Ok(())
     }
