@@ -7,7 +7,7 @@ use runtime::iceoryx2::prelude::ipc;
 use runtime::scenario::Scenario;
 
 /// Runs one controller of a scenario as a process.
-#[derive(Debug, Parser)]
+#[derive(Debug, Clone, PartialEq, Eq, Parser)]
 #[command(name = "controller", version)]
 pub struct Args {
     /// Scenario file; the built-in default scenario if absent.
@@ -22,6 +22,25 @@ pub struct Args {
     /// Law, overriding the scenario's (`--law gslqr`).
     #[arg(long)]
     pub law: Option<String>,
+}
+
+impl Args {
+    /// The command line that starts a controller with these arguments (what follows the
+    /// program or subcommand name), for the launcher.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = Vec::new();
+        if let Some(path) = &self.scenario {
+            args.extend(["--scenario".to_string(), path.display().to_string()]);
+        }
+        if let Some(instance) = &self.instance {
+            args.extend(["--instance".to_string(), instance.clone()]);
+        }
+        args.extend(["--index".to_string(), self.index.to_string()]);
+        if let Some(law) = &self.law {
+            args.extend(["--law".to_string(), law.clone()]);
+        }
+        args
+    }
 }
 
 /// Runs the controller; returns the process exit code.
@@ -57,5 +76,22 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
             args.index, summary.n_answered, summary.n_skipped
         );
     }
-    Ok(0)
+    Ok(runtime::process::EXIT_OK)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_line_of_a_child_parses_back_to_the_same_arguments() {
+        let args = Args {
+            scenario: Some(PathBuf::from("/tmp/s.toml")),
+            instance: Some("i".to_string()),
+            index: 3,
+            law: Some("pid".to_string()),
+        };
+        let argv = std::iter::once("controller".to_string()).chain(args.to_args());
+        assert_eq!(Args::try_parse_from(argv).unwrap(), args);
+    }
 }

@@ -140,6 +140,35 @@ pub struct GslqrDesign {
     pub care_relative_residual: f64,
 }
 
+impl GslqrDesign {
+    /// The design as `hil design gslqr` prints it: gain rows, closed-loop poles, residual.
+    pub fn render_text(&self) -> String {
+        use std::fmt::Write;
+        let mut out = String::new();
+        // Writing to a String cannot fail.
+        let _ = writeln!(
+            out,
+            "GSLQR gain K (u = -K eps), gantry6, l1 = {:.4} m, l2 = {:.4} m, Q = diag({:?}), R = {} I",
+            self.l1_m, self.l2_m, self.q_diag, self.r
+        );
+        let _ = writeln!(out, "state order: {}", self.state.join(", "));
+        for (drive_idx, row) in self.k.iter().enumerate() {
+            let cells: Vec<String> = row.iter().map(|v| format!("{v:>12.4}")).collect();
+            let _ = writeln!(out, "  u{} : {}", drive_idx + 1, cells.join(" "));
+        }
+        let _ = writeln!(out, "closed-loop poles (1/s):");
+        for [re, im] in &self.closed_loop_poles {
+            let _ = writeln!(out, "  {re:>12.3} {im:+12.3}i");
+        }
+        let _ = writeln!(
+            out,
+            "relative CARE residual: {:.2e}",
+            self.care_relative_residual
+        );
+        out
+    }
+}
+
 /// Names of the error-state components, in order.
 pub const ERROR_STATE_NAMES: [&str; 6] = [
     "y1_m - yd_m",

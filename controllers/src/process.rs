@@ -9,7 +9,7 @@ use runtime::clock::{monotonic_ns, period_ns};
 use runtime::iceoryx2::prelude::Service;
 use runtime::ipc::{HilServices, IpcError};
 use runtime::scenario::{Mode, Scenario};
-use runtime::wait::{receive_next, WaitStrategy};
+use runtime::wait::receive_next;
 use runtime::wire::{self, Command, Sample};
 
 use crate::law::{ControlInput, ControlLaw, ControlOutput, MAX_ENCODERS};
@@ -27,18 +27,18 @@ pub enum ControllerError {
         n: usize,
     },
     /// The law's parameters are invalid.
-    #[error("controller[{index}] (law {law}): {message}")]
+    #[error("controller[{index}] (law {law})")]
     Law {
         /// Index in the scenario.
         index: usize,
         /// Law name.
         law: String,
         /// What is wrong.
-        message: String,
+        source: crate::LawConfigError,
     },
     /// The reference is invalid.
-    #[error("reference: {0}")]
-    Reference(String),
+    #[error(transparent)]
+    Reference(#[from] crate::reference::ReferenceError),
     /// Shared memory failed.
     #[error(transparent)]
     Ipc(#[from] IpcError),
@@ -82,16 +82,14 @@ pub fn build_for_scenario(
         params_file: scenario.plant.params_file.clone(),
         drives: config.drives.clone(),
     };
-    let law = crate::build_law(&config.law, &config.params, &context).map_err(|e| {
+    let law = crate::build_law(&config.law, &config.params, &context).map_err(|source| {
         ControllerError::Law {
             index,
             law: config.law.clone(),
-            message: runtime::describe_error(&e),
+            source,
         }
     })?;
-    let reference = crate::reference::ReferenceConfig::from_table(&scenario.reference)
-        .and_then(|c| c.build())
-        .map_err(|e| ControllerError::Reference(e.to_string()))?;
+    let reference = crate::reference::ReferenceConfig::from_table(&scenario.reference)?.build()?;
     Ok((law, reference))
 }
 
@@ -105,9 +103,7 @@ pub fn run<S: Service>(
 ) -> Result<ControllerSummary, ControllerError> {
     let (mut law, reference) = build_for_scenario(scenario, index)?;
     let config = &scenario.controllers[index];
-    let strategy = scenario
-        .controller_wait(index, runtime::clock::online_cpus())
-        .unwrap_or(WaitStrategy::Spin);
+    let strategy = scenario.controller_wait(index, runtime::clock::online_cpus());
     let node_name = format!("controller-{}", config.id);
     let node = runtime::ipc::create_node::<S>(instance, &node_name)?;
     let services = HilServices::<S>::open(&node, instance)?;

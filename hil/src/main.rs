@@ -1,18 +1,12 @@
-//! `hil`: the gantry-hil launcher. A thin main over the launcher module and the crates'
-//! command-line entry points.
+//! `hil`: the gantry-hil command line. A thin main over the library crates: it parses the
+//! arguments, calls the crate that does the work, and maps the result to an exit code (0 ok,
+//! 1 error, 3 the plant ended the run with a fault).
 
-mod bench;
-mod inspect;
-mod launcher;
-mod plot;
-mod progress;
-mod record;
-mod reproduce;
-
-use clap::{Parser, Subcommand};
+use clap::Subcommand;
+use runtime::process::{exit_code, EXIT_FAULT, EXIT_OK};
 
 /// gantry-hil: shared-memory hardware-in-the-loop runtime for dual-drive gantry stages.
-#[derive(Debug, Parser)]
+#[derive(Debug, clap::Parser)]
 #[command(name = "hil", version, about)]
 struct Cli {
     #[command(subcommand)]
@@ -22,7 +16,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Commands {
     /// Run a scenario: plant-server and controller processes, then print the report.
-    Run(launcher::RunCommandArgs),
+    Run(launch::RunCommandArgs),
     /// Design a controller and print its gains.
     Design {
         #[command(subcommand)]
@@ -39,15 +33,15 @@ enum Commands {
         what: BenchCommand,
     },
     /// Record an instance's samples, commands and telemetry to an MCAP file.
-    Record(record::RecordArgs),
+    Record(recording::recorder::RecordArgs),
     /// Summarize a recording: duration, messages, sequence gaps, deadline misses, latency.
-    Inspect(inspect::InspectArgs),
+    Inspect(recording::inspect::InspectArgs),
     /// Draw a recording as PNG figures: positions, synchronization error, voltages,
     /// currents, latency histogram, tick lateness.
     Plot(plot::PlotArgs),
     /// Re-run the plant of a lockstep recording on its commands and check it reproduces the
     /// recorded samples bit for bit.
-    Replay(inspect::ReplayArgs),
+    Replay(recording::replay::ReplayArgs),
     /// The plant-server process (started by `hil run`).
     #[command(name = "plant-server")]
     PlantServer(plant_server::cli::Args),
@@ -96,11 +90,7 @@ enum ReproduceCommand {
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
     /// ns per RK4 step of each plant model.
-    Model {
-        /// Steps per model.
-        #[arg(long, default_value_t = 200_000)]
-        steps: u32,
-    },
+    Model(bench::ModelArgs),
     /// Round trip of a Sample and a Command between two processes over each transport.
     Transport(bench::TransportArgs),
     /// The closed loop at several realtime rates, and lockstep throughput.
@@ -149,10 +139,10 @@ struct DesignGslqrArgs {
 }
 
 fn main() {
-    let cli = Cli::parse();
+    let cli: Cli = runtime::process::parse_args();
     let code = match cli.command {
         Commands::Run(args) => run(args),
-        Commands::Design { law } => design(law),
+        Commands::Design { law } => exit_code("hil design", design(law)),
         Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
         Commands::Bench { what } => exit_code("hil bench", bench(what)),
         Commands::PlantServer(args) => {
@@ -160,179 +150,156 @@ fn main() {
         }
         Commands::Controller(args) => exit_code("controller", controllers::cli::main_with(args)),
         Commands::CanBridge(args) => exit_code("can-bridge", can_bridge::cli::main_with(args)),
-        Commands::Record(args) => exit_code("recorder", record::main_with(args)),
-        Commands::Inspect(args) => exit_code("hil inspect", inspect::inspect(&args)),
-        Commands::Replay(args) => exit_code("hil replay", inspect::replay(&args)),
+        Commands::Record(args) => exit_code("recorder", recording::recorder::main_with(args)),
+        Commands::Inspect(args) => exit_code("hil inspect", recording::inspect::inspect(&args)),
+        Commands::Replay(args) => exit_code("hil replay", recording::replay::replay(&args)),
         Commands::Plot(args) => exit_code("hil plot", plot::main_with(&args)),
     };
     std::process::exit(code);
 }
 
-fn exit_code(role: &str, result: anyhow::Result<i32>) -> i32 {
-    match result {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("{role}: error: {}", runtime::describe_error(e.as_ref()));
-            2
-        }
-    }
-}
-
-fn run(command: launcher::RunCommandArgs) -> i32 {
-    let args = command.run;
-    let result = launcher::resolve_scenario(&args).and_then(|scenario| {
-        launcher::run_scenario_recorded(
-            &scenario,
-            args.timeout_s,
-            args.keep_workdir,
-            command.record.as_deref(),
-            command.plot.as_deref(),
-        )
+fn run(command: launch::RunCommandArgs) -> i32 {
+    let args = &command.run;
+    let result = launch::resolve_scenario(args).and_then(|scenario| {
+        let options = launch::RunOptions {
+            timeout_s: args.timeout_s,
+            keep_workdir: args.keep_workdir,
+            record: command.record.clone(),
+            plot: command.plot.clone(),
+            display: launch::Display::OnTerminal,
+        };
+        launch::run_scenario(&scenario, &options)
     });
-    match result {
-        Ok(outcome) => {
-            if args.json {
-                match serde_json::to_string_pretty(&outcome.report) {
-                    Ok(json) => println!("{json}"),
-                    Err(e) => {
-                        eprintln!("hil: error: {e}");
-                        return 1;
-                    }
-                }
-            } else {
-                print!("{}", outcome.report.render_text());
-            }
-            if args.keep_workdir {
-                eprintln!(
-                    "hil: working directory kept at {}",
-                    outcome.workdir.display()
-                );
-            }
-            if let Some(plots) = outcome.plots {
-                match plots {
-                    Ok(plots) => plots
-                        .lines()
-                        .iter()
-                        .for_each(|l| eprintln!("hil: plot: {l}")),
-                    Err(e) => {
-                        eprintln!("hil: error: {}", runtime::describe_error(e.as_ref()));
-                        return 1;
-                    }
-                }
-            }
-            if outcome.report.fault.is_some() {
-                3
-            } else {
-                0
-            }
-        }
-        Err(e) => {
-            eprintln!("hil: error: {}", runtime::describe_error(e.as_ref()));
-            1
-        }
-    }
-}
-
-fn design(law: DesignCommand) -> i32 {
-    match law {
-        DesignCommand::Gslqr(args) => match design_gslqr(&args) {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!(
-                    "hil design gslqr: error: {}",
-                    runtime::describe_error(e.as_ref())
-                );
-                1
-            }
-        },
-    }
-}
-
-fn design_gslqr(args: &DesignGslqrArgs) -> anyhow::Result<()> {
-    let q_diag = controllers::gslqr::parse_q_diag(&args.q)?;
-    let request = controllers::gslqr::GslqrDesignRequest {
-        l1_m: args.l1,
-        l2_m: args.l2,
-        q_diag,
-        r: args.r,
+    let outcome = match result {
+        Ok(outcome) => outcome,
+        Err(e) => return exit_code("hil", Err(e)),
     };
-    let design = controllers::gslqr::design_gslqr_report(
-        &models::gantry6::Gantry6Params::table1(),
-        &request,
-    )?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&design)?);
+        if let Err(e) = runtime::report::print_table(&outcome.report, true, |_| String::new()) {
+            return exit_code("hil", Err(anyhow::Error::from(e)));
+        }
     } else {
-        println!(
-            "GSLQR gain K (u = -K eps), gantry6, l1 = {:.4} m, l2 = {:.4} m, Q = diag({:?}), R = {} I",
-            design.l1_m, design.l2_m, design.q_diag, design.r
-        );
-        println!("state order: {}", design.state.join(", "));
-        for (drive_idx, row) in design.k.iter().enumerate() {
-            let cells: Vec<String> = row.iter().map(|v| format!("{v:>12.4}")).collect();
-            println!("  u{} : {}", drive_idx + 1, cells.join(" "));
-        }
-        println!("closed-loop poles (1/s):");
-        for [re, im] in &design.closed_loop_poles {
-            println!("  {re:>12.3} {im:+12.3}i");
-        }
-        println!(
-            "relative CARE residual: {:.2e}",
-            design.care_relative_residual
+        print!("{}", outcome.report.render_text());
+    }
+    if args.keep_workdir {
+        eprintln!(
+            "hil: working directory kept at {}",
+            outcome.workdir.display()
         );
     }
-    Ok(())
+    if let Some(plots) = outcome.plots {
+        match plots {
+            Ok(plots) => plots
+                .lines()
+                .iter()
+                .for_each(|l| eprintln!("hil: plot: {l}")),
+            Err(e) => return exit_code("hil", Err(e)),
+        }
+    }
+    if outcome.report.fault.is_some() {
+        EXIT_FAULT
+    } else {
+        EXIT_OK
+    }
 }
 
-/// Prints a command's result: as pretty JSON with `--json`, else as `render` makes it.
-pub(crate) fn print_table<T: serde::Serialize>(
-    table: &T,
-    json: bool,
-    render: impl FnOnce(&T) -> String,
-) -> anyhow::Result<()> {
-    if json {
-        println!("{}", serde_json::to_string_pretty(table)?);
-    } else {
-        print!("{}", render(table));
+fn design(law: DesignCommand) -> anyhow::Result<i32> {
+    match law {
+        DesignCommand::Gslqr(args) => {
+            let request = controllers::gslqr::GslqrDesignRequest {
+                l1_m: args.l1,
+                l2_m: args.l2,
+                q_diag: controllers::gslqr::parse_q_diag(&args.q)?,
+                r: args.r,
+            };
+            let design = controllers::gslqr::design_gslqr_report(
+                &models::gantry6::Gantry6Params::table1(),
+                &request,
+            )?;
+            runtime::report::print_table(&design, args.json, |d| d.render_text())?;
+        }
     }
-    Ok(())
+    Ok(EXIT_OK)
 }
 
 fn reproduce(seed: ReproduceCommand) -> anyhow::Result<i32> {
+    use runtime::report::print_table;
     match seed {
         ReproduceCommand::Seed000 { rate_hz, json } => {
-            print_table(&reproduce::seed000(rate_hz)?, json, |t| t.render_markdown())?;
+            print_table(&experiments::seed000(rate_hz)?, json, |t| {
+                t.render_markdown()
+            })?;
         }
         ReproduceCommand::Seed002 { rate_hz, json } => {
-            print_table(&reproduce::seed002(rate_hz)?, json, |t| t.render_markdown())?;
+            print_table(&experiments::seed002(rate_hz)?, json, |t| {
+                t.render_markdown()
+            })?;
         }
         ReproduceCommand::Seed003 { rate_hz, json } => {
-            print_table(&reproduce::seed003(rate_hz)?, json, |t| t.render_markdown())?;
+            print_table(&experiments::seed003(rate_hz)?, json, |t| {
+                t.render_markdown()
+            })?;
         }
     }
-    Ok(0)
+    Ok(EXIT_OK)
 }
 
 fn bench(what: BenchCommand) -> anyhow::Result<i32> {
     match what {
-        BenchCommand::Transport(args) => return bench::run_transport(&args),
-        BenchCommand::Loop(args) => return bench::run_loop(&args),
-        BenchCommand::Peer(args) => return bench::run_peer(&args),
-        BenchCommand::Can(args) => return bench::run_can(&args),
-        BenchCommand::CanPeer(args) => return bench::run_can_peer(&args),
-        BenchCommand::Scaling(args) => return bench::run_scaling(&args),
-        BenchCommand::PayloadPeer(args) => return bench::run_payload_peer(&args),
-        BenchCommand::Model { steps } => {
-            println!("| model | ns per RK4 step | % of a core at 20 kHz x 4 substeps |");
-            println!("| --- | --- | --- |");
-            for model in models::MODEL_NAMES {
-                let ns = models::bench_ns_per_step(model, steps)?;
-                println!(
-                    "| {model} | {ns:.1} | {:.2} |",
-                    ns * 4.0 * 20_000.0 / 1e9 * 100.0
-                );
-            }
+        BenchCommand::Transport(args) => bench::run_transport(&args),
+        BenchCommand::Loop(args) => bench::run_loop(&args),
+        BenchCommand::Peer(args) => bench::run_peer(&args),
+        BenchCommand::Can(args) => bench::run_can(&args),
+        BenchCommand::CanPeer(args) => bench::run_can_peer(&args),
+        BenchCommand::Scaling(args) => bench::run_scaling(&args),
+        BenchCommand::PayloadPeer(args) => bench::run_payload_peer(&args),
+        BenchCommand::Model(args) => bench::run_model(&args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+
+    use clap::Parser;
+    use launch::ChildCommand;
+
+    use super::*;
+
+    #[test]
+    fn every_child_the_launcher_starts_parses_with_this_binarys_command_line() {
+        let scenario = Some(PathBuf::from("/tmp/run/scenario.toml"));
+        let children = [
+            ChildCommand::PlantServer(plant_server::cli::Args {
+                scenario: scenario.clone(),
+                instance: Some("run-7".to_string()),
+                report_json: Some(PathBuf::from("/tmp/run/report.json")),
+                json: false,
+                expect_recorders: 1,
+                expect_monitors: 1,
+            }),
+            ChildCommand::Controller(controllers::cli::Args {
+                scenario: scenario.clone(),
+                instance: Some("run-7".to_string()),
+                index: 2,
+                law: None,
+            }),
+            ChildCommand::Recorder(recording::recorder::RecordArgs {
+                instance: "run-7".to_string(),
+                out: PathBuf::from("/tmp/run/recording.mcap"),
+                scenario,
+            }),
+        ];
+        for child in children {
+            let argv = std::iter::once("hil".to_string()).chain(child.argv());
+            let parsed = Cli::try_parse_from(argv).unwrap().command;
+            let back = match parsed {
+                Commands::PlantServer(args) => ChildCommand::PlantServer(args),
+                Commands::Controller(args) => ChildCommand::Controller(args),
+                Commands::Record(args) => ChildCommand::Recorder(args),
+                other => panic!("{child:?} parsed as {other:?}"),
+            };
+            assert_eq!(back, child);
         }
     }
-    Ok(0)
 }

@@ -9,7 +9,7 @@ use runtime::scenario::Scenario;
 use crate::server::{self, ServerOptions};
 
 /// Steps a plant model and serves Samples/Commands over shared memory.
-#[derive(Debug, Parser)]
+#[derive(Debug, Clone, PartialEq, Eq, Parser)]
 #[command(name = "plant-server", version)]
 pub struct Args {
     /// Scenario file; the built-in default scenario if absent.
@@ -31,6 +31,34 @@ pub struct Args {
     /// cycle.
     #[arg(long, default_value_t = 0)]
     pub expect_monitors: usize,
+}
+
+impl Args {
+    /// The command line that starts a plant-server with these arguments (what follows the
+    /// program or subcommand name): the launcher builds an `Args` and spawns a child from
+    /// it, so parent and child share one typed definition.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = Vec::new();
+        if let Some(path) = &self.scenario {
+            args.extend(["--scenario".to_string(), path.display().to_string()]);
+        }
+        if let Some(instance) = &self.instance {
+            args.extend(["--instance".to_string(), instance.clone()]);
+        }
+        if let Some(path) = &self.report_json {
+            args.extend(["--report-json".to_string(), path.display().to_string()]);
+        }
+        if self.json {
+            args.push("--json".to_string());
+        }
+        args.extend([
+            "--expect-recorders".to_string(),
+            self.expect_recorders.to_string(),
+            "--expect-monitors".to_string(),
+            self.expect_monitors.to_string(),
+        ]);
+        args
+    }
 }
 
 /// Runs the plant-server; returns the process exit code.
@@ -64,5 +92,31 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     } else {
         print!("{}", report.render_text());
     }
-    Ok(if report.fault.is_some() { 3 } else { 0 })
+    Ok(if report.fault.is_some() {
+        runtime::process::EXIT_FAULT
+    } else {
+        runtime::process::EXIT_OK
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_line_of_a_child_parses_back_to_the_same_arguments() {
+        let args = Args {
+            scenario: Some(PathBuf::from("/tmp/run dir/scenario.toml")),
+            instance: Some("run-1".to_string()),
+            report_json: Some(PathBuf::from("/tmp/r.json")),
+            json: true,
+            expect_recorders: 1,
+            expect_monitors: 2,
+        };
+        let argv = std::iter::once("plant-server".to_string()).chain(args.to_args());
+        assert_eq!(Args::try_parse_from(argv).unwrap(), args);
+        let bare = Args::try_parse_from(["plant-server"]).unwrap();
+        let argv = std::iter::once("plant-server".to_string()).chain(bare.to_args());
+        assert_eq!(Args::try_parse_from(argv).unwrap(), bare);
+    }
 }

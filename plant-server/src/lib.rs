@@ -2,11 +2,14 @@
 //! with controller processes over iceoryx2 shared memory.
 //!
 //! - [`io`]: encoder quantization, current noise, measurement delay, voltage saturation.
+//! - [`cycle`]: one cycle as pure functions (which commands count, the piecewise
+//!   integration, the Sample and Telemetry), shared with `hil replay`.
 //! - [`server`]: the cycle loop (realtime and lockstep).
 //! - [`cli`]: the `plant-server` command line, shared by the `plant-server` binary and
 //!   `hil plant-server`.
 #![deny(missing_docs)]
 
 pub mod cli;
+pub mod cycle;
 pub mod io;
 pub mod server;

@@ -1,5 +1,8 @@
-//! The plant-server cycle: publish the Sample, wait for the Commands answering it, apply
-//! them at the moment they arrived, advance the model, publish Telemetry.
+//! The plant-server loop: publish the Sample, wait for the Commands answering it, apply
+//! them at the moment they arrived, advance the model, publish Telemetry. The physics of a
+//! cycle (which command counts, the piecewise integration, the records) is in
+//! [`crate::cycle`], shared with `hil replay`; this module does the waiting, the counting and
+//! the report.
 //!
 //! Loop delay as a real drive shows it: within a cycle of length T the plant integrates the
 //! interval before a command's arrival with the previous voltages and the rest with the new
@@ -9,20 +12,22 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use models::{DriveVoltages, Plant, MAX_DRIVES, MAX_ENCODERS};
+use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
 use runtime::iceoryx2::prelude::Service;
-use runtime::ipc::{HilServices, IpcError};
+use runtime::ipc::{HilServices, IpcError, Receiver, Sender};
 use runtime::report::RunReport;
 use runtime::scenario::{MissPolicy, Mode, Scenario};
 use runtime::stats::CycleStats;
-use runtime::wait::{receive_next, WaitStrategy};
+use runtime::wait::receive_next;
 use runtime::wire::{self, Command, Sample, Telemetry};
 
-use crate::io::{saturate, SensorError, Sensors};
-
-/// Most controller processes one plant serves.
-pub const MAX_CONTROLLERS: usize = 8;
+pub use crate::cycle::MAX_CONTROLLERS;
+use crate::cycle::{
+    cycle_sample, cycle_telemetry, next_sample_status, CycleCommands, CycleLimits, Owners,
+    Rejection, Verdict,
+};
+use crate::io::{SensorError, Sensors};
 
 /// Options of the plant-server that are not part of the scenario.
 #[derive(Debug, Clone)]
@@ -89,14 +94,6 @@ pub enum ServerError {
     LoadTrajectory(String),
 }
 
-#[derive(Clone, Copy)]
-struct Arrival {
-    offset_ns: u64,
-    mask: u32,
-    ud_v: [f64; MAX_DRIVES],
-    uq_v: [f64; MAX_DRIVES],
-}
-
 /// Builds the plant of a scenario (also used by the launcher to validate before spawning).
 pub fn build_plant(scenario: &Scenario) -> Result<Box<dyn Plant>, ServerError> {
     let load_trajectory = match &scenario.plant.load_trajectory {
@@ -142,8 +139,167 @@ struct Tracking {
     max_sync_m: f64,
 }
 
+/// The counters of the report.
+#[derive(Default)]
+struct Counters {
+    deadline_misses: u64,
+    late_commands: u64,
+    rejected: u64,
+    saturated_cycles: u64,
+    consecutive_misses: u64,
+    n_logged_rejections: u32,
+}
+
+impl Counters {
+    /// Counts a rejected command; the first ten are logged.
+    fn reject(&mut self, rejection: &Rejection) {
+        self.rejected += 1;
+        if self.n_logged_rejections < 10 {
+            eprintln!("plant-server: rejected command: {rejection}");
+            self.n_logged_rejections += 1;
+            if self.n_logged_rejections == 10 {
+                eprintln!("plant-server: further rejections are counted, not logged");
+            }
+        }
+    }
+}
+
 /// In lockstep, how often the wait for commands checks that a command publisher is left.
 const PEER_CHECK_NS: u64 = 100_000_000;
+
+/// The open ports and the fixed settings of a run.
+struct Loop<'a, S: Service> {
+    scenario: &'a Scenario,
+    options: &'a ServerOptions,
+    services: HilServices<S>,
+    sample_tx: Sender<S, Sample>,
+    telemetry_tx: Sender<S, Telemetry>,
+    command_rx: Receiver<S, Command>,
+    owners: Owners,
+    needed_mask: u32,
+    period_ns: u64,
+    limits: CycleLimits,
+    virtual_latency_ns: u64,
+    lockstep_timeout_ns: u64,
+}
+
+/// How the collection of a cycle's commands ended.
+struct Collected {
+    cycle: CycleCommands,
+    /// In lockstep: every command publisher left before the cycle was answered.
+    publishers_gone: bool,
+    /// When the commands were due (CLOCK_MONOTONIC) [ns].
+    deadline_ns: u64,
+    /// Telemetry flags raised while collecting.
+    flags: u32,
+}
+
+impl<S: Service> Loop<'_, S> {
+    /// Receives the commands answering sample `seq` until each needed drive has one or the
+    /// deadline passes, filling the reference and timestamps of `telemetry`.
+    fn collect(
+        &self,
+        seq: u64,
+        due_ns: u64,
+        publish_ns: u64,
+        n_drives: usize,
+        telemetry: &mut Telemetry,
+        counters: &mut Counters,
+    ) -> Result<Collected, ServerError> {
+        let run = &self.scenario.run;
+        let deadline_ns = match run.mode {
+            Mode::Realtime => due_ns + (run.deadline_fraction * self.period_ns as f64) as u64,
+            Mode::Lockstep => publish_ns + self.lockstep_timeout_ns,
+        };
+        let mut cycle = CycleCommands::new(seq, self.needed_mask);
+        let mut flags = 0u32;
+        let mut publishers_gone = false;
+        while !cycle.is_complete() {
+            // Lockstep waits long: look every 100 ms whether anyone is left to answer.
+            let wait_until = match run.mode {
+                Mode::Realtime => deadline_ns,
+                Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
+            };
+            let Some(cmd) = receive_next(&self.command_rx, run.plant_wait, None, wait_until)?
+            else {
+                if wait_until < deadline_ns {
+                    if self.services.command_publisher_count() == 0 {
+                        publishers_gone = true;
+                        break;
+                    }
+                    continue;
+                }
+                break;
+            };
+            let arrival_ns = monotonic_ns();
+            let offset_ns = match run.mode {
+                Mode::Realtime => arrival_ns.saturating_sub(due_ns),
+                Mode::Lockstep => self.virtual_latency_ns,
+            };
+            let owned = self.owners.mask_of(cmd.controller_id);
+            match cycle.offer(&cmd, owned, n_drives, offset_ns, arrival_ns, telemetry) {
+                Verdict::Answered => {}
+                Verdict::Late => counters.late_commands += 1,
+                Verdict::Rejected(rejection) => {
+                    counters.reject(&rejection);
+                    flags |= wire::TELEMETRY_REJECTED;
+                }
+            }
+        }
+        Ok(Collected {
+            cycle,
+            publishers_gone,
+            deadline_ns,
+            flags,
+        })
+    }
+
+    /// Counts a missed cycle and applies the miss policy; returns the fault it causes.
+    fn on_miss(
+        &self,
+        seq: u64,
+        due_ns: u64,
+        collected: &mut Collected,
+        counters: &mut Counters,
+    ) -> Option<String> {
+        let run = &self.scenario.run;
+        let missing = collected.cycle.missing();
+        let mut fault = if collected.publishers_gone {
+            Some(format!(
+                "lockstep: no command for drives {missing:#b} of sample {seq}: every command \
+                 publisher (controller or CAN drive-sim) has gone"
+            ))
+        } else if run.mode == Mode::Lockstep {
+            Some(format!(
+                "lockstep: no command for drives {missing:#b} of sample {seq} within {} s",
+                run.startup_timeout_s
+            ))
+        } else {
+            None
+        };
+        counters.deadline_misses += 1;
+        counters.consecutive_misses += 1;
+        collected.flags |= wire::TELEMETRY_DEADLINE_MISS;
+        if run.miss_policy == MissPolicy::ZeroVoltage {
+            collected
+                .cycle
+                .zero_voltage_from(missing, collected.deadline_ns.saturating_sub(due_ns));
+        }
+        if run.fault_after_misses > 0 && counters.consecutive_misses >= run.fault_after_misses {
+            fault = Some(format!(
+                "fault stop after {} consecutive deadline misses (run.fault_after_misses = {})",
+                counters.consecutive_misses, run.fault_after_misses
+            ));
+        }
+        fault
+    }
+
+    fn publish_telemetry(&mut self, telemetry: &Telemetry) -> Result<(), ServerError> {
+        let expected = telemetry_expected(&self.services, self.options);
+        self.telemetry_tx.send(telemetry, expected)?;
+        Ok(())
+    }
+}
 
 /// Runs the plant-server until the scenario's duration, a fault, or `stop`.
 pub fn run<S: Service>(
@@ -155,41 +311,42 @@ pub fn run<S: Service>(
     let info = plant.info().clone();
     let run = &scenario.run;
     let period = period_ns(run.rate_hz);
-    let n_cycles = scenario.n_cycles();
-    let strategy = WaitStrategy::parse(&run.plant_wait).unwrap_or(WaitStrategy::Spin);
 
     let node = runtime::ipc::create_node::<S>(&options.instance, "plant-server")?;
     let services = HilServices::<S>::open(&node, &options.instance)?;
-    let mut sample_tx = services.sample_publisher()?;
-    let mut telemetry_tx = services.telemetry_publisher()?;
-    let command_rx = services.command_subscriber()?;
-
-    let controllers: Vec<(u32, u32)> = scenario
-        .controllers
-        .iter()
-        .map(|c| (c.id, c.drive_mask()))
-        .collect();
-    let needed_mask = scenario.owned_drives_mask();
-    wait_for_peers(&services, scenario, options, stop)?;
+    let mut lp = Loop {
+        sample_tx: services.sample_publisher()?,
+        telemetry_tx: services.telemetry_publisher()?,
+        command_rx: services.command_subscriber()?,
+        services,
+        scenario,
+        options,
+        owners: Owners::of(scenario),
+        needed_mask: scenario.owned_drives_mask(),
+        period_ns: period,
+        limits: CycleLimits {
+            period_ns: period,
+            n_drives: info.n_drives,
+            bus_voltage_v: scenario.plant.bus_voltage_v,
+        },
+        virtual_latency_ns: (run.virtual_latency_us * 1000.0).round() as u64,
+        lockstep_timeout_ns: (run.startup_timeout_s * 1e9) as u64,
+    };
+    wait_for_peers(&lp.services, scenario, options, stop)?;
 
     let mut sensors = Sensors::new(&scenario.plant, run.seed);
     let mut stats = CycleStats::default();
     let mut tracking = Tracking::default();
+    let mut counters = Counters::default();
     let mut applied = DriveVoltages::default();
     let mut fault: Option<String> = None;
-    let (mut deadline_misses, mut late_commands, mut rejected, mut saturated_cycles) =
-        (0u64, 0u64, 0u64, 0u64);
-    let mut consecutive_misses = 0u64;
-    let mut prev_flags = 0u32;
-    let mut n_logged_rejections = 0u32;
-    let virtual_latency_ns = (run.virtual_latency_us * 1000.0).round() as u64;
-    let lockstep_timeout_ns = (run.startup_timeout_s * 1e9) as u64;
+    let mut sample_status = 0u32;
 
     let wall_start = monotonic_ns();
     let mut pacer = Pacer::new(wall_start + 2_000_000, period, run.spin_tail_us * 1000);
     let mut cycles_done = 0u64;
 
-    for seq in 0..n_cycles {
+    for seq in 0..scenario.n_cycles() {
         let (due_ns, lateness_ns) = match run.mode {
             Mode::Realtime => {
                 let (tick, lateness) = pacer.wait_next();
@@ -208,209 +365,54 @@ pub fn run<S: Service>(
                 break;
             }
         };
-        let mut telemetry = Telemetry {
-            seq,
-            sim_time_ns: seq * period,
-            tick_lateness_ns: lateness_ns,
-            n_states: info.n_states as u16,
-            n_encoders: info.n_encoders as u16,
-            n_drives: info.n_drives as u16,
-            reference_m: [f64::NAN; MAX_ENCODERS],
-            ..Telemetry::default()
-        };
-        telemetry.state[..info.n_states].copy_from_slice(plant.state());
-        plant.encoder_positions_m(&mut telemetry.position_m[..info.n_encoders]);
-
+        let mut telemetry = cycle_telemetry(seq, period, lateness_ns, plant.as_ref());
         let publish_ns = monotonic_ns();
-        let sample = Sample {
-            seq,
-            sim_time_ns: seq * period,
-            publish_ns,
-            encoder_counts: measurement.encoder_counts,
-            current_d_a: measurement.current_d_a,
-            current_q_a: measurement.current_q_a,
-            status: prev_flags,
-            n_encoders: info.n_encoders as u16,
-            n_drives: info.n_drives as u16,
-        };
-        sample_tx.send(&sample, services.sample_subscriber_count())?;
+        let sample = cycle_sample(seq, period, &measurement, sample_status, &info, publish_ns);
+        lp.sample_tx
+            .send(&sample, lp.services.sample_subscriber_count())?;
         telemetry.sample_publish_ns = publish_ns;
 
-        // Collect the commands answering this sample.
-        let deadline_ns = match run.mode {
-            Mode::Realtime => due_ns + (run.deadline_fraction * period as f64) as u64,
-            Mode::Lockstep => publish_ns + lockstep_timeout_ns,
-        };
-        let mut arrivals = [Arrival {
-            offset_ns: 0,
-            mask: 0,
-            ud_v: [0.0; MAX_DRIVES],
-            uq_v: [0.0; MAX_DRIVES],
-        }; MAX_CONTROLLERS * 2];
-        let mut n_arrivals = 0usize;
-        let mut answered_mask = 0u32;
-        let mut cycle_flags = 0u32;
-        let mut publishers_gone = false;
-        while answered_mask & needed_mask != needed_mask {
-            // Lockstep waits long: look every 100 ms whether anyone is left to answer.
-            let wait_until = match run.mode {
-                Mode::Realtime => deadline_ns,
-                Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
-            };
-            let Some(cmd) = receive_next(&command_rx, strategy, None, wait_until)? else {
-                if wait_until < deadline_ns {
-                    if services.command_publisher_count() == 0 {
-                        publishers_gone = true;
-                        break;
-                    }
-                    continue;
-                }
-                break;
-            };
-            let arrival_ns = monotonic_ns();
-            let owned = controllers
-                .iter()
-                .find(|(id, _)| *id == cmd.controller_id)
-                .map(|(_, mask)| *mask)
-                .unwrap_or(0);
-            let verdict = if cmd.sample_seq > seq {
-                Err(format!(
-                    "controller {} answered sample {} which was not published yet (current {seq})",
-                    cmd.controller_id, cmd.sample_seq
-                ))
-            } else {
-                cmd.validate(owned, info.n_drives)
-                    .map_err(|e| e.to_string())
-            };
-            if let Err(message) = verdict {
-                rejected += 1;
-                cycle_flags |= wire::TELEMETRY_REJECTED;
-                if n_logged_rejections < 10 {
-                    eprintln!("plant-server: rejected command: {message}");
-                    n_logged_rejections += 1;
-                    if n_logged_rejections == 10 {
-                        eprintln!("plant-server: further rejections are counted, not logged");
-                    }
-                }
-                continue;
-            }
-            let offset_ns = match run.mode {
-                Mode::Realtime => arrival_ns.saturating_sub(due_ns),
-                Mode::Lockstep => virtual_latency_ns,
-            };
-            if n_arrivals < arrivals.len() {
-                arrivals[n_arrivals] = Arrival {
-                    offset_ns,
-                    mask: cmd.drive_mask,
-                    ud_v: cmd.ud_v,
-                    uq_v: cmd.uq_v,
-                };
-                n_arrivals += 1;
-            }
-            if cmd.sample_seq < seq {
-                // A real drive applies whatever arrives; it is late, so it does not answer
-                // this cycle.
-                late_commands += 1;
-                continue;
-            }
-            answered_mask |= cmd.drive_mask;
-            merge_reference(&mut telemetry.reference_m, &cmd, info.n_encoders);
-            telemetry.command_arrival_ns = arrival_ns;
-            telemetry.controller_rx_ns = cmd.rx_ns;
-            telemetry.controller_tx_ns = cmd.tx_ns;
-        }
-
-        let missing = needed_mask & !answered_mask;
-        if missing != 0 {
-            if publishers_gone {
-                fault = Some(format!(
-                    "lockstep: no command for drives {missing:#b} of sample {seq}: every command \
-                     publisher (controller or CAN drive-sim) has gone"
-                ));
-            } else if run.mode == Mode::Lockstep {
-                fault = Some(format!(
-                    "lockstep: no command for drives {missing:#b} of sample {seq} within {} s",
-                    run.startup_timeout_s
-                ));
-            }
-            deadline_misses += 1;
-            consecutive_misses += 1;
-            cycle_flags |= wire::TELEMETRY_DEADLINE_MISS;
-            if run.miss_policy == MissPolicy::ZeroVoltage && n_arrivals < arrivals.len() {
-                arrivals[n_arrivals] = Arrival {
-                    offset_ns: deadline_ns.saturating_sub(due_ns),
-                    mask: missing,
-                    ud_v: [0.0; MAX_DRIVES],
-                    uq_v: [0.0; MAX_DRIVES],
-                };
-                n_arrivals += 1;
-            }
-            if run.fault_after_misses > 0 && consecutive_misses >= run.fault_after_misses {
-                fault = Some(format!(
-                    "fault stop after {consecutive_misses} consecutive deadline misses (run.fault_after_misses = {})",
-                    run.fault_after_misses
-                ));
-            }
-        } else {
-            consecutive_misses = 0;
+        let mut collected = lp.collect(
+            seq,
+            due_ns,
+            publish_ns,
+            info.n_drives,
+            &mut telemetry,
+            &mut counters,
+        )?;
+        if collected.cycle.is_complete() {
+            counters.consecutive_misses = 0;
             stats.record_exchange(
                 publish_ns,
                 telemetry.controller_rx_ns,
                 telemetry.controller_tx_ns,
                 telemetry.command_arrival_ns,
             );
+        } else {
+            fault = lp.on_miss(seq, due_ns, &mut collected, &mut counters);
         }
         if fault.is_some() {
             // Fault reaction: zero voltage (recorded as applied), then the run ends.
-            cycle_flags |= wire::TELEMETRY_FAULT;
-            telemetry.flags = cycle_flags;
-            telemetry_tx.send(&telemetry, telemetry_expected(&services, options))?;
+            telemetry.flags = collected.flags | wire::TELEMETRY_FAULT;
+            lp.publish_telemetry(&telemetry)?;
             cycles_done = seq + 1;
             break;
         }
 
-        // Integrate the cycle piecewise between command arrivals.
-        let arrivals = &mut arrivals[..n_arrivals];
-        arrivals.sort_unstable_by_key(|a| a.offset_ns);
-        let mut t_ns = 0u64;
-        let mut clipped = false;
-        for a in arrivals.iter() {
-            let at = a.offset_ns.min(period);
-            if at > t_ns {
-                let mut v = applied;
-                clipped |= saturate(&mut v, info.n_drives, scenario.plant.bus_voltage_v);
-                plant.advance(&v, (at - t_ns) as f64 * 1e-9);
-                t_ns = at;
-            }
-            for d in 0..MAX_DRIVES {
-                if a.mask & (1 << d) != 0 {
-                    applied.ud_v[d] = a.ud_v[d];
-                    applied.uq_v[d] = a.uq_v[d];
-                }
-            }
+        let done = collected
+            .cycle
+            .integrate(plant.as_mut(), &mut applied, &lp.limits);
+        if done.clipped {
+            counters.saturated_cycles += 1;
+            collected.flags |= wire::TELEMETRY_SATURATED;
         }
-        let mut v = applied;
-        clipped |= saturate(&mut v, info.n_drives, scenario.plant.bus_voltage_v);
-        if period > t_ns {
-            plant.advance(&v, (period - t_ns) as f64 * 1e-9);
-        }
-        if clipped {
-            saturated_cycles += 1;
-            cycle_flags |= wire::TELEMETRY_SATURATED;
-        }
-        telemetry.applied_ud_v = v.ud_v;
-        telemetry.applied_uq_v = v.uq_v;
-        telemetry.flags = cycle_flags;
-        telemetry_tx.send(&telemetry, telemetry_expected(&services, options))?;
+        telemetry.applied_ud_v = done.voltages.ud_v;
+        telemetry.applied_uq_v = done.voltages.uq_v;
+        telemetry.flags = collected.flags;
+        lp.publish_telemetry(&telemetry)?;
         track(&mut tracking, &telemetry, info.n_encoders, info.sync_pair);
 
-        prev_flags = 0;
-        if cycle_flags & wire::TELEMETRY_SATURATED != 0 {
-            prev_flags |= wire::SAMPLE_SATURATED;
-        }
-        if cycle_flags & wire::TELEMETRY_DEADLINE_MISS != 0 {
-            prev_flags |= wire::SAMPLE_PREV_DEADLINE_MISSED;
-        }
+        sample_status = next_sample_status(collected.flags);
         cycles_done = seq + 1;
         if stop.load(Ordering::Relaxed) {
             fault = Some(format!("stopped by signal after {cycles_done} cycles"));
@@ -437,13 +439,53 @@ pub fn run<S: Service>(
     if let Ok(m) = sensors.measure(plant.as_ref()) {
         last.encoder_counts = m.encoder_counts;
     }
-    sample_tx.send(&last, services.sample_subscriber_count())?;
+    lp.sample_tx
+        .send(&last, lp.services.sample_subscriber_count())?;
 
     let mut final_position = [0.0; MAX_ENCODERS];
     plant.encoder_positions_m(&mut final_position[..info.n_encoders]);
+    let finished = Finished {
+        cycles_done,
+        wall_s,
+        fault,
+        final_position,
+        undelivered: lp.sample_tx.n_undelivered + lp.telemetry_tx.n_undelivered,
+    };
+    Ok(report(
+        scenario, options, &info, finished, &counters, &tracking, &stats,
+    ))
+}
+
+/// How the cycle loop ended.
+struct Finished {
+    cycles_done: u64,
+    wall_s: f64,
+    fault: Option<String>,
+    final_position: [f64; MAX_ENCODERS],
+    undelivered: u64,
+}
+
+fn report(
+    scenario: &Scenario,
+    options: &ServerOptions,
+    info: &PlantInfo,
+    finished: Finished,
+    counters: &Counters,
+    tracking: &Tracking,
+    stats: &CycleStats,
+) -> RunReport {
+    let run = &scenario.run;
+    let period = period_ns(run.rate_hz);
+    let Finished {
+        cycles_done,
+        wall_s,
+        fault,
+        final_position,
+        undelivered,
+    } = finished;
     let n_enc = info.n_encoders;
     let latency = stats.summary();
-    Ok(RunReport {
+    RunReport {
         instance: options.instance.clone(),
         model: info.model.to_string(),
         laws: scenario.controllers.iter().map(|c| c.law.clone()).collect(),
@@ -471,27 +513,17 @@ pub fn run<S: Service>(
             .collect(),
         max_sync_error_mm: info.sync_pair.map(|_| tracking.max_sync_m * 1e3),
         final_position_m: final_position[..n_enc].to_vec(),
-        deadline_misses,
-        late_commands,
-        rejected_commands: rejected,
-        saturated_cycles,
-        undelivered_messages: sample_tx.n_undelivered + telemetry_tx.n_undelivered,
+        deadline_misses: counters.deadline_misses,
+        late_commands: counters.late_commands,
+        rejected_commands: counters.rejected,
+        saturated_cycles: counters.saturated_cycles,
+        undelivered_messages: undelivered,
         fault,
         round_trip_ns: latency.round_trip_ns,
         sample_latency_ns: latency.sample_latency_ns,
         compute_ns: latency.compute_ns,
         command_latency_ns: latency.command_latency_ns,
         tick_lateness_ns: latency.tick_lateness_ns,
-    })
-}
-
-/// Takes, per axis, the first reference a controller set (controllers set NaN for axes they
-/// do not track).
-fn merge_reference(reference: &mut [f64; MAX_ENCODERS], cmd: &Command, n_encoders: usize) {
-    for (mine, theirs) in reference[..n_encoders].iter_mut().zip(&cmd.reference_m) {
-        if mine.is_nan() && theirs.is_finite() {
-            *mine = *theirs;
-        }
     }
 }
 

@@ -32,51 +32,65 @@ pub const MAX_SUBSCRIBER_BUFFER: usize = 8192;
 /// preempted controller catch up, skip to the newest and count the ones it skipped.
 pub const CONTROL_SUBSCRIBER_BUFFER: usize = 256;
 
-/// A failure to set up or use a shared-memory service, naming the service.
+/// iceoryx2's own error, kept as the typed source of an [`IpcError`].
+pub type Iox2Error = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// A failure to set up or use a shared-memory service, naming the service; iceoryx2's error
+/// is the source.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
     /// The iceoryx2 node could not be created.
-    #[error("cannot create iceoryx2 node {node:?}: {reason}")]
+    #[error("cannot create iceoryx2 node {node:?}")]
     Node {
         /// Node name.
         node: String,
-        /// iceoryx2's reason.
-        reason: String,
+        /// iceoryx2's error.
+        source: Iox2Error,
     },
     /// A service could not be opened or created.
-    #[error("cannot open or create service {service:?}: {reason}")]
+    #[error("cannot open or create service {service:?}")]
     Service {
         /// Service name.
         service: String,
-        /// iceoryx2's reason.
-        reason: String,
+        /// iceoryx2's error.
+        source: Iox2Error,
     },
     /// A port (publisher, subscriber, notifier, listener) could not be created.
-    #[error("cannot create {port} on service {service:?}: {reason}")]
+    #[error("cannot create {port} on service {service:?}")]
     Port {
         /// Port kind.
         port: &'static str,
         /// Service name.
         service: String,
-        /// iceoryx2's reason.
-        reason: String,
+        /// iceoryx2's error.
+        source: Iox2Error,
     },
     /// Sending, receiving or waiting failed.
-    #[error("{op} on service {service:?} failed: {reason}")]
+    #[error("{op} on service {service:?} failed")]
     Transfer {
         /// What was being done.
         op: &'static str,
         /// Service name.
         service: String,
-        /// iceoryx2's reason.
-        reason: String,
+        /// iceoryx2's error.
+        source: Iox2Error,
     },
+}
+
+/// An iceoryx2 error that has only a `Debug` form (name and file-name validation), as a
+/// source error with a sentence of our own.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Invalid(String);
+
+fn invalid(message: String) -> Iox2Error {
+    Box::new(Invalid(message))
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcError> {
     ServiceName::new(name).map_err(|e| IpcError::Service {
         service: name.to_string(),
-        reason: format!("invalid service name: {e:?}"),
+        source: invalid(format!("invalid service name: {e:?}")),
     })
 }
 
@@ -92,7 +106,9 @@ pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
     let mut config = Config::default();
     config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| IpcError::Node {
         node: instance.to_string(),
-        reason: format!("instance name gives an invalid file prefix {prefix:?}: {e:?}"),
+        source: invalid(format!(
+            "instance name gives an invalid file prefix {prefix:?}: {e:?}"
+        )),
     })?;
     Ok(config)
 }
@@ -100,18 +116,19 @@ pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
 /// Creates an iceoryx2 node for `instance`, named after the process role. Signal handling is
 /// left to the process (children exit through their loops on SIGINT/SIGTERM).
 pub fn create_node<S: Service>(instance: &str, node_name: &str) -> Result<Node<S>, IpcError> {
-    let err = |reason: String| IpcError::Node {
+    let err = |source: Iox2Error| IpcError::Node {
         node: node_name.to_string(),
-        reason,
+        source,
     };
     let config = instance_config(instance)?;
-    let name = NodeName::new(node_name).map_err(|e| err(format!("{e:?}")))?;
+    let name =
+        NodeName::new(node_name).map_err(|e| err(invalid(format!("invalid node name: {e:?}"))))?;
     NodeBuilder::new()
         .name(&name)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<S>()
-        .map_err(|e| err(e.to_string()))
+        .map_err(|e| err(Box::new(e)))
 }
 
 /// Removes what the processes of `instance` left behind: the resources of crashed nodes
@@ -131,7 +148,7 @@ pub fn cleanup_instance(instance: &str) -> Result<(), IpcError> {
     });
     result.map_err(|e| IpcError::Node {
         node: instance.to_string(),
-        reason: format!("cannot list nodes for cleanup: {e:?}"),
+        source: invalid(format!("cannot list nodes for cleanup: {e:?}")),
     })?;
     if n_alive == 0 {
         // SAFETY: the instance prefix makes this iceoryx2 domain private to one run, and no
@@ -183,7 +200,7 @@ fn pubsub<S: Service, T: core::fmt::Debug + ZeroCopySend>(
         .open_or_create()
         .map_err(|e| IpcError::Service {
             service: name.to_string(),
-            reason: e.to_string(),
+            source: Box::new(e),
         })
 }
 
@@ -200,7 +217,7 @@ fn events<S: Service>(
         .open_or_create()
         .map_err(|e| IpcError::Service {
             service: name.to_string(),
-            reason: e.to_string(),
+            source: Box::new(e),
         })
 }
 
@@ -326,7 +343,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
                 .map_err(|e| IpcError::Port {
                     port: "notifier",
                     service: service.to_string(),
-                    reason: e.to_string(),
+                    source: Box::new(e),
                 })?,
         );
         Ok(sender)
@@ -344,7 +361,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
             .map_err(|e| IpcError::Port {
                 port: "publisher",
                 service: service.to_string(),
-                reason: e.to_string(),
+                source: Box::new(e),
             })?;
         Ok(Self {
             publisher,
@@ -361,18 +378,18 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
         let sample = self
             .publisher
             .loan_uninit()
-            .map_err(|e| self.transfer_error("loan", e.to_string()))?;
+            .map_err(|e| self.transfer_error("loan", Box::new(e)))?;
         let sample = sample.write_payload(*value);
         let delivered = sample
             .send()
-            .map_err(|e| self.transfer_error("send", e.to_string()))?;
+            .map_err(|e| self.transfer_error("send", Box::new(e)))?;
         if delivered < expected_receivers {
             self.n_undelivered += 1;
         }
         if let Some(notifier) = &self.notifier {
             notifier
                 .notify()
-                .map_err(|e| self.transfer_error("notify", e.to_string()))?;
+                .map_err(|e| self.transfer_error("notify", Box::new(e)))?;
         }
         Ok(delivered)
     }
@@ -382,11 +399,11 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
         &self.service
     }
 
-    fn transfer_error(&self, op: &'static str, reason: String) -> IpcError {
+    fn transfer_error(&self, op: &'static str, source: Iox2Error) -> IpcError {
         IpcError::Transfer {
             op,
             service: self.service.clone(),
-            reason,
+            source,
         }
     }
 }
@@ -414,7 +431,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
                     .map_err(|e| IpcError::Port {
                         port: "listener",
                         service: service.to_string(),
-                        reason: e.to_string(),
+                        source: Box::new(e),
                     })?,
             );
         Ok(receiver)
@@ -432,7 +449,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
             .map_err(|e| IpcError::Port {
                 port: "subscriber",
                 service: service.to_string(),
-                reason: e.to_string(),
+                source: Box::new(e),
             })?;
         Ok(Self {
             subscriber,
@@ -449,7 +466,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
             Err(e) => Err(IpcError::Transfer {
                 op: "receive",
                 service: self.service.clone(),
-                reason: e.to_string(),
+                source: Box::new(e),
             }),
         }
     }
@@ -464,7 +481,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
                 .map_err(|e| IpcError::Transfer {
                     op: "wait",
                     service: self.service.clone(),
-                    reason: e.to_string(),
+                    source: Box::new(e),
                 }),
             None => {
                 std::thread::sleep(timeout);
@@ -480,7 +497,7 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
             listener.try_wait(|_| {}).map_err(|e| IpcError::Transfer {
                 op: "wait",
                 service: self.service.clone(),
-                reason: e.to_string(),
+                source: Box::new(e),
             })?;
         }
         Ok(())

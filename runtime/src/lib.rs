@@ -6,6 +6,8 @@
 //! - [`clock`] and [`wait`]: absolute-deadline pacing, real-time setup, wait strategies.
 //! - [`stats`]: HDR latency histograms; [`report`]: the run report every tool prints.
 //! - [`scenario`]: scenario files and their validation.
+//! - [`process`]: child processes that die with their parent, and the exit codes of every
+//!   binary.
 //!
 //! Architecture invariant: `runtime` depends on no other crate of the workspace.
 #![deny(missing_docs)]
@@ -13,6 +15,7 @@
 pub mod clock;
 pub mod ipc;
 pub mod names;
+pub mod process;
 pub mod report;
 pub mod scenario;
 pub mod signals;

@@ -133,3 +133,18 @@ impl RunReport {
         out
     }
 }
+
+/// Prints a command's result on stdout: as pretty JSON with `json`, else as `render` makes
+/// it (the one printer of the tables of `hil reproduce` and `hil bench`).
+pub fn print_table<T: Serialize>(
+    table: &T,
+    json: bool,
+    render: impl FnOnce(&T) -> String,
+) -> Result<(), serde_json::Error> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(table)?);
+    } else {
+        print!("{}", render(table));
+    }
+    Ok(())
+}

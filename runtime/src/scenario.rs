@@ -104,10 +104,10 @@ pub struct RunConfig {
     pub fault_after_misses: u64,
     /// How the plant waits for commands (see `WaitStrategy::parse`).
     #[serde(default = "default_plant_wait")]
-    pub plant_wait: String,
+    pub plant_wait: WaitStrategy,
     /// How controllers wait for samples, unless a controller sets its own.
-    #[serde(default = "default_controller_wait")]
-    pub controller_wait: String,
+    #[serde(default)]
+    pub controller_wait: ControllerWait,
     /// Realtime pacing: spin this long before each tick instead of sleeping [us].
     #[serde(default = "default_spin_tail_us")]
     pub spin_tail_us: u64,
@@ -134,11 +134,8 @@ fn default_miss_policy() -> MissPolicy {
 fn default_fault_after_misses() -> u64 {
     1000
 }
-fn default_plant_wait() -> String {
-    "spin-then-block:200".to_string()
-}
-fn default_controller_wait() -> String {
-    AUTO_WAIT.to_string()
+fn default_plant_wait() -> WaitStrategy {
+    WaitStrategy::SpinThenBlock { spin_us: 200 }
 }
 
 /// `run.controller_wait = "auto"` (the default): [`AUTO_WAIT_SPINNING`] when the plant and
@@ -148,24 +145,57 @@ fn default_controller_wait() -> String {
 /// for and the round trip jumps to about 1 ms, while blocking waits stay near 30 us.
 pub const AUTO_WAIT: &str = "auto";
 /// What `auto` resolves to when every process has a CPU.
-pub const AUTO_WAIT_SPINNING: &str = "predictive:150:300";
+pub const AUTO_WAIT_SPINNING: WaitStrategy = WaitStrategy::Predictive {
+    guard_us: 150,
+    spin_us: 300,
+};
 
-/// Parses a controller wait strategy, resolving `auto` for `n_controllers` controller
-/// processes plus the plant on `n_cpus` CPUs.
-pub fn resolve_controller_wait(
-    spec: &str,
-    n_controllers: usize,
-    n_cpus: usize,
-) -> Result<WaitStrategy, String> {
-    if spec.trim() == AUTO_WAIT {
-        let spec = if n_controllers < n_cpus {
-            AUTO_WAIT_SPINNING
+/// A controller's wait strategy as a scenario gives it: `"auto"` or a [`WaitStrategy`].
+/// Parsed once, when the scenario is loaded; written back in the same form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum ControllerWait {
+    /// [`AUTO_WAIT_SPINNING`] when every process has a CPU, else `block`.
+    #[default]
+    Auto,
+    /// This strategy whatever the machine.
+    Fixed(WaitStrategy),
+}
+
+impl ControllerWait {
+    /// Parses `auto` or a wait strategy.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        if text.trim() == AUTO_WAIT {
+            Ok(Self::Auto)
         } else {
-            "block"
-        };
-        return WaitStrategy::parse(spec);
+            WaitStrategy::parse(text).map(Self::Fixed)
+        }
     }
-    WaitStrategy::parse(spec)
+
+    /// The strategy for `n_controllers` controller processes plus the plant on `n_cpus` CPUs.
+    pub fn resolve(self, n_controllers: usize, n_cpus: usize) -> WaitStrategy {
+        match self {
+            Self::Fixed(strategy) => strategy,
+            Self::Auto if n_controllers < n_cpus => AUTO_WAIT_SPINNING,
+            Self::Auto => WaitStrategy::Block,
+        }
+    }
+}
+
+impl TryFrom<String> for ControllerWait {
+    type Error = String;
+    fn try_from(text: String) -> Result<Self, String> {
+        Self::parse(&text)
+    }
+}
+
+impl From<ControllerWait> for String {
+    fn from(wait: ControllerWait) -> String {
+        match wait {
+            ControllerWait::Auto => AUTO_WAIT.to_string(),
+            ControllerWait::Fixed(strategy) => strategy.to_string(),
+        }
+    }
 }
 
 fn default_spin_tail_us() -> u64 {
@@ -228,7 +258,7 @@ pub struct ControllerConfig {
     pub drives: Vec<usize>,
     /// Wait strategy of this controller; `run.controller_wait` if absent.
     #[serde(default)]
-    pub wait: Option<String>,
+    pub wait: Option<ControllerWait>,
     /// Law parameters, validated by the law.
     #[serde(flatten)]
     pub params: toml::Table,
@@ -359,9 +389,6 @@ impl Scenario {
         if let Some(instance) = &run.instance {
             crate::names::validate_instance(instance).map_err(|m| invalid("run.instance", m))?;
         }
-        WaitStrategy::parse(&run.plant_wait).map_err(|m| invalid("run.plant_wait", m))?;
-        resolve_controller_wait(&run.controller_wait, 1, 1)
-            .map_err(|m| invalid("run.controller_wait", m))?;
         if let Some(p) = run.rt.fifo_priority {
             if !(1..=99).contains(&p) {
                 return Err(invalid(
@@ -445,22 +472,18 @@ impl Scenario {
                 }
                 owned |= 1 << d;
             }
-            if let Some(wait) = &c.wait {
-                resolve_controller_wait(wait, 1, 1).map_err(|m| invalid(&field("wait"), m))?;
-            }
         }
         Ok(())
     }
 
     /// The wait strategy of controller `index` (its own `wait`, else `run.controller_wait`),
     /// with `auto` resolved for this scenario's controllers on `n_cpus` CPUs.
-    pub fn controller_wait(&self, index: usize, n_cpus: usize) -> Result<WaitStrategy, String> {
-        let spec = self
-            .controllers
+    pub fn controller_wait(&self, index: usize, n_cpus: usize) -> WaitStrategy {
+        self.controllers
             .get(index)
-            .and_then(|c| c.wait.as_deref())
-            .unwrap_or(&self.run.controller_wait);
-        resolve_controller_wait(spec, self.controllers.len(), n_cpus)
+            .and_then(|c| c.wait)
+            .unwrap_or(self.run.controller_wait)
+            .resolve(self.controllers.len(), n_cpus)
     }
 
     /// Number of cycles of the run.
@@ -534,29 +557,60 @@ mod tests {
 
     #[test]
     fn auto_controller_wait_spins_only_when_every_process_has_a_cpu() {
-        let spinning = WaitStrategy::parse(AUTO_WAIT_SPINNING).unwrap();
-        assert_eq!(resolve_controller_wait("auto", 1, 2), Ok(spinning));
-        assert_eq!(
-            resolve_controller_wait("auto", 2, 2),
-            Ok(WaitStrategy::Block)
-        );
-        assert_eq!(resolve_controller_wait("auto", 3, 4), Ok(spinning));
-        assert_eq!(
-            resolve_controller_wait("auto", 4, 4),
-            Ok(WaitStrategy::Block)
-        );
+        let spinning = AUTO_WAIT_SPINNING;
+        let auto = ControllerWait::Auto;
+        assert_eq!(auto.resolve(1, 2), spinning);
+        assert_eq!(auto.resolve(2, 2), WaitStrategy::Block);
+        assert_eq!(auto.resolve(3, 4), spinning);
+        assert_eq!(auto.resolve(4, 4), WaitStrategy::Block);
         // An explicit strategy is kept whatever the machine.
-        assert_eq!(
-            resolve_controller_wait("spin", 4, 1),
-            Ok(WaitStrategy::Spin)
-        );
+        let spin = ControllerWait::parse("spin").unwrap();
+        assert_eq!(spin.resolve(4, 1), WaitStrategy::Spin);
         let mut s = Scenario::default_scenario();
-        assert_eq!(s.run.controller_wait, AUTO_WAIT);
-        assert_eq!(s.controller_wait(0, 2), Ok(spinning));
-        s.controllers[0].wait = Some("block".to_string());
-        assert_eq!(s.controller_wait(0, 64), Ok(WaitStrategy::Block));
-        s.run.controller_wait = "predictive:x".to_string();
-        let err = s.validate("x.toml").unwrap_err().to_string();
-        assert!(err.contains("run.controller_wait"), "{err}");
+        assert_eq!(s.run.controller_wait, ControllerWait::Auto);
+        assert_eq!(s.controller_wait(0, 2), spinning);
+        s.controllers[0].wait = Some(ControllerWait::Fixed(WaitStrategy::Block));
+        assert_eq!(s.controller_wait(0, 64), WaitStrategy::Block);
+    }
+
+    #[test]
+    fn wait_strategies_are_parsed_when_the_scenario_is_loaded_and_written_back_as_text() {
+        let text = with(
+            "plant_wait = \"spin-then-block:200\"\ncontroller_wait = \"auto\"",
+            "plant_wait = \"spin\"\ncontroller_wait = \"predictive:20:40\"",
+        );
+        let s = Scenario::parse(&text, "w.toml").unwrap();
+        assert_eq!(s.run.plant_wait, WaitStrategy::Spin);
+        assert_eq!(
+            s.run.controller_wait,
+            ControllerWait::Fixed(WaitStrategy::Predictive {
+                guard_us: 20,
+                spin_us: 40
+            })
+        );
+        let toml = s.to_toml();
+        assert!(
+            toml.contains("controller_wait = \"predictive:20:40\""),
+            "{toml}"
+        );
+        assert_eq!(Scenario::parse(&toml, "again").unwrap(), s);
+        for (field, from, to) in [
+            (
+                "plant_wait",
+                "plant_wait = \"spin-then-block:200\"",
+                "plant_wait = \"poll\"",
+            ),
+            (
+                "controller_wait",
+                "controller_wait = \"auto\"",
+                "controller_wait = \"predictive:x\"",
+            ),
+        ] {
+            let err = Scenario::parse(&with(from, to), "w.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(err.starts_with("w.toml"), "{err}");
+            assert!(err.contains(field), "{field} not in: {err}");
+        }
     }
 }

@@ -13,9 +13,11 @@ use iceoryx2::prelude::{Service, ZeroCopySend};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::ipc::{IpcError, Receiver};
 
-/// How a process waits for its next message.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+/// How a process waits for its next message. In scenario files and on the command line it is
+/// written in the form [`WaitStrategy::parse`] reads (`"predictive:150:300"`), and parsed once,
+/// when the scenario is loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub enum WaitStrategy {
     /// Busy-poll until the message or the deadline.
     Spin,
@@ -75,6 +77,26 @@ impl WaitStrategy {
     /// Whether the strategy may block on an event (then the receiver needs a listener).
     pub fn blocks(&self) -> bool {
         !matches!(self, Self::Spin)
+    }
+}
+
+impl TryFrom<String> for WaitStrategy {
+    type Error = String;
+    fn try_from(text: String) -> Result<Self, String> {
+        Self::parse(&text)
+    }
+}
+
+impl From<WaitStrategy> for String {
+    fn from(strategy: WaitStrategy) -> String {
+        strategy.to_string()
+    }
+}
+
+impl std::str::FromStr for WaitStrategy {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, String> {
+        Self::parse(text)
     }
 }
 

@@ -2,8 +2,12 @@
 //!
 //! Architecture invariant: only this module defines types that cross a process boundary.
 //! All are `#[repr(C)]`, plain old data, fixed size, and carry a `#[type_name]` so that
-//! iceoryx2 refuses to connect processes that disagree about a layout.
+//! iceoryx2 refuses to connect processes that disagree about a layout. They derive
+//! `bytemuck::Pod`, whose derive refuses a type with padding bytes or a field for which some
+//! bit pattern is invalid: transports that move raw bytes (sockets, a seqlock) use
+//! [`as_bytes`] and [`from_bytes`] instead of unsafe casts.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Most drives (motors) a plant may have: 3 for the H-gantry and the 3-DoF stage, one spare.
@@ -23,7 +27,7 @@ pub const SAMPLE_PREV_DEADLINE_MISSED: u32 = 1 << 2;
 pub const SAMPLE_END_OF_RUN: u32 = 1 << 3;
 
 /// What the plant-server publishes every cycle: what a drive's sensors give a controller.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[repr(C)]
 #[type_name("gantry_hil::Sample")]
 pub struct Sample {
@@ -48,7 +52,7 @@ pub struct Sample {
 }
 
 /// What a controller returns for one Sample.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[repr(C)]
 #[type_name("gantry_hil::Command")]
 pub struct Command {
@@ -81,7 +85,7 @@ pub const TELEMETRY_REJECTED: u32 = 1 << 3;
 
 /// Per-cycle record the plant-server publishes for recorders and reports: ground truth
 /// and timing. Controllers never read it (a real drive has no such channel).
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[repr(C)]
 #[type_name("gantry_hil::Telemetry")]
 pub struct Telemetry {
@@ -128,6 +132,29 @@ const _: () = assert!(core::mem::size_of::<Command>() == 128);
 const _: () = assert!(core::mem::align_of::<Command>() == 8);
 const _: () = assert!(core::mem::size_of::<Telemetry>() == 328);
 const _: () = assert!(core::mem::align_of::<Telemetry>() == 8);
+
+/// The bytes of a wire value, as they lie in shared memory.
+pub fn as_bytes<T: Pod>(value: &T) -> &[u8] {
+    bytemuck::bytes_of(value)
+}
+
+/// A wire value from exactly `size_of::<T>()` bytes (any alignment).
+pub fn from_bytes<T: Pod>(bytes: &[u8]) -> Result<T, WrongSize> {
+    bytemuck::try_pod_read_unaligned(bytes).map_err(|_| WrongSize {
+        got: bytes.len(),
+        want: core::mem::size_of::<T>(),
+    })
+}
+
+/// Bytes that do not have the size of the wire type they should hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("received {got} bytes, expected a {want}-byte message")]
+pub struct WrongSize {
+    /// Bytes received.
+    pub got: usize,
+    /// Size of the type.
+    pub want: usize,
+}
 
 impl Default for Sample {
     fn default() -> Self {
@@ -270,6 +297,30 @@ impl Command {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wire_values_survive_their_byte_view_and_a_wrong_size_is_an_error() {
+        let sample = Sample {
+            seq: 7,
+            current_q_a: [0.1, -2.5, f64::MAX, 0.0],
+            n_drives: 3,
+            ..Sample::default()
+        };
+        let bytes = as_bytes(&sample);
+        assert_eq!(bytes.len(), 128);
+        assert_eq!(from_bytes::<Sample>(bytes), Ok(sample));
+        // Unaligned input is fine.
+        let mut shifted = [0u8; 129];
+        shifted[1..].copy_from_slice(bytes);
+        assert_eq!(from_bytes::<Sample>(&shifted[1..]), Ok(sample));
+        assert_eq!(
+            from_bytes::<Command>(&bytes[..100]),
+            Err(WrongSize {
+                got: 100,
+                want: 128
+            })
+        );
+    }
 
     fn command(mask: u32) -> Command {
         Command {

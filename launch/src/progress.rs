@@ -123,9 +123,10 @@ impl LiveFigures {
 }
 
 /// Whether a run shows the progress display.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Display {
     /// When stderr is a terminal (`hil run`, `hil reproduce`).
+    #[default]
     OnTerminal,
     /// Never: benchmarks, whose figures one more subscriber and thread would change.
     Never,

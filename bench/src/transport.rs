@@ -154,9 +154,7 @@ impl Transport {
 /// The wait strategy a single controller uses unless a scenario says otherwise (the
 /// default scenario's one controller on at least two CPUs, as the benchmarks measure).
 pub(super) fn default_controller_wait() -> WaitStrategy {
-    runtime::scenario::Scenario::default_scenario()
-        .controller_wait(0, 2)
-        .expect("the default scenario is validated")
+    runtime::scenario::Scenario::default_scenario().controller_wait(0, 2)
 }
 
 /// Marker for wire types that may be copied as raw bytes.
@@ -954,7 +952,7 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
         best_p999_wait: best_by(|r| r.p999_ns),
         rows,
     };
-    crate::print_table(&table, args.json, render)?;
+    runtime::report::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

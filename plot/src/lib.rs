@@ -1,17 +1,19 @@
-//! `hil plot FILE.mcap -o DIR` and `hil run --plot DIR`: PNG figures of a recording for a
+//! Figures from a recording (`hil plot FILE.mcap -o DIR`, `hil run --plot DIR`): PNGs for a
 //! motion-control engineer: reference and true position per axis, the synchronization error,
 //! applied voltages, measured currents, the round-trip latency histogram and the tick
 //! lateness over time.
 //!
 //! The recording is read once with the shared reader of `hil inspect`
-//! ([`crate::inspect::read_recording`]) into columns of `f64` (one per channel), so a
+//! ([`recording::reader::read_recording`]) into columns of `f64` (one per channel), so a
 //! 1e6-cycle file costs a few hundred MB, not a tree of JSON values. Every trace is reduced to
 //! at most four points per pixel column (first, min, max, last: the M4 envelope), so drawing
 //! time does not grow with the recording and a one-cycle spike stays visible.
 //!
-//! Text is drawn with DejaVu Sans embedded in the binary (`hil/fonts/`, Bitstream Vera
+//! Text is drawn with DejaVu Sans embedded in the binary (`plot/fonts/`, Bitstream Vera
 //! license) through plotters' `ab_glyph` backend, so the build needs no system font
 //! libraries. PNGs are encoded with the `png` crate.
+
+#![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};
 
@@ -21,10 +23,11 @@ use plotters::prelude::*;
 use runtime::scenario::{Mode, Scenario};
 use runtime::stats::LatencyHistogram;
 
-use crate::inspect::{parse, read_recording};
-use crate::record::{
-    LatencyRecord, SampleRecord, TelemetryRecord, TOPIC_LATENCY, TOPIC_SAMPLE, TOPIC_TELEMETRY,
+use recording::format::{
+    parse, LatencyRecord, SampleRecord, TelemetryRecord, TOPIC_LATENCY, TOPIC_SAMPLE,
+    TOPIC_TELEMETRY,
 };
+use recording::reader::read_recording;
 
 /// `hil plot` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -201,7 +204,7 @@ fn register_font() -> anyhow::Result<()> {
     let ok = *REGISTERED
         .get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, FONT_TTF).is_ok());
     if !ok {
-        bail!("the embedded font hil/fonts/DejaVuSans.ttf cannot be loaded");
+        bail!("the embedded font plot/fonts/DejaVuSans.ttf cannot be loaded");
     }
     Ok(())
 }

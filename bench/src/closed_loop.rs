@@ -11,7 +11,7 @@ use runtime::scenario::Mode;
 use serde::Serialize;
 
 use super::us;
-use crate::launcher::{resolve_scenario, run_scenario_without_display, RunArgs};
+use launch::{resolve_scenario, run_scenario, RunArgs, RunOptions};
 
 /// A miss rate below this counts as holding the rate.
 const MAX_MISS_RATE: f64 = 1e-4;
@@ -79,7 +79,7 @@ fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result
         keep_workdir: false,
     };
     let scenario = resolve_scenario(&args)?;
-    Ok(run_scenario_without_display(&scenario, None)?.report)
+    Ok(run_scenario(&scenario, &RunOptions::benchmark())?.report)
 }
 
 /// `hil bench loop`.
@@ -134,7 +134,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         lockstep_cycles: lockstep.cycles,
         lockstep_cycles_per_s: lockstep.cycles_per_s,
     };
-    crate::print_table(&table, args.json, render)?;
+    runtime::report::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

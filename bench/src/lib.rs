@@ -1,4 +1,4 @@
-//! `hil bench ...`: benchmarks that print tables (and JSON with `--json`), each compared
+//! Benchmarks (`hil bench ...`) that print tables (and JSON with `--json`), each compared
 //! against a baseline measured in the same run.
 //!
 //! - `hil bench transport`: Sample/Command ping-pong between two processes over our runtime's
@@ -13,29 +13,25 @@
 //!   (fan-out over our runtime) and against the payload size (iceoryx2 zero-copy vs a Unix
 //!   stream socket).
 //!
+//! - `hil bench model`: ns per RK4 step of each plant model.
+//!
 //! Benchmarks print what they measure; nothing here asserts on timing.
+#![deny(missing_docs)]
 
 mod can;
 mod closed_loop;
+mod model;
 mod scaling;
 mod seqlock;
 mod transport;
 
 pub use can::{run_can, run_can_peer, CanArgs, CanPeerArgs};
 pub use closed_loop::{run_loop, LoopArgs};
+pub use model::{run_model, ModelArgs};
 pub use scaling::{run_payload_peer, run_scaling, PayloadPeerArgs, ScalingArgs};
 pub use transport::{run_peer, run_transport, PeerArgs, TransportArgs};
 
-/// CPU time this process has used so far, all threads [ns] (CLOCK_PROCESS_CPUTIME_ID).
-fn process_cpu_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; the process CPU clock always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+use runtime::clock::process_cpu_ns;
 
 /// The 1, 5 and 15 minute load averages (`/proc/loadavg`), for the table headers; empty
 /// if unreadable.

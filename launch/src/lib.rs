@@ -1,5 +1,6 @@
-//! `hil run`: validates a scenario, starts plant-server and controller processes, supervises
-//! them, and prints the run report.
+//! Launching a run (`hil run`): resolves and validates a scenario, starts plant-server,
+//! controller and recorder processes, supervises them, shows the progress display, and
+//! returns the plant's report.
 //!
 //! Children are this same executable started with the hidden `plant-server` / `controller`
 //! subcommands, so `cargo run --bin hil` is all a user builds. Each child gets
@@ -16,7 +17,10 @@ use anyhow::{bail, Context};
 use runtime::report::RunReport;
 use runtime::scenario::{Mode, Scenario};
 
-use crate::progress::{Display, Progress};
+pub use crate::progress::Display;
+use crate::progress::Progress;
+
+pub mod progress;
 
 /// `hil run` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -174,23 +178,52 @@ fn signal_name(sig: i32) -> &'static str {
     }
 }
 
-fn spawn(role: &str, args: &[String]) -> anyhow::Result<Supervised> {
-    use std::os::unix::process::CommandExt;
+/// A child process of a run, with its typed arguments. The host binary (`hil`) must route
+/// [`ChildCommand::subcommand`] to the crate's entry point with these arguments; a test of
+/// the `hil` binary parses every child's command line back with its own parser.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ChildCommand {
+    /// `hil plant-server`.
+    PlantServer(plant_server::cli::Args),
+    /// `hil controller`.
+    Controller(controllers::cli::Args),
+    /// `hil record`.
+    Recorder(recording::recorder::RecordArgs),
+}
+
+impl ChildCommand {
+    /// The subcommand of the host binary that runs this child.
+    pub fn subcommand(&self) -> &'static str {
+        match self {
+            Self::PlantServer(_) => "plant-server",
+            Self::Controller(_) => "controller",
+            Self::Recorder(_) => "record",
+        }
+    }
+
+    /// The whole argument list: subcommand, then its arguments.
+    pub fn argv(&self) -> Vec<String> {
+        let mut argv = vec![self.subcommand().to_string()];
+        argv.extend(match self {
+            Self::PlantServer(args) => args.to_args(),
+            Self::Controller(args) => args.to_args(),
+            Self::Recorder(args) => args.to_args(),
+        });
+        argv
+    }
+}
+
+/// Starts `command` as a child of this executable that dies with the launcher.
+fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Supervised> {
     let exe = std::env::current_exe().context("cannot find the hil executable")?;
-    let mut command = std::process::Command::new(&exe);
-    command
-        .args(args)
+    let mut process = std::process::Command::new(&exe);
+    process
+        .args(command.argv())
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit());
-    // SAFETY: prctl is async-signal-safe; the closure allocates nothing.
-    unsafe {
-        command.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
-        });
-    }
-    let child = command
+    runtime::process::die_with_parent(&mut process);
+    let child = process
         .spawn()
         .with_context(|| format!("cannot start {role} ({})", exe.display()))?;
     Ok(Supervised {
@@ -207,7 +240,7 @@ pub struct RunOutcome {
     /// The working directory (scenario and report files).
     pub workdir: PathBuf,
     /// The figures of `--plot`, if asked for and the run ended with a report.
-    pub plots: Option<anyhow::Result<crate::plot::PlotOutcome>>,
+    pub plots: Option<anyhow::Result<plot::PlotOutcome>>,
 }
 
 /// Default supervision timeout: startup plus the expected wall time with a wide margin.
@@ -220,47 +253,41 @@ fn default_timeout_s(scenario: &Scenario) -> f64 {
     }
 }
 
+/// How to run a resolved scenario, besides the scenario itself.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Give up after this many wall-clock seconds (default: from the scenario).
+    pub timeout_s: Option<f64>,
+    /// Keep the working directory (scenario, report) instead of removing it.
+    pub keep_workdir: bool,
+    /// Record the run to this MCAP file (a recorder child, started before the plant).
+    pub record: Option<PathBuf>,
+    /// Write the figures of the recording into this directory at the end; with `plot` but
+    /// no `record`, the recording goes to the working directory.
+    pub plot: Option<PathBuf>,
+    /// Whether to show the progress display.
+    pub display: Display,
+}
+
+impl RunOptions {
+    /// The options of a benchmark: no progress display, so it never changes the figures.
+    pub fn benchmark() -> Self {
+        Self {
+            display: Display::Never,
+            ..Self::default()
+        }
+    }
+}
+
 /// Runs a resolved scenario: starts, supervises and stops the processes.
-pub fn run_scenario(
-    scenario: &Scenario,
-    timeout_s: Option<f64>,
-    keep_workdir: bool,
-) -> anyhow::Result<RunOutcome> {
+pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result<RunOutcome> {
     run_scenario_with(
         scenario,
-        timeout_s,
-        keep_workdir,
-        None,
-        None,
-        Display::OnTerminal,
-    )
-}
-
-/// [`run_scenario`] without the progress display, for benchmarks.
-pub fn run_scenario_without_display(
-    scenario: &Scenario,
-    timeout_s: Option<f64>,
-) -> anyhow::Result<RunOutcome> {
-    run_scenario_with(scenario, timeout_s, false, None, None, Display::Never)
-}
-
-/// [`run_scenario`], with a recorder writing the run to `record` (MCAP) if given, and the
-/// figures of that recording written to `plot` (a directory) at the end; with `plot` but no
-/// `record`, the recording goes to the working directory.
-pub fn run_scenario_recorded(
-    scenario: &Scenario,
-    timeout_s: Option<f64>,
-    keep_workdir: bool,
-    record: Option<&Path>,
-    plot: Option<&Path>,
-) -> anyhow::Result<RunOutcome> {
-    run_scenario_with(
-        scenario,
-        timeout_s,
-        keep_workdir,
-        record,
-        plot,
-        Display::OnTerminal,
+        options.timeout_s,
+        options.keep_workdir,
+        options.record.as_deref(),
+        options.plot.as_deref(),
+        options.display,
     )
 }
 
@@ -273,7 +300,7 @@ fn run_scenario_with(
     display: Display,
 ) -> anyhow::Result<RunOutcome> {
     if let Some(dir) = plot {
-        crate::plot::prepare_output_dir(dir, "--plot")?;
+        plot::prepare_output_dir(dir, "--plot")?;
     }
     let stop = runtime::signals::install_stop_flag();
     let instance = scenario
@@ -319,7 +346,7 @@ fn run_scenario_with(
         serde_json::from_str::<RunReport>(&text).context("cannot parse the plant-server report")
     });
     let plots = match (&report, plot, &record) {
-        (Ok(_), Some(dir), Some(file)) => Some(crate::plot::plot_recording(file, dir, "--plot")),
+        (Ok(_), Some(dir), Some(file)) => Some(plot::plot_recording(file, dir, "--plot")),
         _ => None,
     };
     if !keep_workdir {
@@ -351,20 +378,15 @@ fn supervise(
     observers: Observers<'_>,
 ) -> anyhow::Result<()> {
     let Observers { record, display } = observers;
-    let scenario_arg = scenario_path.display().to_string();
     // The recorder subscribes before the plant starts; the plant waits for it before cycle 0.
     let mut recorder = match record {
         Some(out) => Some(spawn(
             "recorder",
-            &[
-                "record".into(),
-                "--instance".into(),
-                instance.to_string(),
-                "--out".into(),
-                out.display().to_string(),
-                "--scenario".into(),
-                scenario_arg.clone(),
-            ],
+            &ChildCommand::Recorder(recording::recorder::RecordArgs {
+                instance: instance.to_string(),
+                out: out.to_path_buf(),
+                scenario: Some(scenario_path.to_path_buf()),
+            }),
         )?),
         None => None,
     };
@@ -380,33 +402,25 @@ fn supervise(
     };
     let mut children = vec![spawn(
         "plant-server",
-        &[
-            "plant-server".into(),
-            "--scenario".into(),
-            scenario_arg.clone(),
-            "--instance".into(),
-            instance.to_string(),
-            "--report-json".into(),
-            report_path.display().to_string(),
-            "--expect-recorders".into(),
-            usize::from(recorder.is_some()).to_string(),
-            "--expect-monitors".into(),
-            usize::from(progress.is_some()).to_string(),
-        ],
+        &ChildCommand::PlantServer(plant_server::cli::Args {
+            scenario: Some(scenario_path.to_path_buf()),
+            instance: Some(instance.to_string()),
+            report_json: Some(report_path.to_path_buf()),
+            json: false,
+            expect_recorders: usize::from(recorder.is_some()),
+            expect_monitors: usize::from(progress.is_some()),
+        }),
     )?];
     for (idx, c) in scenario.controllers.iter().enumerate() {
         let role = format!("controller {} (law {})", c.id, c.law);
         match spawn(
             &role,
-            &[
-                "controller".into(),
-                "--scenario".into(),
-                scenario_arg.clone(),
-                "--instance".into(),
-                instance.to_string(),
-                "--index".into(),
-                idx.to_string(),
-            ],
+            &ChildCommand::Controller(controllers::cli::Args {
+                scenario: Some(scenario_path.to_path_buf()),
+                instance: Some(instance.to_string()),
+                index: idx,
+                law: None,
+            }),
         ) {
             Ok(child) => children.push(child),
             Err(e) => {

@@ -678,7 +678,7 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
         unsupported_frames: rig.bus.n_unsupported,
         rows,
     };
-    crate::print_table(&table, args.json, render)?;
+    runtime::report::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

@@ -714,7 +714,7 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
         controllers,
         payload,
     };
-    crate::print_table(&table, args.json, render)?;
+    runtime::report::print_table(&table, args.json, render)?;
     Ok(0)
 }
 

@@ -1,0 +1,462 @@
+//! The recorder process (`hil record`): a subscriber that writes every Sample, Command and
+//! Telemetry of a plant instance to an MCAP file Foxglove can open, and checks that nothing
+//! was lost.
+//!
+//! The recorder is one more zero-copy subscriber: it opens the instance's services with the
+//! deep recorder buffers (`HilServices::recorder_subscribers`) and has no event listener, so
+//! it polls with short sleeps. The plant never waits for it; if it falls more than a buffer
+//! behind, the plant counts an undelivered message and the recorder sees a sequence gap.
+//!
+//! Channels (message encoding `json`, schema encoding `jsonschema`, SI units in the names):
+//! `/sample`, `/command`, `/telemetry`, `/latency` (per cycle, from the Telemetry timestamps)
+//! and `/events` (deadline misses, faults, saturation, rejected commands, sequence gaps, end
+//! of run). **Log time is the simulated time** (`sim_time_ns` of the cycle; for a command the
+//! simulated time of the sample it answers), so two lockstep recordings line up exactly;
+//! **publish time is CLOCK_MONOTONIC** when the message was published (sample publish,
+//! command send). The resolved scenario is stored as the attachment `scenario.toml`, the
+//! per-topic counts as the metadata record `recording`.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use runtime::iceoryx2::prelude::ipc;
+use runtime::ipc::HilServices;
+use runtime::scenario::Scenario;
+use runtime::wire::{self, Command, Sample, Telemetry};
+
+use crate::format::{
+    event_kind, CommandRecord, EventRecord, LatencyRecord, SampleRecord, TelemetryRecord,
+    TopicCount, TOPIC_COMMAND, TOPIC_EVENTS, TOPIC_LATENCY, TOPIC_SAMPLE, TOPIC_TELEMETRY,
+};
+use crate::writer::Writer;
+
+/// `hil record` arguments.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct RecordArgs {
+    /// Plant instance to record.
+    #[arg(long)]
+    pub instance: String,
+    /// Output file (MCAP).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Resolved scenario of the run, stored in the file (needed by `hil replay`).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+}
+
+impl RecordArgs {
+    /// The command line that starts a recorder with these arguments (what follows
+    /// `hil record`), for the launcher.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = vec![
+            "--instance".to_string(),
+            self.instance.clone(),
+            "--out".to_string(),
+            self.out.display().to_string(),
+        ];
+        if let Some(path) = &self.scenario {
+            args.extend(["--scenario".to_string(), path.display().to_string()]);
+        }
+        args
+    }
+}
+
+/// Sleep between polls when all buffers are empty: short against the 8192-message buffers
+/// (0.8 s at 10 kHz), long enough not to take a core from the plant.
+const POLL_SLEEP: Duration = Duration::from_micros(200);
+/// After the end-of-run sample, the recorder keeps draining until no message came for this
+/// long (late commands of a realtime run).
+const QUIET_AFTER_END: Duration = Duration::from_millis(50);
+/// Messages taken from one topic per polling round.
+const MAX_PER_ROUND: usize = 1024;
+/// Messages the writer may be behind (about 350 MB); beyond it the recorder stops draining,
+/// the shared-memory buffers fill, and what the plant cannot deliver is counted as lost.
+const MAX_BACKLOG: usize = 1 << 20;
+
+/// Sequence-number bookkeeping for the whole recording.
+#[derive(Default)]
+struct Tracker {
+    next_sample_seq: u64,
+    next_telemetry_seq: u64,
+    /// Per controller: the next sample sequence number expected.
+    next_command_seq: BTreeMap<u32, u64>,
+    /// (controller, sample_seq) a controller did not answer; lost unless that cycle shows a
+    /// deadline miss (a realtime controller may skip a stale sample).
+    command_holes: BTreeSet<(u32, u64)>,
+    /// Cycles with the deadline-miss flag.
+    miss_cycles: BTreeSet<u64>,
+    samples: TopicCount,
+    telemetry: TopicCount,
+    commands: TopicCount,
+    n_skipped_commands: u64,
+    end_of_run_seq: Option<u64>,
+    period_ns: Option<u64>,
+}
+
+impl Tracker {
+    fn command_lost(&self) -> u64 {
+        self.command_holes
+            .iter()
+            .filter(|(_, seq)| !self.miss_cycles.contains(seq))
+            .count() as u64
+    }
+}
+
+/// Runs the recorder until the end-of-run sample has been seen and everything is drained, or
+/// until SIGINT/SIGTERM. Exit code 0 if nothing was lost, 1 otherwise.
+pub fn main_with(args: RecordArgs) -> anyhow::Result<i32> {
+    let stop = runtime::signals::install_stop_flag();
+    runtime::names::validate_instance(&args.instance)
+        .map_err(|m| anyhow::anyhow!("--instance: {m}"))?;
+    let scenario_text = match &args.scenario {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read scenario {}", path.display()))?;
+            Scenario::parse(&text, &path.display().to_string())?;
+            Some(text)
+        }
+        None => None,
+    };
+    let mut out = Writer::create(&args.out)?;
+    if let Some(text) = &scenario_text {
+        out.attach_scenario(text)?;
+    }
+    let scenario = scenario_text
+        .as_deref()
+        .map(|text| Scenario::parse(text, "scenario"))
+        .transpose()?;
+
+    let node = runtime::ipc::create_node::<ipc::Service>(&args.instance, "recorder")?;
+    let services = HilServices::<ipc::Service>::open(&node, &args.instance)?;
+    let (sample_rx, command_rx, telemetry_rx) = services.recorder_subscribers()?;
+
+    let mut tracker = Tracker {
+        period_ns: scenario
+            .as_ref()
+            .map(|s| runtime::clock::period_ns(s.run.rate_hz)),
+        ..Tracker::default()
+    };
+    if let Some(s) = &scenario {
+        for c in &s.controllers {
+            tracker.next_command_seq.insert(c.id, 0);
+        }
+    }
+    // Draining (a copy out of shared memory) is far faster than writing JSON into a zstd
+    // stream, so a lockstep plant that outruns the writer fills this in-memory queue instead
+    // of the shared-memory buffers.
+    let (queue_tx, queue_rx) = std::sync::mpsc::channel::<Received>();
+    let backlog = Arc::new(AtomicUsize::new(0));
+    let writer_backlog = Arc::clone(&backlog);
+    let writer = std::thread::Builder::new()
+        .name("recorder-writer".to_string())
+        .spawn(move || -> anyhow::Result<(Writer, Tracker)> {
+            for received in queue_rx {
+                writer_backlog.fetch_sub(1, Ordering::Relaxed);
+                match received {
+                    Received::Sample(s) => on_sample(&mut out, &mut tracker, &s)?,
+                    Received::Command(c) => on_command(&mut out, &mut tracker, &c)?,
+                    Received::Telemetry(t) => on_telemetry(&mut out, &mut tracker, &t)?,
+                }
+            }
+            Ok((out, tracker))
+        })
+        .context("cannot start the recorder's writer thread")?;
+
+    let mut commands = Vec::with_capacity(MAX_PER_ROUND);
+    let mut end_of_run_seen = false;
+    let mut last_message_at = Instant::now();
+    let stopped_by_signal = loop {
+        let mut round = Vec::with_capacity(3 * MAX_PER_ROUND);
+        if backlog.load(Ordering::Relaxed) < MAX_BACKLOG {
+            // Commands first, then samples: a command was sent after the sample it answers,
+            // so the writer sees that sample (and learns the period) first. At most
+            // MAX_PER_ROUND per topic, so that no topic waits while another is drained.
+            while commands.len() < MAX_PER_ROUND {
+                let Some(c) = command_rx.try_receive()? else {
+                    break;
+                };
+                commands.push(c);
+            }
+            for _ in 0..MAX_PER_ROUND {
+                let Some(s) = sample_rx.try_receive()? else {
+                    break;
+                };
+                end_of_run_seen |= s.status & wire::SAMPLE_END_OF_RUN != 0;
+                round.push(Received::Sample(s));
+            }
+            round.extend(commands.drain(..).map(Received::Command));
+            for _ in 0..MAX_PER_ROUND {
+                let Some(t) = telemetry_rx.try_receive()? else {
+                    break;
+                };
+                round.push(Received::Telemetry(t));
+            }
+        }
+        let n_received = round.len();
+        backlog.fetch_add(n_received, Ordering::Relaxed);
+        if round.into_iter().any(|r| queue_tx.send(r).is_err()) {
+            // The writer stopped on an error; its result says which.
+            break false;
+        }
+        if n_received > 0 {
+            last_message_at = Instant::now();
+        } else {
+            if end_of_run_seen && last_message_at.elapsed() > QUIET_AFTER_END {
+                break false;
+            }
+            if stop.load(Ordering::Relaxed) {
+                break true;
+            }
+            std::thread::sleep(POLL_SLEEP);
+        }
+    };
+    drop(queue_tx);
+    let (out, tracker) = writer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the recorder's writer thread panicked"))??;
+    finish(out, tracker, stopped_by_signal)
+}
+
+/// A message taken out of shared memory, on its way to the writer thread.
+enum Received {
+    Sample(Sample),
+    Command(Command),
+    Telemetry(Telemetry),
+}
+
+fn on_sample(out: &mut Writer, tracker: &mut Tracker, s: &Sample) -> anyhow::Result<()> {
+    if tracker.period_ns.is_none() && s.seq > 0 {
+        tracker.period_ns = Some(s.sim_time_ns / s.seq);
+    }
+    if s.seq != tracker.next_sample_seq {
+        let lost = s.seq.saturating_sub(tracker.next_sample_seq);
+        tracker.samples.lost += lost;
+        let message = format!(
+            "{TOPIC_SAMPLE}: expected seq {}, got {} ({lost} lost)",
+            tracker.next_sample_seq, s.seq
+        );
+        eprintln!("recorder: {message}");
+        let event = EventRecord {
+            seq: s.seq,
+            kind: event_kind::SEQUENCE_GAP.to_string(),
+            message,
+        };
+        out.write(TOPIC_EVENTS, s.sim_time_ns, s.publish_ns, &event)?;
+    }
+    tracker.next_sample_seq = s.seq + 1;
+    if s.status & wire::SAMPLE_END_OF_RUN != 0 {
+        // Not a cycle: it only tells the controllers (and us) that the run is over.
+        tracker.end_of_run_seq = Some(s.seq);
+        let event = EventRecord {
+            seq: s.seq,
+            kind: event_kind::END_OF_RUN.to_string(),
+            message: format!(
+                "end of run after {} cycles{}",
+                s.seq,
+                if s.status & wire::SAMPLE_FAULT != 0 {
+                    " (fault)"
+                } else {
+                    ""
+                }
+            ),
+        };
+        return out.write(TOPIC_EVENTS, s.sim_time_ns, s.publish_ns, &event);
+    }
+    tracker.samples.recorded += 1;
+    out.write(
+        TOPIC_SAMPLE,
+        s.sim_time_ns,
+        s.publish_ns,
+        &SampleRecord::new(s),
+    )
+}
+
+fn on_command(out: &mut Writer, tracker: &mut Tracker, c: &Command) -> anyhow::Result<()> {
+    let next = tracker.next_command_seq.entry(c.controller_id).or_insert(0);
+    if c.sample_seq > *next {
+        for seq in *next..c.sample_seq {
+            tracker.command_holes.insert((c.controller_id, seq));
+        }
+    }
+    *next = (*next).max(c.sample_seq + 1);
+    tracker.commands.recorded += 1;
+    let log_time = c.sample_seq * tracker.period_ns.unwrap_or(0);
+    out.write(TOPIC_COMMAND, log_time, c.tx_ns, &CommandRecord::new(c))
+}
+
+fn on_telemetry(out: &mut Writer, tracker: &mut Tracker, t: &Telemetry) -> anyhow::Result<()> {
+    if t.seq != tracker.next_telemetry_seq {
+        let lost = t.seq.saturating_sub(tracker.next_telemetry_seq);
+        tracker.telemetry.lost += lost;
+        let message = format!(
+            "{TOPIC_TELEMETRY}: expected seq {}, got {} ({lost} lost)",
+            tracker.next_telemetry_seq, t.seq
+        );
+        eprintln!("recorder: {message}");
+        let event = EventRecord {
+            seq: t.seq,
+            kind: event_kind::SEQUENCE_GAP.to_string(),
+            message,
+        };
+        out.write(TOPIC_EVENTS, t.sim_time_ns, t.sample_publish_ns, &event)?;
+    }
+    tracker.next_telemetry_seq = t.seq + 1;
+    tracker.telemetry.recorded += 1;
+    let (log_time, publish_time) = (t.sim_time_ns, t.sample_publish_ns);
+    out.write(
+        TOPIC_TELEMETRY,
+        log_time,
+        publish_time,
+        &TelemetryRecord::new(t),
+    )?;
+    out.write(
+        TOPIC_LATENCY,
+        log_time,
+        publish_time,
+        &LatencyRecord::new(t),
+    )?;
+    if t.flags & wire::TELEMETRY_DEADLINE_MISS != 0 {
+        tracker.miss_cycles.insert(t.seq);
+    }
+    let events = [
+        (
+            wire::TELEMETRY_DEADLINE_MISS,
+            event_kind::DEADLINE_MISS,
+            "the command for this cycle missed its deadline",
+        ),
+        (
+            wire::TELEMETRY_FAULT,
+            event_kind::FAULT,
+            "the plant is in fault stop",
+        ),
+        (
+            wire::TELEMETRY_SATURATED,
+            event_kind::SATURATION,
+            "a drive voltage was clipped at the bus voltage",
+        ),
+        (
+            wire::TELEMETRY_REJECTED,
+            event_kind::REJECTED_COMMAND,
+            "a command was rejected (see the plant-server log)",
+        ),
+    ];
+    for (flag, kind, text) in events {
+        if t.flags & flag != 0 {
+            let event = EventRecord {
+                seq: t.seq,
+                kind: kind.to_string(),
+                message: format!("cycle {}: {text}", t.seq),
+            };
+            out.write(TOPIC_EVENTS, log_time, publish_time, &event)?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes the counts, closes the file and prints `recorded N/N, lost L` per topic.
+fn finish(out: Writer, mut tracker: Tracker, stopped_by_signal: bool) -> anyhow::Result<i32> {
+    // Messages published after the last one received (cut off at the end) are lost too.
+    if let Some(end) = tracker.end_of_run_seq {
+        tracker.telemetry.lost += end.saturating_sub(tracker.next_telemetry_seq);
+        let controllers: Vec<(u32, u64)> = tracker
+            .next_command_seq
+            .iter()
+            .map(|(id, next)| (*id, *next))
+            .collect();
+        for (id, next) in controllers {
+            for seq in next..end {
+                tracker.command_holes.insert((id, seq));
+            }
+        }
+    }
+    tracker.commands.lost = tracker.command_lost();
+    tracker.n_skipped_commands = tracker.command_holes.len() as u64 - tracker.commands.lost;
+    let topics = [
+        (TOPIC_SAMPLE, tracker.samples),
+        (TOPIC_COMMAND, tracker.commands),
+        (TOPIC_TELEMETRY, tracker.telemetry),
+    ];
+    let mut metadata = BTreeMap::new();
+    for (topic, count) in &topics {
+        let key = topic.trim_start_matches('/');
+        metadata.insert(format!("{key}.recorded"), count.recorded.to_string());
+        metadata.insert(format!("{key}.lost"), count.lost.to_string());
+    }
+    metadata.insert(
+        "command.skipped_by_controllers".to_string(),
+        tracker.n_skipped_commands.to_string(),
+    );
+    metadata.insert(
+        "end_of_run_seq".to_string(),
+        tracker
+            .end_of_run_seq
+            .map(|s| s.to_string())
+            .unwrap_or_default(),
+    );
+    metadata.insert(
+        "log_time".to_string(),
+        "simulated time [ns]; publish_time is CLOCK_MONOTONIC [ns]".to_string(),
+    );
+    out.finish(metadata)?;
+
+    let mut n_lost = 0;
+    for (topic, count) in &topics {
+        eprintln!(
+            "recorder: {topic}: recorded {}/{}, lost {}",
+            count.recorded,
+            count.recorded + count.lost,
+            count.lost
+        );
+        n_lost += count.lost;
+    }
+    if tracker.n_skipped_commands > 0 {
+        eprintln!(
+            "recorder: {TOPIC_COMMAND}: {} samples not answered by a controller (deadline misses, not lost)",
+            tracker.n_skipped_commands
+        );
+    }
+    if stopped_by_signal && tracker.end_of_run_seq.is_none() {
+        eprintln!("recorder: stopped by signal before the end of the run");
+    }
+    Ok(if n_lost > 0 { 1 } else { 0 })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recorder_counts_a_sequence_gap_as_lost_and_exits_non_zero() {
+        let path = std::env::temp_dir().join(format!("rec-gap-{}.mcap", std::process::id()));
+        let mut out = Writer::create(&path).unwrap();
+        let mut tracker = Tracker::default();
+        for seq in [0u64, 1, 2, 5, 6] {
+            let sample = Sample {
+                seq,
+                sim_time_ns: seq * 100_000,
+                ..Sample::default()
+            };
+            on_sample(&mut out, &mut tracker, &sample).unwrap();
+            let telemetry = Telemetry {
+                seq,
+                sim_time_ns: seq * 100_000,
+                ..Telemetry::default()
+            };
+            on_telemetry(&mut out, &mut tracker, &telemetry).unwrap();
+        }
+        let end = Sample {
+            seq: 7,
+            status: wire::SAMPLE_END_OF_RUN,
+            ..Sample::default()
+        };
+        on_sample(&mut out, &mut tracker, &end).unwrap();
+        assert_eq!(tracker.samples.lost, 2);
+        assert_eq!(tracker.telemetry.lost, 2);
+        assert_eq!(finish(out, tracker, false).unwrap(), 1);
+        let _ = std::fs::remove_file(&path);
+    }
+}

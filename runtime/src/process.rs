@@ -1,0 +1,58 @@
+//! Process plumbing every binary shares: the exit-code convention, and child processes
+//! that die with the process that started them.
+
+use std::os::unix::process::CommandExt;
+
+/// Exit code: the run or command succeeded.
+pub const EXIT_OK: i32 = 0;
+/// Exit code: an error (bad input, a crashed child, a timeout, Ctrl-C). Usage errors of the
+/// command line exit with it too, not with clap's 2.
+pub const EXIT_ERROR: i32 = 1;
+/// Exit code: the plant ended the run with a fault (the report is still printed).
+pub const EXIT_FAULT: i32 = 3;
+
+/// Makes the child started by `command` receive SIGTERM when the thread that started it
+/// exits (`PR_SET_PDEATHSIG`), so no child outlives a launcher or benchmark that is killed.
+pub fn die_with_parent(command: &mut std::process::Command) -> &mut std::process::Command {
+    // SAFETY: the closure runs between fork and exec; prctl is async-signal-safe and the
+    // closure allocates nothing and touches no lock.
+    unsafe {
+        command.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        })
+    }
+}
+
+/// The exit code of a binary whose work returned `result`, printing an error as one line
+/// `role: error: cause: cause` on stderr (the one place errors of a process are printed).
+pub fn exit_code<E>(role: &str, result: Result<i32, E>) -> i32
+where
+    E: std::ops::Deref<Target = dyn std::error::Error + Send + Sync + 'static>,
+{
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            let error: &(dyn std::error::Error + 'static) = &*e;
+            eprintln!("{role}: error: {}", crate::describe_error(error));
+            EXIT_ERROR
+        }
+    }
+}
+
+/// Parses the command line of a binary. `--help` and `--version` print and exit 0; a usage
+/// error prints clap's message and exits [`EXIT_ERROR`] (clap itself would exit 2), so every
+/// binary of the workspace has the same three exit codes.
+pub fn parse_args<T: clap::Parser>() -> T {
+    match T::try_parse() {
+        Ok(args) => args,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_ERROR } else { EXIT_OK };
+            // Printing can only fail on a closed stderr/stdout; the exit code still tells.
+            let _ = e.print();
+            std::process::exit(code);
+        }
+    }
+}
