@@ -629,7 +629,7 @@ mod tests {
         c.load_position_m = Some(0.4);
         let out = |ctx: &LawContext| {
             let mut law = build_law("gslqr", &toml::Table::new(), ctx).unwrap();
-            let reference = crate::reference::ReferencePoint::default();
+            let reference = crate::law::ReferencePoint::default();
             let input = crate::law::ControlInput {
                 time_s: 0.0,
                 period_s: 1e-4,

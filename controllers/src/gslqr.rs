@@ -404,7 +404,7 @@ impl ControlLaw for Gslqr {
 mod tests {
     use super::*;
     use crate::care::care_residual;
-    use crate::reference::ReferencePoint;
+    use crate::law::ReferencePoint;
 
     fn table1() -> Gantry6Params {
         Gantry6Params::table1()

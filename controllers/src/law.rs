@@ -2,13 +2,27 @@
 //!
 //! Architecture invariant: laws are pure code. Nothing in `law` or `laws` imports iceoryx2,
 //! socketcan or the runtime's wire types; the `process` module converts at the boundary.
-
-use crate::reference::ReferencePoint;
+//!
+//! This module is the bottom of the crate: it imports no other module of it. The
+//! [`ReferencePoint`] a law reads is defined here, with the law's input, so that
+//! `reference` (which produces it) depends on `law` and not the other way round.
 
 /// Most drives a law may command (matches `models::MAX_DRIVES`).
 pub const MAX_DRIVES: usize = models::MAX_DRIVES;
 /// Most encoder channels a law may read (matches `models::MAX_ENCODERS`).
 pub const MAX_ENCODERS: usize = models::MAX_ENCODERS;
+
+/// The reference at one instant, per encoder channel (produced by
+/// [`crate::reference::Reference::evaluate`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ReferencePoint {
+    /// Desired position [m] (or [rad] for rotational channels).
+    pub position_m: [f64; MAX_ENCODERS],
+    /// Desired velocity [m/s].
+    pub velocity_m_s: [f64; MAX_ENCODERS],
+    /// Desired acceleration [m/s^2].
+    pub acceleration_m_s2: [f64; MAX_ENCODERS],
+}
 
 /// What a real controller has at the start of a cycle.
 #[derive(Debug, Clone, Copy)]

@@ -120,7 +120,7 @@ impl ControlLaw for ThrustAllocation {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::reference::ReferencePoint;
+    use crate::law::ReferencePoint;
 
     #[test]
     fn voltages_follow_the_seed_ratio() {

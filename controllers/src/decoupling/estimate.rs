@@ -45,8 +45,7 @@ use super::{
     desired_decoupled_gains, DecoupledLaw, DynamicDecouplerParams, LoopDesign, GAIN_POLY_ORDER,
     SEED_Q_FILTER_DEN,
 };
-use crate::law::{ControlInput, ControlLaw, ControlOutput};
-use crate::reference::ReferencePoint;
+use crate::law::{ControlInput, ControlLaw, ControlOutput, ReferencePoint};
 
 /// Unknowns per motor: `m` polynomial ratios and 3 x 3 filter/matrix parameters (eq. (32)).
 pub const N_UNKNOWNS: usize = GAIN_POLY_ORDER + 9;
