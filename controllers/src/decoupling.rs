@@ -52,7 +52,10 @@ use models::stage3::{motor_displacements_m, rigid_body_gains, Stage3Params};
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
-use crate::factory::{LawConfigError, LawContext};
+use crate::config::{
+    check_positive, design_params, invalid, parse, require_drives, require_model, LawConfigError,
+    LawContext,
+};
 use crate::law::{ControlInput, ControlLaw, ControlOutput};
 
 /// `L(s) = c2 s^2 + c1 s + c0` of the seed's Q filter `Q(s) = 1 / L(s)`, eq. (41), as
@@ -412,6 +415,10 @@ pub struct DecoupledStaticParams {
 
 /// `law = "decoupled-k2"` parameters: the loop design and the estimated `K_2(s)` (from
 /// [`estimate::estimate`]; `hil reproduce seed003` prints them).
+//
+// The loop-design fields are repeated rather than `#[serde(flatten)]`ed: serde does not
+// support `flatten` with `deny_unknown_fields`, and the unknown-field message must list
+// every field of the law.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DecoupledK2Params {
@@ -443,14 +450,7 @@ fn positive_or(
     value: Option<f64>,
     default: f64,
 ) -> Result<f64, LawConfigError> {
-    match value {
-        None => Ok(default),
-        Some(v) if v.is_finite() && v > 0.0 => Ok(v),
-        Some(v) => Err(LawConfigError::InvalidField {
-            field,
-            message: format!("must be finite and > 0 (got {v})"),
-        }),
-    }
+    value.map_or(Ok(default), |v| check_positive(field, v))
 }
 
 fn loop_design(
@@ -465,123 +465,81 @@ fn loop_design(
         integral_ratio: positive_or("integral_ratio", integral_ratio, DEFAULT_INTEGRAL_RATIO)?,
     };
     if design.lead_ratio < 1.0 {
-        return Err(LawConfigError::InvalidField {
-            field: "lead_ratio",
-            message: format!("must be >= 1 (got {})", design.lead_ratio),
-        });
+        return Err(invalid(
+            "lead_ratio",
+            format!("must be >= 1 (got {})", design.lead_ratio),
+        ));
     }
     // The lead pole must stay well below the Nyquist rate for the bilinear transform.
     let nyquist_hz = 0.5 / ctx.period_s;
     if design.crossover_hz * design.lead_ratio.sqrt() > 0.25 * nyquist_hz {
-        return Err(LawConfigError::InvalidField {
-            field: "crossover_hz",
-            message: format!(
+        return Err(invalid(
+            "crossover_hz",
+            format!(
                 "crossover {} Hz with lead ratio {} puts the lead pole above a quarter of the \
                  Nyquist rate ({nyquist_hz} Hz)",
                 design.crossover_hz, design.lead_ratio
             ),
-        });
+        ));
     }
     Ok(design)
 }
 
-/// Builds `decoupled-k0`, `decoupled-k1` or `decoupled-k2` (called by
-/// [`crate::factory::build_law`]).
-pub(crate) fn build(
-    law: &'static str,
+/// Checks that `law` can run on this plant and returns the stage it designs for (the
+/// plant's parameter file, else Table 1).
+fn stage_for(law: &'static str, ctx: &LawContext) -> Result<Stage3Params, LawConfigError> {
+    require_model(ctx, law, &["stage3"], "the 3-DoF stage `stage3`")?;
+    require_drives(ctx, law, &[0, 1, 2], "all three motors")?;
+    design_params(ctx, Stage3Params::from_toml_file, Stage3Params::table1)
+}
+
+/// The static decoupling matrix of `decoupled-k0` and `decoupled-k1`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum StaticMatrix {
+    /// `K_0`, eq. (4), from the nominal lengths.
+    Nominal,
+    /// `K_1 = P_0^-1 D_0`, from the actual rigid body.
+    Ideal,
+}
+
+/// Builds `decoupled-k0` (an entry of [`crate::factory::build_law`]'s table).
+pub(crate) fn build_k0(
     params: &toml::Table,
     ctx: &LawContext,
 ) -> Result<Box<dyn ControlLaw>, LawConfigError> {
-    if ctx.model != "stage3" {
-        return Err(LawConfigError::Unsupported {
-            law,
-            reason: format!(
-                "it controls the 3-DoF stage `stage3`, not model `{}`",
-                ctx.model
-            ),
-        });
-    }
-    if !(0..3).all(|d| ctx.drives.contains(&d)) {
-        return Err(LawConfigError::Unsupported {
-            law,
-            reason: format!(
-                "it commands all three motors; the controller must own drives [0, 1, 2] (owns {:?})",
-                ctx.drives
-            ),
-        });
-    }
-    let stage = match &ctx.params_file {
-        Some(path) => {
-            Stage3Params::from_toml_file(path).map_err(|e| LawConfigError::ParamsFile {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?
-        }
-        None => Stage3Params::table1(),
-    };
-    let parse_error = |e: toml::de::Error| LawConfigError::Parse {
-        message: e.message().to_string(),
-    };
-    let value = toml::Value::Table(params.clone());
-    if law == "decoupled-k2" {
-        let p = DecoupledK2Params::deserialize(value).map_err(parse_error)?;
-        let design = loop_design(p.crossover_hz, p.lead_ratio, p.integral_ratio, ctx)?;
-        let finite = |field: &'static str, values: &[f64]| {
-            if values.iter().all(|v| v.is_finite()) {
-                Ok(())
-            } else {
-                Err(LawConfigError::InvalidField {
-                    field,
-                    message: format!("must be finite (got {values:?})"),
-                })
-            }
-        };
-        finite("tau2", &p.tau2)?;
-        finite("tau1", &p.tau1)?;
-        finite("theta0", p.theta0.as_flattened())?;
-        finite("gain_poly", p.gain_poly.as_flattened())?;
-        let q_filter_den = p.q_filter_den.unwrap_or(SEED_Q_FILTER_DEN);
-        if !(q_filter_den.iter().all(|c| c.is_finite() && *c > 0.0)) {
-            return Err(LawConfigError::InvalidField {
-                field: "q_filter_den",
-                message: format!("coefficients must be finite and > 0 (got {q_filter_den:?})"),
-            });
-        }
-        let theta = Matrix3::from_fn(|row, col| p.theta0[row][col]);
-        if theta.determinant().abs() < 1e-300 || !theta.determinant().is_finite() {
-            return Err(LawConfigError::InvalidField {
-                field: "theta0",
-                message: "must be an invertible 3x3 matrix".to_string(),
-            });
-        }
-        let k2 = DynamicDecouplerParams {
-            tau2_s2: p.tau2,
-            tau1_s: p.tau1,
-            theta0: p.theta0,
-            gain_poly: p.gain_poly,
-            q_filter_den,
-        };
-        return Ok(Box::new(DecoupledLaw::new_dynamic(
-            &design,
-            &stage,
-            &k2,
-            ctx.period_s,
-        )));
-    }
-    let p = DecoupledStaticParams::deserialize(value).map_err(parse_error)?;
+    build_static("decoupled-k0", StaticMatrix::Nominal, params, ctx)
+}
+
+/// Builds `decoupled-k1` (an entry of [`crate::factory::build_law`]'s table).
+pub(crate) fn build_k1(
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    build_static("decoupled-k1", StaticMatrix::Ideal, params, ctx)
+}
+
+fn build_static(
+    law: &'static str,
+    method: StaticMatrix,
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    let stage = stage_for(law, ctx)?;
+    let p: DecoupledStaticParams = parse(params)?;
     let design = loop_design(p.crossover_hz, p.lead_ratio, p.integral_ratio, ctx)?;
     let alpha = positive_or(
         "nominal_force_constant",
         p.nominal_force_constant,
         DEFAULT_NOMINAL_FORCE_CONSTANT,
     )?;
-    let matrix = if law == "decoupled-k1" {
-        ideal_static_matrix(&stage).ok_or_else(|| LawConfigError::Unsupported {
-            law,
-            reason: "the plant's rigid-body gain matrix P_0 is singular".to_string(),
-        })?
-    } else {
-        stage.nominal_decoupling()
+    let matrix = match method {
+        StaticMatrix::Nominal => stage.nominal_decoupling(),
+        StaticMatrix::Ideal => {
+            ideal_static_matrix(&stage).ok_or_else(|| LawConfigError::Unsupported {
+                law,
+                reason: "the plant's rigid-body gain matrix P_0 is singular".to_string(),
+            })?
+        }
     };
     Ok(Box::new(DecoupledLaw::new_static(
         law,
@@ -589,6 +547,54 @@ pub(crate) fn build(
         &stage,
         matrix,
         alpha,
+        ctx.period_s,
+    )))
+}
+
+/// Builds `decoupled-k2` (an entry of [`crate::factory::build_law`]'s table).
+pub(crate) fn build_k2(
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    let stage = stage_for("decoupled-k2", ctx)?;
+    let p: DecoupledK2Params = parse(params)?;
+    let design = loop_design(p.crossover_hz, p.lead_ratio, p.integral_ratio, ctx)?;
+    let finite = |field: &'static str, values: &[f64]| {
+        if values.iter().all(|v| v.is_finite()) {
+            Ok(())
+        } else {
+            Err(invalid(field, format!("must be finite (got {values:?})")))
+        }
+    };
+    finite("tau2", &p.tau2)?;
+    finite("tau1", &p.tau1)?;
+    finite("theta0", p.theta0.as_flattened())?;
+    finite("gain_poly", p.gain_poly.as_flattened())?;
+    let q_filter_den = p.q_filter_den.unwrap_or(SEED_Q_FILTER_DEN);
+    if !(q_filter_den.iter().all(|c| c.is_finite() && *c > 0.0)) {
+        return Err(invalid(
+            "q_filter_den",
+            format!("coefficients must be finite and > 0 (got {q_filter_den:?})"),
+        ));
+    }
+    let theta = Matrix3::from_fn(|row, col| p.theta0[row][col]);
+    if theta.determinant().abs() < 1e-300 || !theta.determinant().is_finite() {
+        return Err(invalid(
+            "theta0",
+            "must be an invertible 3x3 matrix".to_string(),
+        ));
+    }
+    let k2 = DynamicDecouplerParams {
+        tau2_s2: p.tau2,
+        tau1_s: p.tau1,
+        theta0: p.theta0,
+        gain_poly: p.gain_poly,
+        q_filter_den,
+    };
+    Ok(Box::new(DecoupledLaw::new_dynamic(
+        &design,
+        &stage,
+        &k2,
         ctx.period_s,
     )))
 }

@@ -45,8 +45,11 @@ use models::hgantry12::{coriolis_matrix, damping_matrix, mass_matrix, Hgantry12P
 use nalgebra::Vector3;
 use serde::Deserialize;
 
+use crate::config::{
+    check_limit, design_params, invalid, parse, require_drives, require_model, resolve_bandwidth,
+    BandwidthOutOfRange, LawConfigError, LawContext,
+};
 use crate::estimator::KinematicObserver;
-use crate::factory::{LawConfigError, LawContext};
 use crate::law::{ControlInput, ControlLaw, ControlOutput};
 
 /// Gains and limits of [`Flatness`].
@@ -278,37 +281,15 @@ impl Default for FlatnessParams {
     }
 }
 
-/// Builds `flatness` (called by [`crate::factory::build_law`]).
+/// Builds `flatness` (an entry of [`crate::factory::build_law`]'s table).
 pub(crate) fn build(
     params: &toml::Table,
     ctx: &LawContext,
 ) -> Result<Box<dyn ControlLaw>, LawConfigError> {
     const LAW: &str = "flatness";
-    if ctx.model != "hgantry12" {
-        return Err(LawConfigError::Unsupported {
-            law: LAW,
-            reason: format!(
-                "it controls the H-gantry `hgantry12`, not model `{}`",
-                ctx.model
-            ),
-        });
-    }
-    if !(0..3).all(|d| ctx.drives.contains(&d)) {
-        return Err(LawConfigError::Unsupported {
-            law: LAW,
-            reason: format!(
-                "it commands all three motors; the controller must own drives [0, 1, 2] (owns {:?})",
-                ctx.drives
-            ),
-        });
-    }
-    let p = FlatnessParams::deserialize(toml::Value::Table(params.clone())).map_err(|e| {
-        LawConfigError::Parse {
-            message: e.message().to_string(),
-        }
-    })?;
-    let invalid =
-        |field: &'static str, message: String| LawConfigError::InvalidField { field, message };
+    require_model(ctx, LAW, &["hgantry12"], "the H-gantry `hgantry12`")?;
+    require_drives(ctx, LAW, &[0, 1, 2], "all three motors")?;
+    let p: FlatnessParams = parse(params)?;
     for (field, values) in [
         ("k1_per_s", &p.k1_per_s[..]),
         ("k2_per_s", &p.k2_per_s[..]),
@@ -332,36 +313,25 @@ pub(crate) fn build(
             ),
         ));
     }
-    for (field, v) in [
-        ("current_limit_a", p.current_limit_a),
-        ("voltage_limit_v", p.voltage_limit_v),
-    ] {
-        if v <= 0.0 || v.is_nan() {
-            return Err(invalid(field, format!("must be > 0 (got {v})")));
-        }
-    }
-    let max_hz = 0.25 / ctx.period_s;
-    let observer_bandwidth_hz = match p.observer_bandwidth_hz {
-        None => FlatnessGains::default()
-            .observer_bandwidth_hz
-            .min(0.2 / ctx.period_s),
-        Some(hz) if hz.is_finite() && hz > 0.0 && hz <= max_hz => hz,
-        Some(hz) => {
-            return Err(invalid(
-                "observer_bandwidth_hz",
-                format!("must be in (0, {max_hz}] Hz (got {hz})"),
-            ))
-        }
-    };
-    let design = match &ctx.params_file {
-        Some(path) => {
-            Hgantry12Params::from_toml_file(path).map_err(|e| LawConfigError::ParamsFile {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?
-        }
-        None => Hgantry12Params::table1(),
-    };
+    check_limit("current_limit_a", p.current_limit_a)?;
+    check_limit("voltage_limit_v", p.voltage_limit_v)?;
+    // The same rule as the other laws' observers; this law's message does not name the period.
+    let observer_bandwidth_hz = resolve_bandwidth(
+        p.observer_bandwidth_hz,
+        FlatnessGains::default().observer_bandwidth_hz,
+        ctx.period_s,
+    )
+    .map_err(|BandwidthOutOfRange { hz, max_hz }| {
+        invalid(
+            "observer_bandwidth_hz",
+            format!("must be in (0, {max_hz}] Hz (got {hz})"),
+        )
+    })?;
+    let design = design_params(
+        ctx,
+        Hgantry12Params::from_toml_file,
+        Hgantry12Params::table1,
+    )?;
     Ok(Box::new(Flatness::new(
         design,
         FlatnessGains {

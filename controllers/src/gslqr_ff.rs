@@ -28,9 +28,13 @@
 
 use models::gantry6::Gantry6Params;
 use nalgebra::SMatrix;
+use serde::Deserialize;
 
+use crate::config::{check_bandwidth, invalid, parse, LawConfigError, LawContext};
 use crate::estimator::KinematicObserver;
-use crate::gslqr::{clamp_voltage, feedback, GantryErrorState, GslqrOptions};
+use crate::gslqr::{
+    clamp_voltage, default_q, default_r, feedback, GantryErrorState, GslqrOptions, GslqrParams,
+};
 use crate::law::{ControlInput, ControlLaw, ControlOutput};
 
 /// Seed 000's FF gain for the decoupling forces.
@@ -152,6 +156,83 @@ impl ControlLaw for GslqrFf {
             obs.reset();
         }
     }
+}
+
+fn default_ff_gain() -> f64 {
+    SEED_FF_GAIN
+}
+
+/// `law = "gslqr-ff"` parameters: those of `gslqr` plus the feed-forward.
+//
+// The `gslqr` fields are repeated rather than `#[serde(flatten)]`ed from [`GslqrParams`]:
+// serde does not support `flatten` with `deny_unknown_fields`, and the unknown-field message
+// must list every field of this law.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GslqrFfParams {
+    /// Diagonal of `Q`.
+    #[serde(default = "default_q")]
+    pub q: Vec<f64>,
+    /// `R = r I2`.
+    #[serde(default = "default_r")]
+    pub r: f64,
+    /// Design load position `l1` [m]; the plant's `load_position_m` by default.
+    #[serde(default)]
+    pub l1_m: Option<f64>,
+    /// Velocity observer bandwidth [Hz]; 300 Hz (at most 0.2/T) by default.
+    #[serde(default)]
+    pub observer_bandwidth_hz: Option<f64>,
+    /// Output clamp [V]; none by default.
+    #[serde(default)]
+    pub voltage_limit_v: Option<f64>,
+    /// Gain on the decoupling forces `f_bc1`, `f_bc2`; seed 000's 0.13 by default.
+    #[serde(default = "default_ff_gain")]
+    pub ff_gain: f64,
+    /// Bandwidth of the acceleration observers [Hz]; 100 Hz (at most 0.2/T) by default.
+    #[serde(default)]
+    pub ff_observer_bandwidth_hz: Option<f64>,
+}
+
+impl GslqrFfParams {
+    /// The GSLQR part, checked as `gslqr` checks it.
+    fn lqr(&self) -> GslqrParams {
+        GslqrParams {
+            q: self.q.clone(),
+            r: self.r,
+            l1_m: self.l1_m,
+            observer_bandwidth_hz: self.observer_bandwidth_hz,
+            voltage_limit_v: self.voltage_limit_v,
+        }
+    }
+}
+
+/// Builds `gslqr-ff` (an entry of [`crate::factory::build_law`]'s table).
+pub(crate) fn build(
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    let p: GslqrFfParams = parse(params)?;
+    let setup = p.lqr().validate(ctx, "gslqr-ff")?;
+    if !p.ff_gain.is_finite() {
+        return Err(invalid(
+            "ff_gain",
+            format!("must be finite (got {})", p.ff_gain),
+        ));
+    }
+    let ff_observer_bandwidth_hz = check_bandwidth(
+        "ff_observer_bandwidth_hz",
+        p.ff_observer_bandwidth_hz,
+        DEFAULT_FF_OBSERVER_BANDWIDTH_HZ,
+        ctx,
+    )?;
+    let coupling = CouplingModel::new(&setup.design.params, setup.design.l1_m);
+    Ok(Box::new(GslqrFf::new(
+        setup.gain()?,
+        setup.options,
+        coupling,
+        p.ff_gain,
+        ff_observer_bandwidth_hz,
+    )))
 }
 
 #[cfg(test)]

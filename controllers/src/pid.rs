@@ -7,6 +7,9 @@
 //! Anti-windup by clamping (conditional integration): the integrator is frozen while the
 //! output is saturated and the error would push it further into saturation.
 
+use serde::Deserialize;
+
+use crate::config::{check_bandwidth, check_limit, invalid, parse, LawConfigError, LawContext};
 use crate::estimator::KinematicObserver;
 use crate::law::{ControlInput, ControlLaw, ControlOutput, MAX_DRIVES};
 
@@ -117,6 +120,88 @@ impl ControlLaw for Pid {
         }
         self.integrator_v = [0.0; MAX_DRIVES];
     }
+}
+
+/// PID gains as written in a scenario; defaults are [`PidGains::default`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PidGainParams {
+    /// Proportional gain [V/m].
+    pub kp_v_per_m: f64,
+    /// Integral gain [V/(m s)].
+    pub ki_v_per_m_s: f64,
+    /// Derivative gain on the measured velocity [V s/m].
+    pub kd_v_s_per_m: f64,
+    /// Output clamp [V].
+    pub output_limit_v: f64,
+    /// Velocity observer bandwidth [Hz]; the law's default (at most 0.2/T) if unset.
+    pub observer_bandwidth_hz: Option<f64>,
+}
+
+impl Default for PidGainParams {
+    fn default() -> Self {
+        let g = PidGains::default();
+        Self {
+            kp_v_per_m: g.kp_v_per_m,
+            ki_v_per_m_s: g.ki_v_per_m_s,
+            kd_v_s_per_m: g.kd_v_s_per_m,
+            output_limit_v: g.output_limit_v,
+            observer_bandwidth_hz: None,
+        }
+    }
+}
+
+impl PidGainParams {
+    /// Checks the gains; also the thrust-allocation law's common loop.
+    pub(crate) fn validate(&self, ctx: &LawContext) -> Result<PidGains, LawConfigError> {
+        for (field, v) in [
+            ("kp_v_per_m", self.kp_v_per_m),
+            ("ki_v_per_m_s", self.ki_v_per_m_s),
+            ("kd_v_s_per_m", self.kd_v_s_per_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(field, format!("must be finite and >= 0 (got {v})")));
+            }
+        }
+        check_limit("output_limit_v", self.output_limit_v)?;
+        let observer_bandwidth_hz = check_bandwidth(
+            "observer_bandwidth_hz",
+            self.observer_bandwidth_hz,
+            PidGains::default().observer_bandwidth_hz,
+            ctx,
+        )?;
+        Ok(PidGains {
+            kp_v_per_m: self.kp_v_per_m,
+            ki_v_per_m_s: self.ki_v_per_m_s,
+            kd_v_s_per_m: self.kd_v_s_per_m,
+            output_limit_v: self.output_limit_v,
+            observer_bandwidth_hz,
+        })
+    }
+}
+
+/// `law = "pid"` parameters (the same gains on every owned drive).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(transparent)]
+pub struct PidParams {
+    /// Gains.
+    pub gains: PidGainParams,
+}
+
+/// Builds `pid` (an entry of [`crate::factory::build_law`]'s table).
+pub(crate) fn build(
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    let p: PidParams = parse(params)?;
+    let gains = p.gains.validate(ctx)?;
+    if ctx.drives.is_empty() {
+        return Err(LawConfigError::Unsupported {
+            law: "pid",
+            reason: "the controller owns no drive".to_string(),
+        });
+    }
+    Ok(Box::new(Pid::new(gains)))
 }
 
 #[cfg(test)]

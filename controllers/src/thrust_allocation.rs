@@ -19,9 +19,12 @@
 //! to voltages, as the seed writes it, not to forces: the back-EMF `k_e y'` is common to
 //! both motors while they move together, so the thrust ratio is exact only at low speed.
 
+use serde::Deserialize;
+
+use crate::config::{gantry_design, parse, LawConfigError, LawContext};
 use crate::estimator::KinematicObserver;
 use crate::law::{ControlInput, ControlLaw, ControlOutput};
-use crate::pid::{pid_update, PidGains};
+use crate::pid::{pid_update, PidGainParams, PidGains};
 
 /// Geometry and motor constants the allocation needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -115,6 +118,72 @@ impl ControlLaw for ThrustAllocation {
         self.observer.reset();
         self.integrator_v = 0.0;
     }
+}
+
+/// `law = "thrust-allocation"` parameters: the centroid loop's PID gains (on the common
+/// voltage) and the design load position.
+//
+// The gains are repeated rather than `#[serde(flatten)]`ed from [`PidGainParams`]: serde
+// does not support `flatten` with `deny_unknown_fields`, and the unknown-field message must
+// list every field of this law.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ThrustAllocationParams {
+    /// Design load position `l1` [m]; the plant's `load_position_m` by default.
+    pub l1_m: Option<f64>,
+    /// Proportional gain [V/m].
+    pub kp_v_per_m: f64,
+    /// Integral gain [V/(m s)].
+    pub ki_v_per_m_s: f64,
+    /// Derivative gain [V s/m].
+    pub kd_v_s_per_m: f64,
+    /// Output clamp per drive [V].
+    pub output_limit_v: f64,
+    /// Velocity observer bandwidth [Hz]; the law's default (at most 0.2/T) if unset.
+    pub observer_bandwidth_hz: Option<f64>,
+}
+
+impl Default for ThrustAllocationParams {
+    fn default() -> Self {
+        let g = PidGainParams::default();
+        Self {
+            l1_m: None,
+            kp_v_per_m: g.kp_v_per_m,
+            ki_v_per_m_s: g.ki_v_per_m_s,
+            kd_v_s_per_m: g.kd_v_s_per_m,
+            output_limit_v: g.output_limit_v,
+            observer_bandwidth_hz: g.observer_bandwidth_hz,
+        }
+    }
+}
+
+impl ThrustAllocationParams {
+    fn gains(&self) -> PidGainParams {
+        PidGainParams {
+            kp_v_per_m: self.kp_v_per_m,
+            ki_v_per_m_s: self.ki_v_per_m_s,
+            kd_v_s_per_m: self.kd_v_s_per_m,
+            output_limit_v: self.output_limit_v,
+            observer_bandwidth_hz: self.observer_bandwidth_hz,
+        }
+    }
+}
+
+/// Builds `thrust-allocation` (an entry of [`crate::factory::build_law`]'s table).
+pub(crate) fn build(
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    let p: ThrustAllocationParams = parse(params)?;
+    let design = gantry_design(ctx, "thrust-allocation", p.l1_m)?;
+    let gains = p.gains().validate(ctx)?;
+    let geometry = AllocationGeometry {
+        l1_m: design.l1_m,
+        l2_m: design.params.beam_length_m - design.l1_m,
+        kt1_n_per_a: design.params.force_constant1_n_per_a,
+        kt2_n_per_a: design.params.force_constant2_n_per_a,
+    };
+    Ok(Box::new(ThrustAllocation::new(gains, geometry)))
 }
 
 #[cfg(test)]
