@@ -25,7 +25,7 @@ use crate::config::{
     LawConfigError, LawContext,
 };
 use crate::estimator::KinematicObserver;
-use crate::law::{ControlInput, ControlLaw, ControlOutput};
+use crate::law::{clamp_voltage, ControlInput, ControlLaw, ControlOutput};
 // The design, re-exported: `controllers::gslqr::design_gslqr` and the rest stay valid.
 pub use crate::gslqr_design::{
     design_gslqr, design_gslqr_report, parse_q_diag, ComplexPair, DesignError, GslqrDesign,
@@ -106,15 +106,6 @@ pub(crate) fn feedback(k: &SMatrix<f64, 2, 6>, eps: &[f64; 6]) -> [f64; 2] {
         *u_v = -acc;
     }
     u
-}
-
-/// Clamps to `[-limit, limit]`; NaN becomes 0 so a bad estimate never reaches a drive.
-pub(crate) fn clamp_voltage(u_v: f64, limit_v: f64) -> f64 {
-    if u_v.is_nan() {
-        0.0
-    } else {
-        u_v.clamp(-limit_v, limit_v)
-    }
 }
 
 /// The GSLQR law (seed 000, eq. (30)) on drives 0 and 1.

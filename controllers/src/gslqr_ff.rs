@@ -32,10 +32,8 @@ use serde::Deserialize;
 
 use crate::config::{check_bandwidth, invalid, parse, LawConfigError, LawContext};
 use crate::estimator::KinematicObserver;
-use crate::gslqr::{
-    clamp_voltage, default_q, default_r, feedback, GantryErrorState, GslqrOptions, GslqrParams,
-};
-use crate::law::{ControlInput, ControlLaw, ControlOutput};
+use crate::gslqr::{default_q, default_r, feedback, GantryErrorState, GslqrOptions, GslqrParams};
+use crate::law::{clamp_voltage, ControlInput, ControlLaw, ControlOutput};
 
 /// Seed 000's FF gain for the decoupling forces.
 pub const SEED_FF_GAIN: f64 = 0.13;

@@ -59,6 +59,16 @@ pub struct ControlOutput {
     pub uq_v: [f64; MAX_DRIVES],
 }
 
+/// Clamps a voltage to `[-limit, limit]`; NaN becomes 0 so a bad estimate never reaches a
+/// drive.
+pub(crate) fn clamp_voltage(u_v: f64, limit_v: f64) -> f64 {
+    if u_v.is_nan() {
+        0.0
+    } else {
+        u_v.clamp(-limit_v, limit_v)
+    }
+}
+
 /// A discrete-time control law.
 ///
 /// `step` is called once per cycle; it must not allocate, block or do I/O, and must return

@@ -11,7 +11,7 @@ use serde::Deserialize;
 
 use crate::config::{check_bandwidth, check_limit, invalid, parse, LawConfigError, LawContext};
 use crate::estimator::KinematicObserver;
-use crate::law::{ControlInput, ControlLaw, ControlOutput, MAX_DRIVES};
+use crate::law::{clamp_voltage, ControlInput, ControlLaw, ControlOutput, MAX_DRIVES};
 
 /// Gains and limits of [`Pid`], the same for every drive.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -85,11 +85,7 @@ pub(crate) fn pid_update(
         *integrator_v =
             (*integrator_v + gains.ki_v_per_m_s * error_m * period_s).clamp(-limit_v, limit_v);
     }
-    if unclamped_v.is_nan() {
-        0.0
-    } else {
-        unclamped_v.clamp(-limit_v, limit_v)
-    }
+    clamp_voltage(unclamped_v, limit_v)
 }
 
 impl ControlLaw for Pid {

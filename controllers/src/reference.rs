@@ -49,6 +49,14 @@ fn invalid(field: &'static str, message: String) -> ReferenceError {
     ReferenceError::InvalidField { field, message }
 }
 
+fn check_finite(field: &'static str, value: f64) -> Result<f64, ReferenceError> {
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(invalid(field, format!("must be finite (got {value})")))
+    }
+}
+
 /// Default hold position of [`ReferenceConfig::Ramp33`] [m]; see there.
 pub const RAMP33_DEFAULT_HOLD_M: f64 = 1.9;
 
@@ -117,12 +125,9 @@ impl ReferenceConfig {
     /// Validates the configuration and precomputes the trajectory.
     pub fn build(&self) -> Result<Reference, ReferenceError> {
         match self {
-            ReferenceConfig::Ramp33 { hold_m } => {
-                if !hold_m.is_finite() {
-                    return Err(invalid("hold_m", format!("must be finite (got {hold_m})")));
-                }
-                Ok(Reference::Ramp33 { hold_m: *hold_m })
-            }
+            ReferenceConfig::Ramp33 { hold_m } => Ok(Reference::Ramp33 {
+                hold_m: check_finite("hold_m", *hold_m)?,
+            }),
             ReferenceConfig::Step34 {} => Ok(Reference::Step34),
             ReferenceConfig::Step {
                 amplitude,
@@ -130,12 +135,7 @@ impl ReferenceConfig {
                 end_s,
             } => {
                 let amplitude = channel_array("amplitude", amplitude)?;
-                if !start_s.is_finite() {
-                    return Err(invalid(
-                        "start_s",
-                        format!("must be finite (got {start_s})"),
-                    ));
-                }
+                check_finite("start_s", *start_s)?;
                 let end_s = match end_s {
                     None => f64::INFINITY,
                     Some(end) if end.is_finite() && *end > *start_s => *end,
@@ -160,12 +160,7 @@ impl ReferenceConfig {
                 max_jerk_m_s3,
             } => {
                 let distance = channel_array("distance", distance)?;
-                if !start_s.is_finite() {
-                    return Err(invalid(
-                        "start_s",
-                        format!("must be finite (got {start_s})"),
-                    ));
-                }
+                check_finite("start_s", *start_s)?;
                 for (field, value) in [
                     ("max_velocity_m_s", *max_velocity_m_s),
                     ("max_acceleration_m_s2", *max_acceleration_m_s2),
