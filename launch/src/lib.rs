@@ -7,9 +7,9 @@
 //! PR_SET_PDEATHSIG so it dies with the launcher; on Ctrl-C, a crashed child or a timeout the
 //! launcher stops the rest (SIGTERM, then SIGKILL) and removes what dead processes left in
 //! shared memory.
+#![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, ExitStatus, Stdio};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -17,221 +17,15 @@ use anyhow::{bail, Context};
 use runtime::report::RunReport;
 use runtime::scenario::{Mode, Scenario};
 
+pub use crate::child::ChildCommand;
+use crate::child::{describe, spawn, stop_all};
 pub use crate::progress::Display;
 use crate::progress::Progress;
+pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
 
+mod child;
 pub mod progress;
-
-/// `hil run` arguments.
-#[derive(Debug, Clone, clap::Args)]
-pub struct RunArgs {
-    /// Scenario file (TOML); the built-in default scenario if absent.
-    #[arg(long)]
-    pub scenario: Option<PathBuf>,
-    /// Plant model, overriding the scenario (gantry6, ...).
-    #[arg(long)]
-    pub plant: Option<String>,
-    /// Control law of every controller, overriding the scenario (gslqr, ...).
-    #[arg(long)]
-    pub controller: Option<String>,
-    /// Cycle rate [Hz], overriding the scenario.
-    #[arg(long)]
-    pub rate_hz: Option<f64>,
-    /// Simulated duration [s], overriding the scenario.
-    #[arg(long)]
-    pub duration_s: Option<f64>,
-    /// realtime or lockstep, overriding the scenario.
-    #[arg(long)]
-    pub mode: Option<Mode>,
-    /// Load position along the beam [m], overriding the scenario.
-    #[arg(long)]
-    pub load_position_m: Option<f64>,
-    /// Instance name (service prefix); unique by default.
-    #[arg(long)]
-    pub instance: Option<String>,
-    /// Give up after this many wall-clock seconds (default: from the scenario).
-    #[arg(long)]
-    pub timeout_s: Option<f64>,
-    /// Print the report as one JSON object.
-    #[arg(long)]
-    pub json: bool,
-    /// Keep the working directory (scenario, report) and print its path.
-    #[arg(long)]
-    pub keep_workdir: bool,
-}
-
-/// `hil run` arguments: the scenario ([`RunArgs`]) plus where to record the run.
-#[derive(Debug, Clone, clap::Args)]
-pub struct RunCommandArgs {
-    /// The run.
-    #[command(flatten)]
-    pub run: RunArgs,
-    /// Record the run to this MCAP file (a `hil record` child, started before the plant).
-    #[arg(long)]
-    pub record: Option<PathBuf>,
-    /// At the end of the run, write the figures of `hil plot` into DIR (from the --record
-    /// file, or from a recording in the working directory if --record is not given).
-    #[arg(long, value_name = "DIR")]
-    pub plot: Option<PathBuf>,
-}
-
-/// Loads the scenario and applies the command-line overrides, then validates everything,
-/// including the model and the laws, before any process starts.
-pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
-    let (mut scenario, origin) = match &args.scenario {
-        Some(path) => (Scenario::from_file(path)?, path.display().to_string()),
-        None => (
-            Scenario::default_scenario(),
-            "built-in default scenario".to_string(),
-        ),
-    };
-    if let Some(plant) = &args.plant {
-        scenario.plant.model = plant.clone();
-    }
-    if let Some(law) = &args.controller {
-        for c in &mut scenario.controllers {
-            c.law = law.clone();
-        }
-    }
-    if let Some(rate) = args.rate_hz {
-        scenario.run.rate_hz = rate;
-    }
-    if let Some(duration) = args.duration_s {
-        scenario.run.duration_s = duration;
-    }
-    if let Some(mode) = args.mode {
-        scenario.run.mode = mode;
-    }
-    if let Some(pos) = args.load_position_m {
-        scenario.plant.load_position_m = Some(pos);
-    }
-    if let Some(instance) = &args.instance {
-        scenario.run.instance = Some(instance.clone());
-    }
-    let origin = if args_override_anything(args) {
-        format!("{origin} with command-line overrides")
-    } else {
-        origin
-    };
-    scenario.validate(&origin)?;
-    plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
-    for idx in 0..scenario.controllers.len() {
-        controllers::process::build_for_scenario(&scenario, idx).with_context(|| origin.clone())?;
-    }
-    Ok(scenario)
-}
-
-fn args_override_anything(args: &RunArgs) -> bool {
-    args.plant.is_some()
-        || args.controller.is_some()
-        || args.rate_hz.is_some()
-        || args.duration_s.is_some()
-        || args.mode.is_some()
-        || args.load_position_m.is_some()
-}
-
-/// A supervised child process.
-struct Supervised {
-    role: String,
-    child: Child,
-    status: Option<ExitStatus>,
-}
-
-impl Supervised {
-    fn poll(&mut self) -> anyhow::Result<Option<ExitStatus>> {
-        if self.status.is_none() {
-            self.status = self
-                .child
-                .try_wait()
-                .with_context(|| format!("cannot wait for {}", self.role))?;
-        }
-        Ok(self.status)
-    }
-
-    fn signal(&self, signal: libc::c_int) {
-        if self.status.is_none() {
-            // SAFETY: kill with a pid we spawned and have not reaped yet.
-            unsafe { libc::kill(self.child.id() as libc::pid_t, signal) };
-        }
-    }
-}
-
-fn describe(status: ExitStatus) -> String {
-    use std::os::unix::process::ExitStatusExt;
-    match (status.code(), status.signal()) {
-        (Some(code), _) => format!("exit code {code}"),
-        (None, Some(sig)) => format!("signal {sig} ({})", signal_name(sig)),
-        _ => "unknown status".to_string(),
-    }
-}
-
-fn signal_name(sig: i32) -> &'static str {
-    match sig {
-        libc::SIGKILL => "SIGKILL",
-        libc::SIGTERM => "SIGTERM",
-        libc::SIGINT => "SIGINT",
-        libc::SIGSEGV => "SIGSEGV",
-        libc::SIGABRT => "SIGABRT",
-        libc::SIGBUS => "SIGBUS",
-        libc::SIGFPE => "SIGFPE",
-        _ => "other",
-    }
-}
-
-/// A child process of a run, with its typed arguments. The host binary (`hil`) must route
-/// [`ChildCommand::subcommand`] to the crate's entry point with these arguments; a test of
-/// the `hil` binary parses every child's command line back with its own parser.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum ChildCommand {
-    /// `hil plant-server`.
-    PlantServer(plant_server::cli::Args),
-    /// `hil controller`.
-    Controller(controllers::cli::Args),
-    /// `hil record`.
-    Recorder(recording::recorder::RecordArgs),
-}
-
-impl ChildCommand {
-    /// The subcommand of the host binary that runs this child.
-    pub fn subcommand(&self) -> &'static str {
-        match self {
-            Self::PlantServer(_) => "plant-server",
-            Self::Controller(_) => "controller",
-            Self::Recorder(_) => "record",
-        }
-    }
-
-    /// The whole argument list: subcommand, then its arguments.
-    pub fn argv(&self) -> Vec<String> {
-        let mut argv = vec![self.subcommand().to_string()];
-        argv.extend(match self {
-            Self::PlantServer(args) => args.to_args(),
-            Self::Controller(args) => args.to_args(),
-            Self::Recorder(args) => args.to_args(),
-        });
-        argv
-    }
-}
-
-/// Starts `command` as a child of this executable that dies with the launcher.
-fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Supervised> {
-    let exe = std::env::current_exe().context("cannot find the hil executable")?;
-    let mut process = std::process::Command::new(&exe);
-    process
-        .args(command.argv())
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit());
-    runtime::process::die_with_parent(&mut process);
-    let child = process
-        .spawn()
-        .with_context(|| format!("cannot start {role} ({})", exe.display()))?;
-    Ok(Supervised {
-        role: role.to_string(),
-        child,
-        status: None,
-    })
-}
+mod resolve;
 
 /// The outcome of `hil run`.
 pub struct RunOutcome {
@@ -281,24 +75,19 @@ impl RunOptions {
 
 /// Runs a resolved scenario: starts, supervises and stops the processes.
 pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result<RunOutcome> {
-    run_scenario_with(
-        scenario,
-        options.timeout_s,
-        options.keep_workdir,
-        options.record.as_deref(),
-        options.plot.as_deref(),
-        options.display,
-    )
+    run_scenario_with(scenario, options)
 }
 
-fn run_scenario_with(
-    scenario: &Scenario,
-    timeout_s: Option<f64>,
-    keep_workdir: bool,
-    record: Option<&Path>,
-    plot: Option<&Path>,
-    display: Display,
-) -> anyhow::Result<RunOutcome> {
+fn run_scenario_with(scenario: &Scenario, options: &RunOptions) -> anyhow::Result<RunOutcome> {
+    let RunOptions {
+        timeout_s,
+        keep_workdir,
+        record,
+        plot,
+        display,
+    } = options;
+    let (timeout_s, keep_workdir, display) = (*timeout_s, *keep_workdir, *display);
+    let plot = plot.as_deref();
     if let Some(dir) = plot {
         plot::prepare_output_dir(dir, "--plot")?;
     }
@@ -317,7 +106,7 @@ fn run_scenario_with(
     std::fs::write(&scenario_path, scenario.to_toml())
         .with_context(|| format!("cannot write {}", scenario_path.display()))?;
     let record = record
-        .map(Path::to_path_buf)
+        .clone()
         .or_else(|| plot.map(|_| workdir.join("recording.mcap")));
 
     let result = supervise(
@@ -551,29 +340,3 @@ fn supervise(
 
 /// How long the recorder may take after the plant finished to drain and close its file.
 const RECORDER_DRAIN: Duration = Duration::from_secs(10);
-
-/// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
-fn stop_all(children: &mut [Supervised]) {
-    for child in children.iter() {
-        child.signal(libc::SIGTERM);
-    }
-    let started = Instant::now();
-    while started.elapsed() < Duration::from_secs(2) {
-        let mut running = 0;
-        for child in children.iter_mut() {
-            if matches!(child.poll(), Ok(None)) {
-                running += 1;
-            }
-        }
-        if running == 0 {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    for child in children.iter_mut() {
-        if child.status.is_none() {
-            let _ = child.child.kill();
-            child.status = child.child.wait().ok();
-        }
-    }
-}

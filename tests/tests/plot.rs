@@ -6,6 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+use recording::format::TOPIC_EVENTS;
 use tests::{hil, hil_fails, instance, leftover_files};
 
 /// Every figure of a gantry6 run (two synchronized drives), with the colour of its first
@@ -195,7 +196,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
             .add_schema("gantry_hil.Event", "jsonschema", b"{}")
             .unwrap();
         let channel = writer
-            .add_channel(schema, "/events", "json", &BTreeMap::new())
+            .add_channel(schema, TOPIC_EVENTS, "json", &BTreeMap::new())
             .unwrap();
         let header = mcap::records::MessageHeader {
             channel_id: channel,

@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use recording::format::{TOPIC_COMMAND, TOPIC_LATENCY, TOPIC_SAMPLE, TOPIC_TELEMETRY};
 use tests::{hil, instance, json, leftover_files};
 
 fn recording_path(inst: &str) -> PathBuf {
@@ -25,7 +26,7 @@ fn record_run(tag: &str) -> PathBuf {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "hil run --record failed: {stderr}");
     assert!(path.exists(), "{} was not written", path.display());
-    for topic in ["/sample", "/telemetry", "/command"] {
+    for topic in [TOPIC_SAMPLE, TOPIC_TELEMETRY, TOPIC_COMMAND] {
         assert!(
             stderr.contains(&format!("{topic}: recorded 5000/5000, lost 0")),
             "recorder did not report {topic} complete: {stderr}"
@@ -80,10 +81,10 @@ fn recorded_run_has_every_sample_and_telemetry_message_and_nothing_lost() {
     assert_eq!(summary["samples"], 5000, "{summary}");
     assert_eq!(summary["telemetry"], 5000, "{summary}");
     assert_eq!(summary["commands"], 5000, "{summary}");
-    assert_eq!(summary["messages"]["/sample"], 5000);
-    assert_eq!(summary["messages"]["/latency"], 5000);
+    assert_eq!(summary["messages"][TOPIC_SAMPLE], 5000);
+    assert_eq!(summary["messages"][TOPIC_LATENCY], 5000);
     assert_eq!(summary["lost"], 0);
-    for topic in ["/sample", "/telemetry", "/command"] {
+    for topic in [TOPIC_SAMPLE, TOPIC_TELEMETRY, TOPIC_COMMAND] {
         assert_eq!(summary["sequence_gaps"][topic], 0, "{topic} has gaps");
     }
     assert_eq!(summary["end_of_run"], true);
@@ -106,7 +107,7 @@ fn recorded_run_has_every_sample_and_telemetry_message_and_nothing_lost() {
 fn two_lockstep_recordings_of_the_same_scenario_are_identical_except_timestamps() {
     let a = record_run("rec-det-a");
     let b = record_run("rec-det-b");
-    for topic in ["/sample", "/telemetry", "/command"] {
+    for topic in [TOPIC_SAMPLE, TOPIC_TELEMETRY, TOPIC_COMMAND] {
         let (msgs_a, msgs_b) = (dump(&a, topic), dump(&b, topic));
         assert_eq!(msgs_a.len(), 5000, "{topic}");
         assert_eq!(msgs_a.len(), msgs_b.len(), "{topic}");
@@ -119,7 +120,7 @@ fn two_lockstep_recordings_of_the_same_scenario_are_identical_except_timestamps(
         }
     }
     // The comparison is not vacuous: the deterministic fields are there and move.
-    let telemetry = dump(&a, "/telemetry");
+    let telemetry = dump(&a, TOPIC_TELEMETRY);
     assert!(telemetry[4999]["seq"] == 4999 && telemetry[4999]["state"].is_array());
     assert_ne!(
         telemetry[10]["applied_uq_v"],

@@ -1,0 +1,136 @@
+//! Child processes of a run: their typed command lines, starting them so that they die with
+//! the launcher, polling, signalling and stopping them.
+
+use std::process::{Child, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+
+/// A supervised child process.
+pub(crate) struct Supervised {
+    pub(crate) role: String,
+    pub(crate) child: Child,
+    pub(crate) status: Option<ExitStatus>,
+}
+
+impl Supervised {
+    pub(crate) fn poll(&mut self) -> anyhow::Result<Option<ExitStatus>> {
+        if self.status.is_none() {
+            self.status = self
+                .child
+                .try_wait()
+                .with_context(|| format!("cannot wait for {}", self.role))?;
+        }
+        Ok(self.status)
+    }
+
+    pub(crate) fn signal(&self, signal: libc::c_int) {
+        if self.status.is_none() {
+            // SAFETY: kill with a pid we spawned and have not reaped yet.
+            unsafe { libc::kill(self.child.id() as libc::pid_t, signal) };
+        }
+    }
+}
+
+pub(crate) fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exit code {code}"),
+        (None, Some(sig)) => format!("signal {sig} ({})", signal_name(sig)),
+        _ => "unknown status".to_string(),
+    }
+}
+
+fn signal_name(sig: i32) -> &'static str {
+    match sig {
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGINT => "SIGINT",
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGFPE => "SIGFPE",
+        _ => "other",
+    }
+}
+
+/// A child process of a run, with its typed arguments. The host binary (`hil`) must route
+/// [`ChildCommand::subcommand`] to the crate's entry point with these arguments; a test of
+/// the `hil` binary parses every child's command line back with its own parser.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ChildCommand {
+    /// `hil plant-server`.
+    PlantServer(plant_server::cli::Args),
+    /// `hil controller`.
+    Controller(controllers::cli::Args),
+    /// `hil record`.
+    Recorder(recording::recorder::RecordArgs),
+}
+
+impl ChildCommand {
+    /// The subcommand of the host binary that runs this child.
+    pub fn subcommand(&self) -> &'static str {
+        match self {
+            Self::PlantServer(_) => "plant-server",
+            Self::Controller(_) => "controller",
+            Self::Recorder(_) => "record",
+        }
+    }
+
+    /// The whole argument list: subcommand, then its arguments.
+    pub fn argv(&self) -> Vec<String> {
+        let mut argv = vec![self.subcommand().to_string()];
+        argv.extend(match self {
+            Self::PlantServer(args) => args.to_args(),
+            Self::Controller(args) => args.to_args(),
+            Self::Recorder(args) => args.to_args(),
+        });
+        argv
+    }
+}
+
+/// Starts `command` as a child of this executable that dies with the launcher.
+pub(crate) fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Supervised> {
+    let exe = std::env::current_exe().context("cannot find the hil executable")?;
+    let mut process = std::process::Command::new(&exe);
+    process
+        .args(command.argv())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit());
+    runtime::process::die_with_parent(&mut process);
+    let child = process
+        .spawn()
+        .with_context(|| format!("cannot start {role} ({})", exe.display()))?;
+    Ok(Supervised {
+        role: role.to_string(),
+        child,
+        status: None,
+    })
+}
+
+/// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
+pub(crate) fn stop_all(children: &mut [Supervised]) {
+    for child in children.iter() {
+        child.signal(libc::SIGTERM);
+    }
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(2) {
+        let mut running = 0;
+        for child in children.iter_mut() {
+            if matches!(child.poll(), Ok(None)) {
+                running += 1;
+            }
+        }
+        if running == 0 {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    for child in children.iter_mut() {
+        if child.status.is_none() {
+            let _ = child.child.kill();
+            child.status = child.child.wait().ok();
+        }
+    }
+}

@@ -1,0 +1,115 @@
+//! The scenario of `hil run`: a file or the built-in default, command-line overrides, and
+//! validation of everything (scenario fields, model, laws) before any process starts.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use runtime::scenario::{Mode, Scenario};
+
+/// `hil run` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Scenario file (TOML); the built-in default scenario if absent.
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Plant model, overriding the scenario (gantry6, ...).
+    #[arg(long)]
+    pub plant: Option<String>,
+    /// Control law of every controller, overriding the scenario (gslqr, ...).
+    #[arg(long)]
+    pub controller: Option<String>,
+    /// Cycle rate [Hz], overriding the scenario.
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// Simulated duration [s], overriding the scenario.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// realtime or lockstep, overriding the scenario.
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Load position along the beam [m], overriding the scenario.
+    #[arg(long)]
+    pub load_position_m: Option<f64>,
+    /// Instance name (service prefix); unique by default.
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Give up after this many wall-clock seconds (default: from the scenario).
+    #[arg(long)]
+    pub timeout_s: Option<f64>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Keep the working directory (scenario, report) and print its path.
+    #[arg(long)]
+    pub keep_workdir: bool,
+}
+
+/// `hil run` arguments: the scenario ([`RunArgs`]) plus where to record the run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunCommandArgs {
+    /// The run.
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Record the run to this MCAP file (a `hil record` child, started before the plant).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// At the end of the run, write the figures of `hil plot` into DIR (from the --record
+    /// file, or from a recording in the working directory if --record is not given).
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
+}
+
+/// Loads the scenario and applies the command-line overrides, then validates everything,
+/// including the model and the laws, before any process starts.
+pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
+    let (mut scenario, origin) = match &args.scenario {
+        Some(path) => (Scenario::from_file(path)?, path.display().to_string()),
+        None => (
+            Scenario::default_scenario(),
+            "built-in default scenario".to_string(),
+        ),
+    };
+    if let Some(plant) = &args.plant {
+        scenario.plant.model = plant.clone();
+    }
+    if let Some(law) = &args.controller {
+        for c in &mut scenario.controllers {
+            c.law = law.clone();
+        }
+    }
+    if let Some(rate) = args.rate_hz {
+        scenario.run.rate_hz = rate;
+    }
+    if let Some(duration) = args.duration_s {
+        scenario.run.duration_s = duration;
+    }
+    if let Some(mode) = args.mode {
+        scenario.run.mode = mode;
+    }
+    if let Some(pos) = args.load_position_m {
+        scenario.plant.load_position_m = Some(pos);
+    }
+    if let Some(instance) = &args.instance {
+        scenario.run.instance = Some(instance.clone());
+    }
+    let origin = if args_override_anything(args) {
+        format!("{origin} with command-line overrides")
+    } else {
+        origin
+    };
+    scenario.validate(&origin)?;
+    plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
+    for idx in 0..scenario.controllers.len() {
+        controllers::process::build_for_scenario(&scenario, idx).with_context(|| origin.clone())?;
+    }
+    Ok(scenario)
+}
+
+fn args_override_anything(args: &RunArgs) -> bool {
+    args.plant.is_some()
+        || args.controller.is_some()
+        || args.rate_hz.is_some()
+        || args.duration_s.is_some()
+        || args.mode.is_some()
+        || args.load_position_m.is_some()
+}
