@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use runtime::iceoryx2::prelude::ipc;
+use runtime::process::Argv;
 use runtime::scenario::Scenario;
 
 /// Runs one controller of a scenario as a process.
@@ -28,28 +29,19 @@ impl Args {
     /// The command line that starts a controller with these arguments (what follows the
     /// program or subcommand name), for the launcher.
     pub fn to_args(&self) -> Vec<String> {
-        let mut args = Vec::new();
-        if let Some(path) = &self.scenario {
-            args.extend(["--scenario".to_string(), path.display().to_string()]);
-        }
-        if let Some(instance) = &self.instance {
-            args.extend(["--instance".to_string(), instance.clone()]);
-        }
-        args.extend(["--index".to_string(), self.index.to_string()]);
-        if let Some(law) = &self.law {
-            args.extend(["--law".to_string(), law.clone()]);
-        }
-        args
+        Argv::new()
+            .option("scenario", self.scenario.as_ref().map(|p| p.display()))
+            .option("instance", self.instance.as_ref())
+            .value("index", self.index)
+            .option("law", self.law.as_ref())
+            .finish()
     }
 }
 
 /// Runs the controller; returns the process exit code.
 pub fn main_with(args: Args) -> anyhow::Result<i32> {
     let stop = runtime::signals::install_stop_flag();
-    let mut scenario = match &args.scenario {
-        Some(path) => Scenario::from_file(path)?,
-        None => Scenario::default_scenario(),
-    };
+    let mut scenario = Scenario::load(args.scenario.as_deref())?;
     if let Some(law) = &args.law {
         let n = scenario.controllers.len();
         let c = scenario.controllers.get_mut(args.index).ok_or_else(|| {
@@ -57,12 +49,9 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
         })?;
         c.law = law.clone();
     }
-    let instance = args
-        .instance
-        .clone()
-        .or_else(|| scenario.run.instance.clone())
-        .unwrap_or_else(|| "default".to_string());
-    runtime::names::validate_instance(&instance).map_err(|m| anyhow::anyhow!("--instance: {m}"))?;
+    let instance = scenario
+        .instance(args.instance.as_deref())
+        .map_err(anyhow::Error::msg)?;
     for warning in runtime::clock::apply_rt(
         &scenario.run.rt,
         runtime::clock::Role::Controller(args.index),

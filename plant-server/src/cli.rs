@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use runtime::iceoryx2::prelude::ipc;
+use runtime::process::Argv;
 use runtime::scenario::Scenario;
 
 use crate::server::{self, ServerOptions};
@@ -38,42 +39,27 @@ impl Args {
     /// program or subcommand name): the launcher builds an `Args` and spawns a child from
     /// it, so parent and child share one typed definition.
     pub fn to_args(&self) -> Vec<String> {
-        let mut args = Vec::new();
-        if let Some(path) = &self.scenario {
-            args.extend(["--scenario".to_string(), path.display().to_string()]);
-        }
-        if let Some(instance) = &self.instance {
-            args.extend(["--instance".to_string(), instance.clone()]);
-        }
-        if let Some(path) = &self.report_json {
-            args.extend(["--report-json".to_string(), path.display().to_string()]);
-        }
-        if self.json {
-            args.push("--json".to_string());
-        }
-        args.extend([
-            "--expect-recorders".to_string(),
-            self.expect_recorders.to_string(),
-            "--expect-monitors".to_string(),
-            self.expect_monitors.to_string(),
-        ]);
-        args
+        Argv::new()
+            .option("scenario", self.scenario.as_ref().map(|p| p.display()))
+            .option("instance", self.instance.as_ref())
+            .option(
+                "report-json",
+                self.report_json.as_ref().map(|p| p.display()),
+            )
+            .flag("json", self.json)
+            .value("expect-recorders", self.expect_recorders)
+            .value("expect-monitors", self.expect_monitors)
+            .finish()
     }
 }
 
 /// Runs the plant-server; returns the process exit code.
 pub fn main_with(args: Args) -> anyhow::Result<i32> {
     let stop = runtime::signals::install_stop_flag();
-    let scenario = match &args.scenario {
-        Some(path) => Scenario::from_file(path)?,
-        None => Scenario::default_scenario(),
-    };
-    let instance = args
-        .instance
-        .clone()
-        .or_else(|| scenario.run.instance.clone())
-        .unwrap_or_else(|| "default".to_string());
-    runtime::names::validate_instance(&instance).map_err(|m| anyhow::anyhow!("--instance: {m}"))?;
+    let scenario = Scenario::load(args.scenario.as_deref())?;
+    let instance = scenario
+        .instance(args.instance.as_deref())
+        .map_err(anyhow::Error::msg)?;
     for warning in runtime::clock::apply_rt(&scenario.run.rt, runtime::clock::Role::Plant) {
         eprintln!("plant-server: warning: {warning}");
     }

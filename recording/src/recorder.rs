@@ -52,16 +52,11 @@ impl RecordArgs {
     /// The command line that starts a recorder with these arguments (what follows
     /// `hil record`), for the launcher.
     pub fn to_args(&self) -> Vec<String> {
-        let mut args = vec![
-            "--instance".to_string(),
-            self.instance.clone(),
-            "--out".to_string(),
-            self.out.display().to_string(),
-        ];
-        if let Some(path) = &self.scenario {
-            args.extend(["--scenario".to_string(), path.display().to_string()]);
-        }
-        args
+        runtime::process::Argv::new()
+            .value("instance", &self.instance)
+            .value("out", self.out.display())
+            .option("scenario", self.scenario.as_ref().map(|p| p.display()))
+            .finish()
     }
 }
 
@@ -228,26 +223,39 @@ enum Received {
     Telemetry(Telemetry),
 }
 
+/// Checks that `seq` is the next message of `topic`: a gap counts its messages as lost and
+/// is written as a `sequence_gap` event at `(log time, publish time)`.
+fn check_sequence(
+    out: &mut Writer,
+    topic: &'static str,
+    next_seq: &mut u64,
+    count: &mut TopicCount,
+    seq: u64,
+    (log_time_ns, publish_time_ns): (u64, u64),
+) -> anyhow::Result<()> {
+    if seq != *next_seq {
+        let lost = seq.saturating_sub(*next_seq);
+        count.lost += lost;
+        let message = format!("{topic}: expected seq {next_seq}, got {seq} ({lost} lost)");
+        eprintln!("recorder: {message}");
+        let event = EventRecord {
+            seq,
+            kind: event_kind::SEQUENCE_GAP.to_string(),
+            message,
+        };
+        out.write(TOPIC_EVENTS, log_time_ns, publish_time_ns, &event)?;
+    }
+    *next_seq = seq + 1;
+    Ok(())
+}
+
 fn on_sample(out: &mut Writer, tracker: &mut Tracker, s: &Sample) -> anyhow::Result<()> {
     if tracker.period_ns.is_none() && s.seq > 0 {
         tracker.period_ns = Some(s.sim_time_ns / s.seq);
     }
-    if s.seq != tracker.next_sample_seq {
-        let lost = s.seq.saturating_sub(tracker.next_sample_seq);
-        tracker.samples.lost += lost;
-        let message = format!(
-            "{TOPIC_SAMPLE}: expected seq {}, got {} ({lost} lost)",
-            tracker.next_sample_seq, s.seq
-        );
-        eprintln!("recorder: {message}");
-        let event = EventRecord {
-            seq: s.seq,
-            kind: event_kind::SEQUENCE_GAP.to_string(),
-            message,
-        };
-        out.write(TOPIC_EVENTS, s.sim_time_ns, s.publish_ns, &event)?;
-    }
-    tracker.next_sample_seq = s.seq + 1;
+    let (next, count) = (&mut tracker.next_sample_seq, &mut tracker.samples);
+    let at = (s.sim_time_ns, s.publish_ns);
+    check_sequence(out, TOPIC_SAMPLE, next, count, s.seq, at)?;
     if s.status & wire::SAMPLE_END_OF_RUN != 0 {
         // Not a cycle: it only tells the controllers (and us) that the run is over.
         tracker.end_of_run_seq = Some(s.seq);
@@ -289,22 +297,9 @@ fn on_command(out: &mut Writer, tracker: &mut Tracker, c: &Command) -> anyhow::R
 }
 
 fn on_telemetry(out: &mut Writer, tracker: &mut Tracker, t: &Telemetry) -> anyhow::Result<()> {
-    if t.seq != tracker.next_telemetry_seq {
-        let lost = t.seq.saturating_sub(tracker.next_telemetry_seq);
-        tracker.telemetry.lost += lost;
-        let message = format!(
-            "{TOPIC_TELEMETRY}: expected seq {}, got {} ({lost} lost)",
-            tracker.next_telemetry_seq, t.seq
-        );
-        eprintln!("recorder: {message}");
-        let event = EventRecord {
-            seq: t.seq,
-            kind: event_kind::SEQUENCE_GAP.to_string(),
-            message,
-        };
-        out.write(TOPIC_EVENTS, t.sim_time_ns, t.sample_publish_ns, &event)?;
-    }
-    tracker.next_telemetry_seq = t.seq + 1;
+    let (next, count) = (&mut tracker.next_telemetry_seq, &mut tracker.telemetry);
+    let at = (t.sim_time_ns, t.sample_publish_ns);
+    check_sequence(out, TOPIC_TELEMETRY, next, count, t.seq, at)?;
     tracker.telemetry.recorded += 1;
     let (log_time, publish_time) = (t.sim_time_ns, t.sample_publish_ns);
     out.write(

@@ -11,6 +11,46 @@ pub const EXIT_ERROR: i32 = 1;
 /// Exit code: the plant ended the run with a fault (the report is still printed).
 pub const EXIT_FAULT: i32 = 3;
 
+/// Builds the command line of a child process from its typed arguments: each option once,
+/// in the form clap parses back (`--name value`, `--flag`).
+#[derive(Debug, Default)]
+pub struct Argv(Vec<String>);
+
+impl Argv {
+    /// An empty command line.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// `--name value`.
+    pub fn value(mut self, name: &str, value: impl std::fmt::Display) -> Self {
+        self.0.push(format!("--{name}"));
+        self.0.push(value.to_string());
+        self
+    }
+
+    /// `--name value` if `value` is set.
+    pub fn option(self, name: &str, value: Option<impl std::fmt::Display>) -> Self {
+        match value {
+            Some(value) => self.value(name, value),
+            None => self,
+        }
+    }
+
+    /// `--name` if `on`.
+    pub fn flag(mut self, name: &str, on: bool) -> Self {
+        if on {
+            self.0.push(format!("--{name}"));
+        }
+        self
+    }
+
+    /// The arguments.
+    pub fn finish(self) -> Vec<String> {
+        self.0
+    }
+}
+
 /// Makes the child started by `command` receive SIGTERM when the thread that started it
 /// exits (`PR_SET_PDEATHSIG`), so no child outlives a launcher or benchmark that is killed.
 pub fn die_with_parent(command: &mut std::process::Command) -> &mut std::process::Command {

@@ -309,6 +309,25 @@ impl Scenario {
             .expect("the built-in default scenario is valid (tested)")
     }
 
+    /// The scenario of a process: the file if one is given, else the built-in default.
+    pub fn load(path: Option<&Path>) -> Result<Self, ScenarioError> {
+        match path {
+            Some(path) => Self::from_file(path),
+            None => Ok(Self::default_scenario()),
+        }
+    }
+
+    /// The instance a process of this scenario joins: `flag` (its `--instance`) if given, else
+    /// `run.instance`, else `default`; checked with [`crate::names::validate_instance`].
+    pub fn instance(&self, flag: Option<&str>) -> Result<String, String> {
+        let instance = flag
+            .or(self.run.instance.as_deref())
+            .unwrap_or("default")
+            .to_string();
+        crate::names::validate_instance(&instance).map_err(|m| format!("--instance: {m}"))?;
+        Ok(instance)
+    }
+
     /// Reads and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
         let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {

@@ -39,6 +39,18 @@ pub fn hil(args: &[&str]) -> Output {
         .expect("start hil")
 }
 
+/// Runs `hil` with `args`, which must succeed; the panic message carries its stderr.
+pub fn hil_ok(args: &[&str]) -> Output {
+    let out = hil(args);
+    assert!(
+        out.status.success(),
+        "hil {args:?} failed ({}): {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// Runs `hil` with `args`, which must fail with an error, not a panic; returns its stderr.
 pub fn hil_fails(args: &[&str]) -> String {
     let out = hil(args);

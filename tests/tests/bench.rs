@@ -2,11 +2,11 @@
 //! real processes and report every round trip; bad flags are errors naming the flag. No
 //! timing is asserted (figures are printed, not tested).
 
-use tests::{hil, hil_fails, json};
+use tests::{hil_fails, hil_ok, json};
 
 #[test]
 fn scaling_bench_measures_every_round_trip_of_each_row_and_all_processes_cpu() {
-    let out = hil(&[
+    let out = hil_ok(&[
         "bench",
         "scaling",
         "--json",
@@ -19,11 +19,6 @@ fn scaling_bench_measures_every_round_trip_of_each_row_and_all_processes_cpu() {
         "--bytes",
         "128,524288",
     ]);
-    assert!(
-        out.status.success(),
-        "hil bench scaling failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let table = json(&out);
     let controllers = table["controllers"].as_array().expect("controllers rows");
     let n_controllers: Vec<u64> = controllers

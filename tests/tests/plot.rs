@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use recording::format::TOPIC_EVENTS;
-use tests::{hil, hil_fails, instance, leftover_files};
+use tests::{hil, hil_fails, hil_ok, instance, leftover_files};
 
 /// Every figure of a gantry6 run (two synchronized drives), with the colour of its first
 /// trace (`plot::TRACE_COLORS`: axis 1 / drive 1 blue, the sync error red).
@@ -114,7 +114,7 @@ fn run_with_plot_and_plot_of_its_recording_write_the_same_legible_figures() {
     // except wall-clock timestamps, so every figure but the two latency ones is identical.
     let inst = instance("plot-file");
     let file = std::env::temp_dir().join(format!("{inst}.mcap"));
-    let out = hil(&[
+    hil_ok(&[
         "run",
         "--duration-s",
         "0.3",
@@ -125,11 +125,6 @@ fn run_with_plot_and_plot_of_its_recording_write_the_same_legible_figures() {
         "--instance",
         &inst,
     ]);
-    assert!(
-        out.status.success(),
-        "hil run --record failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let plot_dir = temp_dir(&format!("{inst}-plot"));
     let out = hil(&[
         "plot",
@@ -234,7 +229,7 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
     );
     let inst = instance("plot-bad-dir");
     let valid = base.join("valid.mcap");
-    let out = hil(&[
+    hil_ok(&[
         "run",
         "--duration-s",
         "0.01",
@@ -243,11 +238,6 @@ fn plot_of_bad_input_is_an_error_naming_the_file_or_flag() {
         "--instance",
         &inst,
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let stderr = hil_fails(&[
         "plot",
         valid.to_str().unwrap(),

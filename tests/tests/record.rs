@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use recording::format::{TOPIC_COMMAND, TOPIC_LATENCY, TOPIC_SAMPLE, TOPIC_TELEMETRY};
-use tests::{hil, instance, json, leftover_files};
+use tests::{hil, hil_ok, instance, json, leftover_files};
 
 fn recording_path(inst: &str) -> PathBuf {
     std::env::temp_dir().join(format!("{inst}.mcap"))
@@ -42,12 +42,7 @@ fn record_run(tag: &str) -> PathBuf {
 
 /// One JSON object per message of `topic`, as `hil inspect --dump` prints them.
 fn dump(path: &Path, topic: &str) -> Vec<serde_json::Value> {
-    let out = hil(&["inspect", path.to_str().unwrap(), "--dump", topic]);
-    assert!(
-        out.status.success(),
-        "hil inspect --dump {topic} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = hil_ok(&["inspect", path.to_str().unwrap(), "--dump", topic]);
     String::from_utf8_lossy(&out.stdout)
         .lines()
         .map(|line| serde_json::from_str(line).expect("one JSON object per line"))

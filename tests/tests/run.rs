@@ -3,7 +3,9 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use tests::{alive, children_of, cmdline, hil, hil_bin, hil_fails, instance, json, leftover_files};
+use tests::{
+    alive, children_of, cmdline, hil_bin, hil_fails, hil_ok, instance, json, leftover_files,
+};
 
 fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
     let mut cur = v;
@@ -18,12 +20,7 @@ fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
 fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
     let run = |tag: &str| {
         let inst = instance(tag);
-        let out = hil(&["run", "--json", "--duration-s", "1.9", "--instance", &inst]);
-        assert!(
-            out.status.success(),
-            "hil run failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let out = hil_ok(&["run", "--json", "--duration-s", "1.9", "--instance", &inst]);
         assert!(
             leftover_files(&inst).is_empty(),
             "shared memory left behind: {:?}",
@@ -66,7 +63,7 @@ fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
 #[test]
 fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
     let inst = instance("rt");
-    let out = hil(&[
+    let out = hil_ok(&[
         "run",
         "--json",
         "--mode",
@@ -78,11 +75,6 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
         "--instance",
         &inst,
     ]);
-    assert!(
-        out.status.success(),
-        "hil run failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let r = json(&out);
     assert_eq!(r["mode"], "realtime");
     assert_eq!(r["cycles"], 1000);
@@ -312,7 +304,7 @@ drives = [2]
     )
     .unwrap();
     let inst = instance("two");
-    let out = hil(&[
+    let out = hil_ok(&[
         "run",
         "--json",
         "--scenario",
@@ -320,11 +312,6 @@ drives = [2]
         "--instance",
         &inst,
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let r = json(&out);
     assert_eq!(r["laws"], serde_json::json!(["gslqr", "pid"]));
     assert_eq!(r["axes"], serde_json::json!(["x1_m", "x2_m", "y_m"]));
