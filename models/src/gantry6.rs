@@ -23,8 +23,8 @@ use nalgebra::{Matrix2, SMatrix, SVector, Vector2};
 use serde::{Deserialize, Serialize};
 
 use crate::params::{self, Checker, ParamSet, ParamsError};
-use crate::rk4::rk4_substeps;
-use crate::{ContinuousModel, DriveVoltages, ModelError, Plant, PlantInfo};
+use crate::simulated::{check_substeps, padded, PlantModel, Simulated};
+use crate::{ContinuousModel, DriveVoltages, ModelError, PlantInfo, MAX_DRIVES, MAX_ENCODERS};
 
 /// Number of states of the seed-000 model.
 pub const N_STATES: usize = 6;
@@ -281,8 +281,13 @@ impl LoadTrajectory {
     }
 }
 
-/// Fails unless `value_m` lies strictly inside `(0, beam_length_m)`.
-fn check_load_position(option: &str, value_m: f64, beam_length_m: f64) -> Result<(), ModelError> {
+/// Fails unless `value_m` lies strictly inside `(0, beam_length_m)`; hgantry12 checks its
+/// load position with it too.
+pub(crate) fn check_load_position(
+    option: &str,
+    value_m: f64,
+    beam_length_m: f64,
+) -> Result<(), ModelError> {
     if value_m.is_finite() && value_m > 0.0 && value_m < beam_length_m {
         Ok(())
     } else {
@@ -298,7 +303,7 @@ fn check_load_position(option: &str, value_m: f64, beam_length_m: f64) -> Result
 pub struct Gantry6Options {
     /// Centroid distance from Y1 \[m\], in `(0, L)`; used when `load_trajectory` is `None`.
     pub l1_m: f64,
-    /// RK4 substeps per [`Plant::advance`] call, at least 1.
+    /// RK4 substeps per [`Plant::advance`](crate::Plant::advance) call, at least 1.
     pub substeps: u32,
     /// Moving load; overrides `l1_m` when set.
     pub load_trajectory: Option<LoadTrajectory>,
@@ -325,14 +330,16 @@ const STATE_NAMES: &[&str] = &[
 ];
 const ENCODER_NAMES: &[&str] = &["y1_m", "y2_m"];
 
-/// The seed-000 gantry as a [`Plant`]: drive 0 is Y1 (`uq_v[0] = u1`), drive 1 is Y2.
+/// The seed-000 gantry as a [`Plant`](crate::Plant): drive 0 is Y1 (`uq_v[0] = u1`), drive 1
+/// is Y2.
+pub type Gantry6 = Simulated<Gantry6Physics, N_STATES>;
+
+/// The physics of [`Gantry6`]: `x' = A(l1(t)) x + B u` with the parameters and options the
+/// plant was built with.
 #[derive(Debug, Clone)]
-pub struct Gantry6 {
+pub struct Gantry6Physics {
     params: Gantry6Params,
     options: Gantry6Options,
-    info: PlantInfo,
-    state: SVector<f64, N_STATES>,
-    time_s: f64,
     /// `A` at the fixed `l1`, used when the load does not move.
     a_fixed: SMatrix<f64, 6, 6>,
     b: SMatrix<f64, 6, 2>,
@@ -342,12 +349,7 @@ impl Gantry6 {
     /// Builds the plant at rest at the origin; validates the parameters and options.
     pub fn new(params: Gantry6Params, options: Gantry6Options) -> Result<Self, ModelError> {
         params.validate("Gantry6Params")?;
-        if options.substeps == 0 {
-            return Err(ModelError::InvalidOption {
-                option: "substeps".to_string(),
-                reason: "must be >= 1 (got 0)".to_string(),
-            });
-        }
+        check_substeps(options.substeps)?;
         match options.load_trajectory {
             Some(trajectory) => trajectory.validate(params.beam_length_m)?,
             None => check_load_position("l1_m", options.l1_m, params.beam_length_m)?,
@@ -356,40 +358,36 @@ impl Gantry6 {
             .load_trajectory
             .map_or(options.l1_m, |trajectory| trajectory.position_m(0.0));
         let (a_fixed, b) = linear_matrices(&params, l1_start_m);
-        Ok(Self {
+        let physics = Gantry6Physics {
             params,
             options,
-            info: PlantInfo {
-                model: "gantry6",
-                n_states: N_STATES,
-                n_drives: 2,
-                n_encoders: 2,
-                state_names: STATE_NAMES,
-                encoder_names: ENCODER_NAMES,
-                sync_pair: Some((0, 1)),
-            },
-            state: SVector::zeros(),
-            time_s: 0.0,
             a_fixed,
             b,
-        })
+        };
+        Ok(Self::from_model(
+            physics,
+            options.substeps,
+            SVector::zeros(),
+        ))
     }
 
     /// The parameters the plant was built with.
     pub fn params(&self) -> &Gantry6Params {
-        &self.params
+        &self.model().params
     }
 
     /// Centroid distance from Y1 at time `t_s` \[m\].
     pub fn load_position_m(&self, t_s: f64) -> f64 {
+        self.model().load_position_m(t_s)
+    }
+}
+
+impl Gantry6Physics {
+    /// Centroid distance from Y1 at time `t_s` \[m\].
+    fn load_position_m(&self, t_s: f64) -> f64 {
         self.options
             .load_trajectory
             .map_or(self.options.l1_m, |trajectory| trajectory.position_m(t_s))
-    }
-
-    /// The state as a fixed-size vector `(y1, y2, y1', y2', i1, i2)`.
-    pub fn state_vector(&self) -> &SVector<f64, N_STATES> {
-        &self.state
     }
 
     /// `x' = A(l1(t)) x + B u` at time `t_s` (seed 000, eq. (11)).
@@ -410,7 +408,7 @@ impl Gantry6 {
     }
 }
 
-impl ContinuousModel<N_STATES> for Gantry6 {
+impl ContinuousModel<N_STATES> for Gantry6Physics {
     fn derivative(
         &self,
         t_s: f64,
@@ -459,69 +457,27 @@ impl ContinuousModel<N_STATES> for Gantry6 {
     }
 }
 
-/// A voltage that is NaN or infinite is applied as 0 V: an amplifier cannot output it,
-/// and one bad frame must not poison the simulated state for the rest of the run.
-pub(crate) fn sanitize_voltage(value_v: f64) -> f64 {
-    if value_v.is_finite() {
-        value_v
-    } else {
-        0.0
-    }
-}
+impl PlantModel<N_STATES> for Gantry6Physics {
+    const INFO: PlantInfo = PlantInfo {
+        model: "gantry6",
+        n_states: N_STATES,
+        n_drives: 2,
+        n_encoders: 2,
+        state_names: STATE_NAMES,
+        encoder_names: ENCODER_NAMES,
+        sync_pair: Some((0, 1)),
+    };
 
-impl Plant for Gantry6 {
-    fn info(&self) -> &PlantInfo {
-        &self.info
-    }
-
-    fn state(&self) -> &[f64] {
-        self.state.as_slice()
+    fn encoder_positions_m(&self, state: &SVector<f64, N_STATES>) -> [f64; MAX_ENCODERS] {
+        padded(&[state[0], state[1]])
     }
 
-    /// Ignores a slice of the wrong length (the state is left unchanged).
-    fn set_state(&mut self, state: &[f64]) {
-        if state.len() == N_STATES {
-            self.state.copy_from_slice(state);
-        }
-    }
-
-    /// Does nothing when `dt_s` is not finite and positive.
-    fn advance(&mut self, voltages: &DriveVoltages, dt_s: f64) {
-        if !(dt_s.is_finite() && dt_s > 0.0) {
-            return;
-        }
-        let u_v = Vector2::new(
-            sanitize_voltage(voltages.uq_v[0]),
-            sanitize_voltage(voltages.uq_v[1]),
-        );
-        let start_s = self.time_s;
-        self.state = rk4_substeps(
-            &self.state,
-            start_s,
-            dt_s,
-            self.options.substeps,
-            |t_s, x| self.derivative_u(t_s, x, &u_v),
-        );
-        self.time_s += dt_s;
-    }
-
-    fn encoder_positions_m(&self, out: &mut [f64]) {
-        for (slot, value) in out.iter_mut().zip([self.state[0], self.state[1]]) {
-            *slot = value;
-        }
-    }
-
-    fn motor_currents_a(&self, out_d: &mut [f64], out_q: &mut [f64]) {
-        for slot in out_d.iter_mut().take(2) {
-            *slot = 0.0;
-        }
-        for (slot, value) in out_q.iter_mut().zip([self.state[4], self.state[5]]) {
-            *slot = value;
-        }
-    }
-
-    fn time_s(&self) -> f64 {
-        self.time_s
+    /// The DC-model coils carry only the q current.
+    fn motor_currents_a(
+        &self,
+        state: &SVector<f64, N_STATES>,
+    ) -> ([f64; MAX_DRIVES], [f64; MAX_DRIVES]) {
+        ([0.0; MAX_DRIVES], padded(&[state[4], state[5]]))
     }
 }
 
@@ -529,6 +485,7 @@ impl Plant for Gantry6 {
 mod tests {
     use super::*;
     use crate::params::parse_toml_str;
+    use crate::Plant;
 
     fn voltages(u1_v: f64, u2_v: f64) -> DriveVoltages {
         let mut voltages = DriveVoltages::default();
@@ -807,18 +764,6 @@ mod tests {
             encoders[0],
             encoders[1]
         );
-    }
-
-    #[test]
-    fn bad_inputs_do_not_corrupt_the_state() {
-        let mut plant = Gantry6::new(Gantry6Params::table1(), Gantry6Options::default()).unwrap();
-        plant.advance(&voltages(f64::NAN, f64::INFINITY), 1e-4);
-        assert!(plant.state().iter().all(|x| *x == 0.0));
-        plant.advance(&voltages(1.0, 1.0), f64::NAN);
-        plant.advance(&voltages(1.0, 1.0), -1.0);
-        assert_eq!(plant.time_s(), 1e-4);
-        plant.set_state(&[1.0; 3]);
-        assert!(plant.state().iter().all(|x| *x == 0.0));
     }
 
     #[test]

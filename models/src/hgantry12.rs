@@ -30,10 +30,10 @@ use std::path::Path;
 use nalgebra::{Matrix3, SVector, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::gantry6::sanitize_voltage;
+use crate::gantry6::check_load_position;
 use crate::params::{self, Checker, ParamSet, ParamsError};
-use crate::rk4::rk4_substeps;
-use crate::{ContinuousModel, DriveVoltages, ModelError, Plant, PlantInfo};
+use crate::simulated::{check_substeps, padded, PlantModel, Simulated};
+use crate::{ContinuousModel, DriveVoltages, ModelError, PlantInfo, MAX_DRIVES, MAX_ENCODERS};
 
 /// Number of states.
 pub const N_STATES: usize = 12;
@@ -330,7 +330,7 @@ pub fn thrust_n(
 /// Run options of [`Hgantry12`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hgantry12Options {
-    /// RK4 substeps per [`Plant::advance`] call, at least 1.
+    /// RK4 substeps per [`Plant::advance`](crate::Plant::advance) call, at least 1.
     pub substeps: u32,
     /// Initial load (head) position as the distance from rail 1 along the beam \[m\], in
     /// `(0, L)`, so `Y = load_position_m - L/2`; `None` centres the head.
@@ -362,14 +362,14 @@ const STATE_NAMES: &[&str] = &[
 ];
 const ENCODER_NAMES: &[&str] = &["x1_m", "x2_m", "y_m"];
 
-/// The H-gantry as a [`Plant`].
+/// The H-gantry as a [`Plant`](crate::Plant).
+pub type Hgantry12 = Simulated<Hgantry12Physics, N_STATES>;
+
+/// The physics of [`Hgantry12`]: the Lagrangian mechanics and the dq motor equations with
+/// the parameters the plant was built with.
 #[derive(Debug, Clone)]
-pub struct Hgantry12 {
+pub struct Hgantry12Physics {
     params: Hgantry12Params,
-    substeps: u32,
-    info: PlantInfo,
-    state: SVector<f64, N_STATES>,
-    time_s: f64,
     /// `pi / tau` per motor [rad/m], precomputed.
     electrical_rad_per_m: [f64; 3],
 }
@@ -378,27 +378,13 @@ impl Hgantry12 {
     /// Builds the plant at rest, head at the requested position; validates everything.
     pub fn new(params: Hgantry12Params, options: Hgantry12Options) -> Result<Self, ModelError> {
         params.validate("Hgantry12Params")?;
-        if options.substeps == 0 {
-            return Err(ModelError::InvalidOption {
-                option: "substeps".to_string(),
-                reason: "must be >= 1 (got 0)".to_string(),
-            });
-        }
+        check_substeps(options.substeps)?;
         let length_m = params.beam_length_m;
         let y_m = match options.load_position_m {
             None => 0.0,
-            Some(position_m)
-                if position_m.is_finite() && position_m > 0.0 && position_m < length_m =>
-            {
-                position_m - 0.5 * length_m
-            }
             Some(position_m) => {
-                return Err(ModelError::InvalidOption {
-                    option: "load_position_m".to_string(),
-                    reason: format!(
-                        "must lie in (0, {length_m}) m, inside the beam (got {position_m})"
-                    ),
-                })
+                check_load_position("load_position_m", position_m, length_m)?;
+                position_m - 0.5 * length_m
             }
         };
         let mut state = SVector::zeros();
@@ -408,34 +394,20 @@ impl Hgantry12 {
             PI / params.pole_pitch_m[1],
             PI / params.pole_pitch_m[2],
         ];
-        Ok(Self {
+        let physics = Hgantry12Physics {
             params,
-            substeps: options.substeps,
-            info: PlantInfo {
-                model: "hgantry12",
-                n_states: N_STATES,
-                n_drives: N_DRIVES,
-                n_encoders: 3,
-                state_names: STATE_NAMES,
-                encoder_names: ENCODER_NAMES,
-                sync_pair: Some((0, 1)),
-            },
-            state,
-            time_s: 0.0,
             electrical_rad_per_m,
-        })
+        };
+        Ok(Self::from_model(physics, options.substeps, state))
     }
 
     /// The parameters the plant was built with.
     pub fn params(&self) -> &Hgantry12Params {
-        &self.params
+        &self.model().params
     }
+}
 
-    /// The state as a fixed-size vector (order in the module documentation).
-    pub fn state_vector(&self) -> &SVector<f64, N_STATES> {
-        &self.state
-    }
-
+impl Hgantry12Physics {
     /// Derivative with inputs `[ud1, uq1, ud2, uq2, ud3, uq3]` (seed 002, eq. (34)).
     fn derivative_u(&self, x: &SVector<f64, N_STATES>, u_v: &[f64; 6]) -> SVector<f64, N_STATES> {
         let p = &self.params;
@@ -520,7 +492,7 @@ fn input_vector(voltages: &DriveVoltages) -> [f64; 6] {
     u_v
 }
 
-impl ContinuousModel<N_STATES> for Hgantry12 {
+impl ContinuousModel<N_STATES> for Hgantry12Physics {
     fn derivative(
         &self,
         _t_s: f64,
@@ -550,66 +522,38 @@ impl ContinuousModel<N_STATES> for Hgantry12 {
     }
 }
 
-impl Plant for Hgantry12 {
-    fn info(&self) -> &PlantInfo {
-        &self.info
+impl PlantModel<N_STATES> for Hgantry12Physics {
+    const INFO: PlantInfo = PlantInfo {
+        model: "hgantry12",
+        n_states: N_STATES,
+        n_drives: N_DRIVES,
+        n_encoders: 3,
+        state_names: STATE_NAMES,
+        encoder_names: ENCODER_NAMES,
+        sync_pair: Some((0, 1)),
+    };
+
+    /// `X1 = X + (L/2) sin Theta`, `X2 = X - (L/2) sin Theta` and `Y`.
+    fn encoder_positions_m(&self, state: &SVector<f64, N_STATES>) -> [f64; MAX_ENCODERS] {
+        let half_span_m = 0.5 * self.params.beam_length_m * state[1].sin();
+        padded(&[state[0] + half_span_m, state[0] - half_span_m, state[2]])
     }
 
-    fn state(&self) -> &[f64] {
-        self.state.as_slice()
-    }
-
-    /// Ignores a slice of the wrong length (the state is left unchanged).
-    fn set_state(&mut self, state: &[f64]) {
-        if state.len() == N_STATES {
-            self.state.copy_from_slice(state);
-        }
-    }
-
-    /// Does nothing when `dt_s` is not finite and positive; non-finite voltages act as 0 V.
-    fn advance(&mut self, voltages: &DriveVoltages, dt_s: f64) {
-        if !(dt_s.is_finite() && dt_s > 0.0) {
-            return;
-        }
-        let mut u_v = input_vector(voltages);
-        for value_v in u_v.iter_mut() {
-            *value_v = sanitize_voltage(*value_v);
-        }
-        self.state = rk4_substeps(&self.state, self.time_s, dt_s, self.substeps, |_t_s, x| {
-            self.derivative_u(x, &u_v)
-        });
-        self.time_s += dt_s;
-    }
-
-    fn encoder_positions_m(&self, out: &mut [f64]) {
-        let half_span_m = 0.5 * self.params.beam_length_m * self.state[1].sin();
-        let positions_m = [
-            self.state[0] + half_span_m,
-            self.state[0] - half_span_m,
-            self.state[2],
-        ];
-        for (slot, value) in out.iter_mut().zip(positions_m) {
-            *slot = value;
-        }
-    }
-
-    fn motor_currents_a(&self, out_d: &mut [f64], out_q: &mut [f64]) {
-        for (drive_idx, slot) in out_d.iter_mut().take(N_DRIVES).enumerate() {
-            *slot = self.state[6 + 2 * drive_idx];
-        }
-        for (drive_idx, slot) in out_q.iter_mut().take(N_DRIVES).enumerate() {
-            *slot = self.state[7 + 2 * drive_idx];
-        }
-    }
-
-    fn time_s(&self) -> f64 {
-        self.time_s
+    fn motor_currents_a(
+        &self,
+        state: &SVector<f64, N_STATES>,
+    ) -> ([f64; MAX_DRIVES], [f64; MAX_DRIVES]) {
+        (
+            padded(&[state[6], state[8], state[10]]),
+            padded(&[state[7], state[9], state[11]]),
+        )
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Plant;
 
     fn params() -> Hgantry12Params {
         Hgantry12Params::table1()

@@ -10,6 +10,7 @@ pub mod gantry6;
 pub mod hgantry12;
 pub mod params;
 pub mod rk4;
+pub mod simulated;
 pub mod stage3;
 
 use nalgebra::{SMatrix, SVector};
@@ -55,7 +56,8 @@ pub struct PlantInfo {
 /// A continuous-time plant model advanced by a fixed-step integrator.
 ///
 /// Implementations keep their state in nalgebra fixed-size types and must not allocate in
-/// [`Plant::advance`]; the plant-server calls it every cycle.
+/// [`Plant::advance`]; the plant-server calls it every cycle. Every model here is one
+/// implementation, [`simulated::Simulated`], over the model's [`ContinuousModel`] physics.
 pub trait Plant: Send {
     /// Channel counts and names.
     fn info(&self) -> &PlantInfo;
@@ -164,10 +166,7 @@ impl Default for BuildOptions {
 pub fn build(model: &str, opts: &BuildOptions) -> Result<Box<dyn Plant>, ModelError> {
     match model {
         "gantry6" => {
-            let params = match &opts.params_file {
-                Some(path) => gantry6::Gantry6Params::from_toml_file(path)?,
-                None => gantry6::Gantry6Params::table1(),
-            };
+            let params: gantry6::Gantry6Params = params_or_seed(opts.params_file.as_deref())?;
             let options = gantry6::Gantry6Options {
                 l1_m: opts.load_position_m.unwrap_or(0.5 * params.beam_length_m),
                 substeps: opts.substeps,
@@ -177,10 +176,7 @@ pub fn build(model: &str, opts: &BuildOptions) -> Result<Box<dyn Plant>, ModelEr
         }
         "hgantry12" => {
             reject_option(model, "load_trajectory", opts.load_trajectory.is_some())?;
-            let params = match &opts.params_file {
-                Some(path) => hgantry12::Hgantry12Params::from_toml_file(path)?,
-                None => hgantry12::Hgantry12Params::table1(),
-            };
+            let params: hgantry12::Hgantry12Params = params_or_seed(opts.params_file.as_deref())?;
             let options = hgantry12::Hgantry12Options {
                 substeps: opts.substeps,
                 load_position_m: opts.load_position_m,
@@ -190,10 +186,7 @@ pub fn build(model: &str, opts: &BuildOptions) -> Result<Box<dyn Plant>, ModelEr
         "stage3" => {
             reject_option(model, "load_position_m", opts.load_position_m.is_some())?;
             reject_option(model, "load_trajectory", opts.load_trajectory.is_some())?;
-            let params = match &opts.params_file {
-                Some(path) => stage3::Stage3Params::from_toml_file(path)?,
-                None => stage3::Stage3Params::table1(),
-            };
+            let params: stage3::Stage3Params = params_or_seed(opts.params_file.as_deref())?;
             let options = stage3::Stage3Options {
                 substeps: opts.substeps,
             };
@@ -204,6 +197,13 @@ pub fn build(model: &str, opts: &BuildOptions) -> Result<Box<dyn Plant>, ModelEr
             valid: MODEL_NAMES.join(", "),
         }),
     }
+}
+
+/// The parameter file's values, or the seed's (each set's `Default`) without a file.
+fn params_or_seed<P: params::ParamSet + Default>(
+    file: Option<&std::path::Path>,
+) -> Result<P, params::ParamsError> {
+    file.map_or_else(|| Ok(P::default()), params::load_toml_file)
 }
 
 /// An option set for a model that has no use for it is an error, not silently ignored.

@@ -1,8 +1,10 @@
 //! Fixed-step classical Runge-Kutta (RK4) integration on nalgebra fixed-size vectors.
 //!
 //! The derivative is any closure `f(t, x) -> dx/dt`; the state lives on the stack
-//! (`SVector<f64, N>`), so a step never allocates. Models call [`rk4_substeps`] from
-//! [`crate::Plant::advance`] with the inputs held constant over the interval (zero-order hold).
+//! (`SVector<f64, N>`), so a step never allocates. Every plant's [`crate::Plant::advance`]
+//! ([`crate::simulated::Simulated`]) calls [`rk4_substeps_with_inputs`], with the inputs held
+//! constant over each substep (zero-order hold; they change between substeps only for a
+//! model with a transport delay).
 //!
 //! ```
 //! use models::rk4::rk4_substeps;
@@ -46,13 +48,33 @@ pub fn rk4_substeps<const N: usize, F>(
 where
     F: FnMut(f64, &SVector<f64, N>) -> SVector<f64, N>,
 {
+    rk4_substeps_with_inputs(x, t_s, interval_s, n_substeps, |_| (), |t, x, _| f(t, x))
+}
+
+/// [`rk4_substeps`] with inputs that may change from one substep to the next (a transport
+/// delay): `inputs(step_start_s)` gives the inputs held over the substep starting at
+/// `step_start_s`, and `f(t, x, inputs)` the derivative.
+#[inline]
+pub fn rk4_substeps_with_inputs<const N: usize, U, I, F>(
+    x: &SVector<f64, N>,
+    t_s: f64,
+    interval_s: f64,
+    n_substeps: u32,
+    mut inputs: I,
+    mut f: F,
+) -> SVector<f64, N>
+where
+    I: FnMut(f64) -> U,
+    F: FnMut(f64, &SVector<f64, N>, &U) -> SVector<f64, N>,
+{
     let n_substeps = n_substeps.max(1);
     let step_s = interval_s / f64::from(n_substeps);
     let mut state = *x;
     for step_idx in 0..n_substeps {
         // Stage times from the step index, not by accumulation, so long runs do not drift.
         let step_start_s = t_s + step_s * f64::from(step_idx);
-        state = rk4_step(&state, step_start_s, step_s, &mut f);
+        let held = inputs(step_start_s);
+        state = rk4_step(&state, step_start_s, step_s, &mut |t, x| f(t, x, &held));
     }
     state
 }
@@ -97,6 +119,26 @@ mod tests {
             SVector::<f64, 1>::new(t)
         });
         assert!((x[0] - 5.5).abs() < 1e-12, "got {}", x[0]);
+    }
+
+    #[test]
+    fn inputs_are_sampled_once_per_substep_at_its_start() {
+        // dx/dt = u with u held per substep at u = step start time: over [0, 1] in 4
+        // substeps, x = 0.25 * (0 + 0.25 + 0.5 + 0.75) = 0.375.
+        let mut sample_times_s = Vec::new();
+        let x = rk4_substeps_with_inputs(
+            &SVector::<f64, 1>::zeros(),
+            0.0,
+            1.0,
+            4,
+            |step_start_s| {
+                sample_times_s.push(step_start_s);
+                step_start_s
+            },
+            |_t, _x, u| SVector::<f64, 1>::new(*u),
+        );
+        assert_eq!(sample_times_s, [0.0, 0.25, 0.5, 0.75]);
+        assert!((x[0] - 0.375).abs() < 1e-15, "got {}", x[0]);
     }
 
     #[test]

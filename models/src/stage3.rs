@@ -27,10 +27,9 @@ use std::path::Path;
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::gantry6::sanitize_voltage;
 use crate::params::{self, Checker, ParamSet, ParamsError};
-use crate::rk4::rk4_step;
-use crate::{ContinuousModel, DriveVoltages, ModelError, Plant, PlantInfo};
+use crate::simulated::{check_substeps, padded, PlantModel, Simulated};
+use crate::{ContinuousModel, DriveVoltages, ModelError, PlantInfo, MAX_DRIVES, MAX_ENCODERS};
 
 /// Number of states.
 pub const N_STATES: usize = 9;
@@ -314,7 +313,7 @@ impl DelayLine {
 /// Run options of [`Stage3`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stage3Options {
-    /// RK4 substeps per [`Plant::advance`] call, at least 1.
+    /// RK4 substeps per [`Plant::advance`](crate::Plant::advance) call, at least 1.
     pub substeps: u32,
 }
 
@@ -337,16 +336,16 @@ const STATE_NAMES: &[&str] = &[
 ];
 const ENCODER_NAMES: &[&str] = &["z_m", "theta_x_rad", "theta_y_rad"];
 
-/// The 3-DoF stage as a [`Plant`]. Drive `i` takes its force command in `uq_v[i]`;
-/// the encoders report the target point's `z` \[m\], `theta_x` and `theta_y` \[rad\];
-/// `motor_currents_a` reports the lagged commands `c_i` as q currents.
+/// The 3-DoF stage as a [`Plant`](crate::Plant). Drive `i` takes its force command in
+/// `uq_v[i]`; the encoders report the target point's `z` \[m\], `theta_x` and `theta_y`
+/// \[rad\]; `motor_currents_a` reports the lagged commands `c_i` as q currents.
+pub type Stage3 = Simulated<Stage3Physics, N_STATES>;
+
+/// The physics of [`Stage3`]: the rigid body, the motor lags and force constants with the
+/// parameters the plant was built with, and the delay line of the commands applied so far.
 #[derive(Debug, Clone)]
-pub struct Stage3 {
+pub struct Stage3Physics {
     params: Stage3Params,
-    substeps: u32,
-    info: PlantInfo,
-    state: SVector<f64, N_STATES>,
-    time_s: f64,
     gains: Matrix3<f64>,
     history: DelayLine,
 }
@@ -355,42 +354,27 @@ impl Stage3 {
     /// Builds the stage at rest; validates the parameters and options.
     pub fn new(params: Stage3Params, options: Stage3Options) -> Result<Self, ModelError> {
         params.validate("Stage3Params")?;
-        if options.substeps == 0 {
-            return Err(ModelError::InvalidOption {
-                option: "substeps".to_string(),
-                reason: "must be >= 1 (got 0)".to_string(),
-            });
-        }
+        check_substeps(options.substeps)?;
         let gains = rigid_body_gains(&params);
-        Ok(Self {
+        let physics = Stage3Physics {
             params,
-            substeps: options.substeps,
-            info: PlantInfo {
-                model: "stage3",
-                n_states: N_STATES,
-                n_drives: N_DRIVES,
-                n_encoders: 3,
-                state_names: STATE_NAMES,
-                encoder_names: ENCODER_NAMES,
-                sync_pair: None,
-            },
-            state: SVector::zeros(),
-            time_s: 0.0,
             gains,
             history: DelayLine::new(),
-        })
+        };
+        Ok(Self::from_model(
+            physics,
+            options.substeps,
+            SVector::zeros(),
+        ))
     }
 
     /// The parameters the plant was built with.
     pub fn params(&self) -> &Stage3Params {
-        &self.params
+        &self.model().params
     }
+}
 
-    /// The state as a fixed-size vector (order in the module documentation).
-    pub fn state_vector(&self) -> &SVector<f64, N_STATES> {
-        &self.state
-    }
-
+impl Stage3Physics {
     /// Derivative with the delayed commands `delayed` reaching the motors now.
     fn derivative_u(
         &self,
@@ -420,7 +404,7 @@ impl Stage3 {
     }
 }
 
-impl ContinuousModel<N_STATES> for Stage3 {
+impl ContinuousModel<N_STATES> for Stage3Physics {
     /// `voltages.uq_v` are taken as the already-delayed commands.
     fn derivative(
         &self,
@@ -477,81 +461,56 @@ impl ContinuousModel<N_STATES> for Stage3 {
     }
 }
 
-impl Plant for Stage3 {
-    fn info(&self) -> &PlantInfo {
-        &self.info
+impl PlantModel<N_STATES> for Stage3Physics {
+    const INFO: PlantInfo = PlantInfo {
+        model: "stage3",
+        n_states: N_STATES,
+        n_drives: N_DRIVES,
+        n_encoders: 3,
+        state_names: STATE_NAMES,
+        encoder_names: ENCODER_NAMES,
+        sync_pair: None,
+    };
+
+    fn encoder_positions_m(&self, state: &SVector<f64, N_STATES>) -> [f64; MAX_ENCODERS] {
+        padded(&[state[0], state[1], state[2]])
     }
 
-    fn state(&self) -> &[f64] {
-        self.state.as_slice()
+    /// The lagged commands `c_i` as q currents.
+    fn motor_currents_a(
+        &self,
+        state: &SVector<f64, N_STATES>,
+    ) -> ([f64; MAX_DRIVES], [f64; MAX_DRIVES]) {
+        ([0.0; MAX_DRIVES], padded(&[state[6], state[7], state[8]]))
     }
 
-    /// Ignores a slice of the wrong length (the state is left unchanged).
-    fn set_state(&mut self, state: &[f64]) {
-        if state.len() == N_STATES {
-            self.state.copy_from_slice(state);
-        }
+    /// Remembers the commands with the time they were applied, for the delay line.
+    fn record_command(&mut self, commanded: &DriveVoltages, start_s: f64) {
+        let [c1, c2, c3, ..] = commanded.uq_v;
+        self.history.push(start_s, [c1, c2, c3]);
     }
 
-    /// Does nothing when `dt_s` is not finite and positive; non-finite commands act as 0.
-    fn advance(&mut self, voltages: &DriveVoltages, dt_s: f64) {
-        if !(dt_s.is_finite() && dt_s > 0.0) {
-            return;
+    /// seed 003, eq. (10): a true delay, sampled at the substep start; each motor gets the
+    /// command applied `beta_i` before it.
+    fn inputs_during_substep(
+        &self,
+        _commanded: &DriveVoltages,
+        step_start_s: f64,
+    ) -> DriveVoltages {
+        let mut delayed = DriveVoltages::default();
+        for (motor_idx, slot) in delayed.uq_v.iter_mut().take(N_DRIVES).enumerate() {
+            *slot = self
+                .history
+                .command_at(motor_idx, step_start_s - self.params.delay_s[motor_idx]);
         }
-        let command = [
-            sanitize_voltage(voltages.uq_v[0]),
-            sanitize_voltage(voltages.uq_v[1]),
-            sanitize_voltage(voltages.uq_v[2]),
-        ];
-        self.history.push(self.time_s, command);
-        let step_s = dt_s / f64::from(self.substeps);
-        let mut state = self.state;
-        for step_idx in 0..self.substeps {
-            let step_start_s = self.time_s + step_s * f64::from(step_idx);
-            // seed 003, eq. (10): a true delay, sampled at the substep start.
-            let mut delayed = [0.0; 3];
-            for (motor_idx, slot) in delayed.iter_mut().enumerate() {
-                *slot = self
-                    .history
-                    .command_at(motor_idx, step_start_s - self.params.delay_s[motor_idx]);
-            }
-            state = rk4_step(&state, step_start_s, step_s, &mut |_t_s, x| {
-                self.derivative_u(x, &delayed)
-            });
-        }
-        self.state = state;
-        self.time_s += dt_s;
-    }
-
-    fn encoder_positions_m(&self, out: &mut [f64]) {
-        for (slot, value) in out
-            .iter_mut()
-            .zip([self.state[0], self.state[1], self.state[2]])
-        {
-            *slot = value;
-        }
-    }
-
-    fn motor_currents_a(&self, out_d: &mut [f64], out_q: &mut [f64]) {
-        for slot in out_d.iter_mut().take(N_DRIVES) {
-            *slot = 0.0;
-        }
-        for (slot, value) in out_q
-            .iter_mut()
-            .zip([self.state[6], self.state[7], self.state[8]])
-        {
-            *slot = value;
-        }
-    }
-
-    fn time_s(&self) -> f64 {
-        self.time_s
+        delayed
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Plant;
 
     fn commands(c1: f64, c2: f64, c3: f64) -> DriveVoltages {
         let mut voltages = DriveVoltages::default();
