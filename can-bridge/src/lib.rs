@@ -7,9 +7,10 @@
 //! table and scaling are documented in `docs/can.md`; `drive.eds` describes the drive's
 //! object dictionary.
 //!
-//! Layers, bottom up: [`frame`] (CAN frames, CiA 301 messages) → [`od`], [`cia402`] →
-//! [`drive`] (a simulated node) and [`master`] (the NMT master / controller side) →
-//! [`bus`], [`io`] (transports), with [`log`], [`timing`], [`diag`] beside them.
+//! Layers, bottom up: [`frame`] (CAN frames, CiA 301 messages) → [`od`] (with its EDS,
+//! [`eds`]), [`cia402`] → [`drive`] (a simulated node) and [`master`] (the NMT master /
+//! controller side) → [`bus`], [`io`] (transports), with [`log`], [`timing`], [`diag`]
+//! beside them.
 //!
 //! On top, [`role`] and [`cli`] are the `can-bridge` processes (`hil can-bridge --role
 //! drive-sim|master`): they move data between the bus and shared memory and are the only
@@ -22,6 +23,7 @@ pub mod cia402;
 pub mod cli;
 pub mod diag;
 pub mod drive;
+pub mod eds;
 pub mod frame;
 pub mod io;
 pub mod log;

@@ -1,10 +1,11 @@
-//! The object dictionary of the simulated drive: entries, access rights, SDO checks, EDS.
+//! The object dictionary of the simulated drive: entries, access rights, SDO checks.
 //!
-//! The dictionary is built once per node (it is the only allocation of a node); every
-//! access afterwards is a binary search over a sorted table. SDO downloads are checked for
-//! access, size and range, and refused with the CiA 301 abort code. The same table
-//! generates `can-bridge/drive.eds` ([`ObjectDictionary::write_eds`]); a test keeps the
-//! checked-in file equal to it.
+//! The entries are a table (`od/table.rs`: one row per entry, the PDO parameter objects
+//! per group), built once per node (it is the only allocation of a node); every access
+//! afterwards is a binary search over the sorted entries. SDO downloads are checked for
+//! access, size and range, and refused with the CiA 301 abort code. The same entries
+//! generate `can-bridge/drive.eds` ([`crate::eds`], [`ObjectDictionary::write_eds`]); a test
+//! keeps the checked-in file equal to it.
 //!
 //! ```
 //! use can_bridge::frame::{AbortCode, NodeId};
@@ -15,11 +16,13 @@
 //! assert_eq!(od.write(0x1017, 0, &[0xE8, 0x03, 0, 0], Some(4)), Err(AbortCode::LENGTH_TOO_HIGH));
 //! ```
 
-use core::fmt;
-
 use crate::cia402::QuickStopOption;
-use crate::frame::{cob, AbortCode, NodeId};
+use crate::frame::{AbortCode, NodeId};
 use crate::units::Scaling;
+
+mod table;
+
+pub(crate) use table::object_name;
 
 /// Object indices the drive code refers to.
 pub mod index {
@@ -272,104 +275,6 @@ pub const fn consumer_heartbeat_raw(consumer: Option<(NodeId, u16)>) -> u32 {
     }
 }
 
-const OBJECT_NAMES: &[(u16, &str)] = &[
-    (0x1000, "Device type"),
-    (0x1001, "Error register"),
-    (0x1016, "Consumer heartbeat time"),
-    (0x1017, "Producer heartbeat time"),
-    (0x1018, "Identity object"),
-    (0x1400, "RPDO1 communication parameter"),
-    (0x1401, "RPDO2 communication parameter"),
-    (0x1402, "RPDO3 communication parameter"),
-    (0x1403, "RPDO4 communication parameter"),
-    (0x1600, "RPDO1 mapping parameter"),
-    (0x1601, "RPDO2 mapping parameter"),
-    (0x1602, "RPDO3 mapping parameter"),
-    (0x1603, "RPDO4 mapping parameter"),
-    (0x1800, "TPDO1 communication parameter"),
-    (0x1801, "TPDO2 communication parameter"),
-    (0x1802, "TPDO3 communication parameter"),
-    (0x1803, "TPDO4 communication parameter"),
-    (0x1A00, "TPDO1 mapping parameter"),
-    (0x1A01, "TPDO2 mapping parameter"),
-    (0x1A02, "TPDO3 mapping parameter"),
-    (0x1A03, "TPDO4 mapping parameter"),
-    (0x2000, "Direct voltage command"),
-    (0x2001, "Current actual dq"),
-    (0x2002, "Simulated fault"),
-    (0x2010, "Position encoder resolution"),
-    (0x603F, "Error code"),
-    (0x6040, "Controlword"),
-    (0x6041, "Statusword"),
-    (0x605A, "Quick stop option code"),
-    (0x6060, "Modes of operation"),
-    (0x6061, "Modes of operation display"),
-    (0x6064, "Position actual value"),
-    (0x606C, "Velocity actual value"),
-    (0x607A, "Target position"),
-    (0x6071, "Target torque"),
-    (0x6075, "Motor rated current"),
-    (0x6076, "Motor rated torque"),
-    (0x6502, "Supported drive modes"),
-];
-
-const QUICK_STOP_CODES: &[i64] = &[2, 6];
-const SUPPORTED_MODES: &[i64] = &[MODE_DIRECT_VOLTAGE as i64];
-
-struct Builder {
-    entries: Vec<Entry>,
-}
-
-impl Builder {
-    fn add(
-        &mut self,
-        index: u16,
-        sub: u8,
-        name: &'static str,
-        data_type: DataType,
-        access: Access,
-        default: i64,
-    ) -> &mut Entry {
-        let (min, max) = data_type.range();
-        let raw = data_type.to_raw(default);
-        self.entries.push(Entry {
-            index,
-            sub,
-            name,
-            data_type,
-            access,
-            pdo_mappable: false,
-            default_raw: raw,
-            node_relative: None,
-            min,
-            max,
-            allowed: None,
-            value_raw: raw,
-        });
-        let last = self.entries.len() - 1;
-        &mut self.entries[last]
-    }
-
-    /// Like [`add`](Self::add), for an entry that may be mapped into a PDO.
-    fn add_mapped(
-        &mut self,
-        index: u16,
-        sub: u8,
-        name: &'static str,
-        data_type: DataType,
-        access: Access,
-        default: i64,
-    ) -> &mut Entry {
-        let entry = self.add(index, sub, name, data_type, access, default);
-        entry.pdo_mappable = true;
-        entry
-    }
-
-    fn ro(&mut self, index: u16, sub: u8, name: &'static str, dt: DataType, value: i64) {
-        self.add(index, sub, name, dt, Access::ReadOnly, value);
-    }
-}
-
 /// The object dictionary of one simulated drive.
 #[derive(Debug, Clone)]
 pub struct ObjectDictionary {
@@ -378,186 +283,9 @@ pub struct ObjectDictionary {
 }
 
 impl ObjectDictionary {
-    /// Builds the dictionary for a device.
+    /// Builds the dictionary for a device from the table in `od/table.rs`.
     pub fn new(params: &DeviceParams) -> Self {
-        use Access::{Const, ReadOnly as Ro, ReadWrite as Rw};
-        use DataType::*;
-        let node = i64::from(params.node_id.get());
-        let mut b = Builder {
-            entries: Vec::with_capacity(80),
-        };
-        // 0x0192 = profile 402, 0x02 = servo drive.
-        b.add(0x1000, 0, "Device type", U32, Const, 0x0002_0192);
-        b.add_mapped(0x1001, 0, "Error register", U8, Ro, 0);
-        b.ro(0x1016, 0, "Highest sub-index supported", U8, 1);
-        b.add(
-            0x1016,
-            1,
-            "Consumer heartbeat time 1",
-            U32,
-            Rw,
-            i64::from(consumer_heartbeat_raw(params.consumer_heartbeat)),
-        )
-        .max = 0x007F_FFFF;
-        b.add(
-            0x1017,
-            0,
-            "Producer heartbeat time",
-            U16,
-            Rw,
-            i64::from(params.producer_heartbeat_ms),
-        );
-        b.ro(0x1018, 0, "Highest sub-index supported", U8, 4);
-        b.ro(0x1018, 1, "Vendor-ID", U32, 0);
-        b.ro(0x1018, 2, "Product code", U32, 0x0000_0402);
-        b.ro(0x1018, 3, "Revision number", U32, 0x0001_0000);
-        b.ro(
-            0x1018,
-            4,
-            "Serial number",
-            U32,
-            i64::from(params.serial_number),
-        );
-        for pdo_idx in 0..4 {
-            let comm = 0x1400 + pdo_idx as u16;
-            let base = u32::from(cob::RPDO[pdo_idx]);
-            let invalid = if RPDO_MAPPING[pdo_idx].is_empty() {
-                PDO_INVALID
-            } else {
-                0
-            };
-            b.ro(comm, 0, "Highest sub-index supported", U8, 2);
-            let entry = b.add(
-                comm,
-                1,
-                "COB-ID used by RPDO",
-                U32,
-                Ro,
-                i64::from(invalid | (base + node as u32)),
-            );
-            entry.node_relative = Some(invalid | base);
-            b.ro(
-                comm,
-                2,
-                "Transmission type",
-                U8,
-                i64::from(RPDO_TRANSMISSION_TYPE[pdo_idx]),
-            );
-        }
-        for (pdo_idx, mapping) in RPDO_MAPPING.iter().enumerate() {
-            let map = 0x1600 + pdo_idx as u16;
-            b.ro(map, 0, "Number of mapped objects", U8, mapping.len() as i64);
-            for (i, raw) in mapping.iter().enumerate() {
-                b.ro(map, i as u8 + 1, mapped_name(i), U32, i64::from(*raw));
-            }
-        }
-        for pdo_idx in 0..4 {
-            let comm = 0x1800 + pdo_idx as u16;
-            let base = u32::from(cob::TPDO[pdo_idx]);
-            let invalid = if TPDO_MAPPING[pdo_idx].is_empty() {
-                PDO_INVALID
-            } else {
-                0
-            };
-            b.ro(comm, 0, "Highest sub-index supported", U8, 2);
-            let entry = b.add(
-                comm,
-                1,
-                "COB-ID used by TPDO",
-                U32,
-                Ro,
-                i64::from(invalid | PDO_NO_RTR | (base + node as u32)),
-            );
-            entry.node_relative = Some(invalid | PDO_NO_RTR | base);
-            b.ro(
-                comm,
-                2,
-                "Transmission type",
-                U8,
-                i64::from(TPDO_TRANSMISSION_TYPE[pdo_idx]),
-            );
-        }
-        for (pdo_idx, mapping) in TPDO_MAPPING.iter().enumerate() {
-            let map = 0x1A00 + pdo_idx as u16;
-            b.ro(map, 0, "Number of mapped objects", U8, mapping.len() as i64);
-            for (i, raw) in mapping.iter().enumerate() {
-                b.ro(map, i as u8 + 1, mapped_name(i), U32, i64::from(*raw));
-            }
-        }
-        let max_mv = i64::from(params.max_voltage_mv.max(0));
-        b.ro(0x2000, 0, "Highest sub-index supported", U8, 2);
-        for (sub, name) in [
-            (1, "Voltage command ud [mV]"),
-            (2, "Voltage command uq [mV]"),
-        ] {
-            let entry = b.add_mapped(0x2000, sub, name, I32, Rw, 0);
-            entry.min = -max_mv;
-            entry.max = max_mv;
-        }
-        b.ro(0x2001, 0, "Highest sub-index supported", U8, 2);
-        b.add_mapped(0x2001, 1, "Current actual d [permille]", I16, Ro, 0);
-        b.add_mapped(0x2001, 2, "Current actual q [permille]", I16, Ro, 0);
-        b.add(0x2002, 0, "Simulated fault (EMCY code)", U16, Rw, 0);
-        b.ro(
-            0x2010,
-            0,
-            "Position encoder resolution [counts/m]",
-            U32,
-            i64::from(params.scaling.counts_per_m),
-        );
-        b.add_mapped(0x603F, 0, "Error code", U16, Ro, 0);
-        b.add_mapped(0x6040, 0, "Controlword", U16, Rw, 0);
-        b.add_mapped(0x6041, 0, "Statusword", U16, Ro, 0);
-        b.add(
-            0x605A,
-            0,
-            "Quick stop option code",
-            I16,
-            Rw,
-            i64::from(params.quick_stop_option.code()),
-        )
-        .allowed = Some(QUICK_STOP_CODES);
-        b.add_mapped(
-            0x6060,
-            0,
-            "Modes of operation",
-            I8,
-            Rw,
-            i64::from(MODE_DIRECT_VOLTAGE),
-        )
-        .allowed = Some(SUPPORTED_MODES);
-        b.add_mapped(
-            0x6061,
-            0,
-            "Modes of operation display",
-            I8,
-            Ro,
-            i64::from(MODE_DIRECT_VOLTAGE),
-        );
-        b.add_mapped(0x6064, 0, "Position actual value", I32, Ro, 0);
-        b.add_mapped(0x606C, 0, "Velocity actual value", I32, Ro, 0);
-        b.add_mapped(0x607A, 0, "Target position", I32, Rw, 0);
-        let max_torque = i64::from(params.max_torque_permille.max(0));
-        let entry = b.add_mapped(0x6071, 0, "Target torque", I16, Rw, 0);
-        entry.min = -max_torque;
-        entry.max = max_torque;
-        b.ro(
-            0x6075,
-            0,
-            "Motor rated current [mA]",
-            U32,
-            i64::from(params.scaling.rated_current_ma),
-        );
-        b.ro(
-            0x6076,
-            0,
-            "Motor rated torque [mN]",
-            U32,
-            i64::from(params.scaling.rated_force_mn),
-        );
-        // Bit 16: the manufacturer-specific direct voltage mode (-1).
-        b.ro(0x6502, 0, "Supported drive modes", U32, 0x0001_0000);
-        let mut entries = b.entries;
+        let mut entries = table::entries(params);
         entries.sort_by_key(|e| (e.index, e.sub));
         Self {
             entries,
@@ -678,121 +406,6 @@ impl ObjectDictionary {
             entry.value_raw = entry.default_raw;
         }
     }
-
-    /// Writes the dictionary as a CiA 306 electronic data sheet.
-    pub fn write_eds(&self, out: &mut impl fmt::Write) -> fmt::Result {
-        writeln!(
-            out,
-            "; Electronic data sheet of the gantry-hil simulated PMLSM drive (CiA 306)."
-        )?;
-        writeln!(
-            out,
-            "; Generated by can_bridge::od::ObjectDictionary::write_eds; a test keeps it in sync."
-        )?;
-        writeln!(out)?;
-        writeln!(out, "[FileInfo]")?;
-        writeln!(out, "FileName=drive.eds")?;
-        writeln!(out, "FileVersion=1")?;
-        writeln!(out, "FileRevision=0")?;
-        writeln!(out, "EDSVersion=4.0")?;
-        writeln!(
-            out,
-            "Description=Simulated PMLSM servo drive, CiA 402 subset, direct voltage mode"
-        )?;
-        writeln!(out, "CreatedBy=gantry-hil can-bridge")?;
-        writeln!(out)?;
-        writeln!(out, "[DeviceInfo]")?;
-        writeln!(out, "VendorName=gantry-hil")?;
-        writeln!(out, "VendorNumber=0x00000000")?;
-        writeln!(out, "ProductName=gantry-hil simulated drive")?;
-        writeln!(out, "ProductNumber=0x00000402")?;
-        writeln!(out, "RevisionNumber=0x00010000")?;
-        for rate in [10, 20, 50, 125, 250, 500, 800, 1000] {
-            writeln!(out, "BaudRate_{rate}=1")?;
-        }
-        writeln!(out, "SimpleBootUpMaster=0")?;
-        writeln!(out, "SimpleBootUpSlave=1")?;
-        writeln!(out, "Granularity=0")?;
-        writeln!(out, "DynamicChannelsSupported=0")?;
-        writeln!(out, "GroupMessaging=0")?;
-        writeln!(out, "NrOfRXPDO=4")?;
-        writeln!(out, "NrOfTXPDO=4")?;
-        writeln!(out, "LSS_Supported=0")?;
-        writeln!(out)?;
-        writeln!(out, "[DummyUsage]")?;
-        for dummy in 1..=7 {
-            writeln!(out, "Dummy{dummy:04X}=0")?;
-        }
-        writeln!(out)?;
-        let mandatory = [0x1000u16, 0x1001, 0x1018];
-        let indices = self.object_indices();
-        let optional: Vec<u16> = indices
-            .iter()
-            .copied()
-            .filter(|i| !mandatory.contains(i) && !(0x2000..0x6000).contains(i))
-            .collect();
-        let manufacturer: Vec<u16> = indices
-            .iter()
-            .copied()
-            .filter(|i| (0x2000..0x6000).contains(i))
-            .collect();
-        for (section, list) in [
-            ("MandatoryObjects", &mandatory[..]),
-            ("OptionalObjects", &optional[..]),
-            ("ManufacturerObjects", &manufacturer[..]),
-        ] {
-            writeln!(out, "[{section}]")?;
-            writeln!(out, "SupportedObjects={}", list.len())?;
-            for (n, index) in list.iter().enumerate() {
-                writeln!(out, "{}=0x{index:04X}", n + 1)?;
-            }
-            writeln!(out)?;
-        }
-        for index in indices {
-            let subs: Vec<&Entry> = self.entries.iter().filter(|e| e.index == index).collect();
-            let name = OBJECT_NAMES
-                .iter()
-                .find(|(i, _)| *i == index)
-                .map_or("Unnamed", |(_, n)| *n);
-            if subs.len() == 1 && subs[0].sub == 0 {
-                writeln!(out, "[{index:04X}]")?;
-                write_var(out, subs[0], name)?;
-                writeln!(out)?;
-                continue;
-            }
-            writeln!(out, "[{index:04X}]")?;
-            writeln!(out, "ParameterName={name}")?;
-            writeln!(out, "ObjectType=0x9")?;
-            writeln!(out, "SubNumber={}", subs.len())?;
-            writeln!(out)?;
-            for entry in subs {
-                writeln!(out, "[{index:04X}sub{:X}]", entry.sub)?;
-                write_var(out, entry, entry.name)?;
-                writeln!(out)?;
-            }
-        }
-        Ok(())
-    }
-
-    fn object_indices(&self) -> Vec<u16> {
-        let mut indices: Vec<u16> = self.entries.iter().map(|e| e.index).collect();
-        indices.dedup();
-        indices
-    }
-}
-
-fn mapped_name(i: usize) -> &'static str {
-    const NAMES: [&str; 8] = [
-        "Mapped object 1",
-        "Mapped object 2",
-        "Mapped object 3",
-        "Mapped object 4",
-        "Mapped object 5",
-        "Mapped object 6",
-        "Mapped object 7",
-        "Mapped object 8",
-    ];
-    NAMES.get(i).copied().unwrap_or("Mapped object")
 }
 
 fn check_entry_value(entry: &Entry, value: i64) -> Result<(), AbortCode> {
@@ -810,41 +423,6 @@ fn check_entry_value(entry: &Entry, value: i64) -> Result<(), AbortCode> {
     } else {
         Ok(())
     }
-}
-
-fn write_var(out: &mut impl fmt::Write, entry: &Entry, name: &str) -> fmt::Result {
-    writeln!(out, "ParameterName={name}")?;
-    writeln!(out, "ObjectType=0x7")?;
-    writeln!(out, "DataType=0x{:04X}", entry.data_type.eds_code())?;
-    writeln!(out, "AccessType={}", entry.access.eds_name())?;
-    match entry.node_relative {
-        Some(base) => writeln!(out, "DefaultValue=$NODEID+0x{base:X}")?,
-        None => match entry.data_type {
-            DataType::U16 | DataType::U32 => {
-                writeln!(out, "DefaultValue=0x{:X}", entry.default_raw)?
-            }
-            _ => writeln!(
-                out,
-                "DefaultValue={}",
-                entry.data_type.to_value(entry.default_raw)
-            )?,
-        },
-    }
-    writeln!(out, "PDOMapping={}", u8::from(entry.pdo_mappable))?;
-    let (type_min, type_max) = entry.data_type.range();
-    // An allowed set is written as its hull; docs/can.md lists the exact values.
-    let (low, high) = match entry.allowed {
-        Some(allowed) => (
-            allowed.iter().copied().min().unwrap_or(entry.min),
-            allowed.iter().copied().max().unwrap_or(entry.max),
-        ),
-        None => (entry.min, entry.max),
-    };
-    if entry.access == Access::ReadWrite && (low, high) != (type_min, type_max) {
-        writeln!(out, "LowLimit={low}")?;
-        writeln!(out, "HighLimit={high}")?;
-    }
-    Ok(())
 }
 
 #[cfg(test)]
