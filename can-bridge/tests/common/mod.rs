@@ -56,64 +56,79 @@ impl Rig {
         }
     }
 
+    /// The master, the drives, and how a frame endpoint `from` sends at `now_ns` reaches
+    /// the bus: traced if `keep_trace`, then lost if `drop_frame` says so.
+    fn nodes_and_sender(
+        &mut self,
+        now_ns: u64,
+    ) -> (
+        &mut Master,
+        &mut [DriveNode],
+        impl FnMut(usize, CanFrame) + '_,
+    ) {
+        let Self {
+            bus,
+            master,
+            drives,
+            drop_frame,
+            trace,
+            keep_trace,
+            ..
+        } = self;
+        let (keep_trace, drop_frame) = (*keep_trace, *drop_frame);
+        let send = move |from: usize, frame: CanFrame| {
+            if keep_trace {
+                trace.push((now_ns, frame));
+            }
+            if !drop_frame(&frame) {
+                bus.send(EndpointId(from), frame, now_ns);
+            }
+        };
+        (master, drives, send)
+    }
+
     /// Moves frames between endpoints until the bus is quiet at `now_ns` (with timing,
     /// time advances to the end of each transmission, capped at the cycle end).
     fn pump(&mut self, cycle_end_ns: u64) {
         loop {
-            let Self {
-                bus,
-                master,
-                drives,
-                now_ns,
-                drop_frame,
-                trace,
-                keep_trace,
-                ..
-            } = self;
-            let now = *now_ns;
-            let mut delivered = 0usize;
+            let now = self.now_ns;
             // Deliver everything due.
             let mut pending: [Option<(EndpointId, CanFrame)>; 64] = [None; 64];
             let mut n_pending = 0;
-            bus.deliver(now, |from, frame| {
+            self.bus.deliver(now, |from, frame| {
                 if n_pending < pending.len() {
                     pending[n_pending] = Some((from, *frame));
                     n_pending += 1;
                 }
             });
-            for (from, frame) in pending[..n_pending].iter().flatten() {
-                delivered += 1;
-                if *from != EndpointId(0) {
-                    let _ = master.on_frame(frame, now);
-                }
-                for (drive_idx, drive) in drives.iter_mut().enumerate() {
-                    if *from != EndpointId(drive_idx + 1) {
-                        let _ = drive.on_frame(frame, now);
+            {
+                let (master, drives, mut send) = self.nodes_and_sender(now);
+                for (from, frame) in pending[..n_pending].iter().flatten() {
+                    if *from != EndpointId(0) {
+                        let _ = master.on_frame(frame, now);
+                    }
+                    for (drive_idx, drive) in drives.iter_mut().enumerate() {
+                        if *from != EndpointId(drive_idx + 1) {
+                            let _ = drive.on_frame(frame, now);
+                        }
                     }
                 }
-            }
-            let mut send = |from: usize, frame: CanFrame| {
-                if *keep_trace {
-                    trace.push((now, frame));
+                for (drive_idx, drive) in drives.iter_mut().enumerate() {
+                    drive.poll(now, &mut |frame| send(drive_idx + 1, frame));
                 }
-                if !drop_frame(&frame) {
-                    bus.send(EndpointId(from), frame, now);
-                }
-            };
-            for (drive_idx, drive) in drives.iter_mut().enumerate() {
-                drive.poll(now, &mut |frame| send(drive_idx + 1, frame));
+                master.flush(&mut |frame| send(0, frame));
             }
-            master.flush(&mut |frame| send(0, frame));
-            if delivered == 0 && bus.n_in_flight() == 0 {
+            let delivered = n_pending;
+            if delivered == 0 && self.bus.n_in_flight() == 0 {
                 return;
             }
             if delivered == 0 {
                 // Frames still on the wire: advance to when the next one lands.
-                let next = bus.busy_until_ns().min(cycle_end_ns);
-                if next <= *now_ns {
+                let next = self.bus.busy_until_ns().min(cycle_end_ns);
+                if next <= self.now_ns {
                     return;
                 }
-                *now_ns = next;
+                self.now_ns = next;
             }
         }
     }
@@ -123,45 +138,16 @@ impl Rig {
         let start = self.now_ns;
         let cycle_end = start + self.period_ns;
         {
-            let Self {
-                bus,
-                master,
-                trace,
-                drop_frame,
-                keep_trace,
-                ..
-            } = self;
-            master.begin_cycle(start, &mut |frame| {
-                if *keep_trace {
-                    trace.push((start, frame));
-                }
-                if !drop_frame(&frame) {
-                    bus.send(EndpointId(0), frame, start);
-                }
-            });
+            let (master, _, mut send) = self.nodes_and_sender(start);
+            master.begin_cycle(start, &mut |frame| send(0, frame));
         }
         self.pump(cycle_end);
         for (drive_idx, voltage) in voltages.iter().enumerate() {
             self.master.set_voltage(drive_idx, *voltage);
         }
         if self.send_commands {
-            let now = self.now_ns;
-            let Self {
-                bus,
-                master,
-                trace,
-                drop_frame,
-                keep_trace,
-                ..
-            } = self;
-            master.send_commands(&mut |frame| {
-                if *keep_trace {
-                    trace.push((now, frame));
-                }
-                if !drop_frame(&frame) {
-                    bus.send(EndpointId(0), frame, now);
-                }
-            });
+            let (master, _, mut send) = self.nodes_and_sender(self.now_ns);
+            master.send_commands(&mut |frame| send(0, frame));
         }
         self.pump(cycle_end);
         self.now_ns = cycle_end;
