@@ -79,7 +79,7 @@ fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result
         keep_workdir: false,
     };
     let scenario = resolve_scenario(&args)?;
-    Ok(run_scenario(&scenario, &RunOptions::benchmark())?.report)
+    run_scenario(&scenario, &RunOptions::benchmark())?.into_report()
 }
 
 /// `hil bench loop`.

@@ -41,6 +41,9 @@ use serde::Serialize;
 use super::seqlock::{SeqlockEndpoint, Side};
 use super::{process_cpu_ns, us};
 
+/// How long a peer waits for the measuring side's services.
+const PEER_STARTUP: Duration = Duration::from_secs(10);
+
 /// A receive that sees nothing for this long fails the benchmark [ns].
 pub const RECEIVE_TIMEOUT_NS: u64 = 5_000_000_000;
 
@@ -224,7 +227,8 @@ pub(super) fn hil_parent(
     strategy: WaitStrategy,
 ) -> anyhow::Result<HilEndpoint<Sample, Command>> {
     let node = create_node::<ipc::Service>(instance, "bench-ping")?;
-    let services = HilServices::open(&node, instance)?;
+    // The measuring side stands in for the plant: it owns the services.
+    let services = HilServices::create(&node, instance)?;
     Ok(HilEndpoint {
         sender: services.sample_publisher()?,
         receiver: services.command_subscriber()?,
@@ -240,7 +244,7 @@ pub(super) fn hil_peer(
     strategy: WaitStrategy,
 ) -> anyhow::Result<HilEndpoint<Command, Sample>> {
     let node = create_node::<ipc::Service>(instance, "bench-pong")?;
-    let services = HilServices::open(&node, instance)?;
+    let services = HilServices::open(&node, instance, PEER_STARTUP)?;
     Ok(HilEndpoint {
         sender: services.command_publisher()?,
         receiver: services.sample_subscriber()?,

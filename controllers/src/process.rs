@@ -106,7 +106,8 @@ pub fn run<S: Service>(
     let strategy = scenario.controller_wait(index, runtime::clock::online_cpus());
     let node_name = format!("controller-{}", config.id);
     let node = runtime::ipc::create_node::<S>(instance, &node_name)?;
-    let services = HilServices::<S>::open(&node, instance)?;
+    let startup = std::time::Duration::from_secs_f64(scenario.run.startup_timeout_s);
+    let services = HilServices::<S>::open(&node, instance, startup)?;
     let sample_rx = services.sample_subscriber()?;
     let mut command_tx = services.command_publisher()?;
 

@@ -58,7 +58,7 @@ pub fn seed000(rate_hz: f64) -> anyhow::Result<Seed000Table> {
                 .context("seed000 experiment scenario")?;
             let outcome = run_scenario(&scenario, &RunOptions::default())
                 .with_context(|| format!("seed000 run: law {law}, load {load}"))?;
-            let r = outcome.report;
+            let r = outcome.into_report()?;
             rows.push(Seed000Row {
                 load,
                 l1_m,

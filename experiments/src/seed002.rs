@@ -177,7 +177,7 @@ pub fn seed002(rate_hz: f64) -> anyhow::Result<Seed002Table> {
             .context("seed002 experiment scenario")?;
         let outcome = run_scenario(&scenario, &RunOptions::default())
             .with_context(|| format!("seed002 run: {}", setpoint.name))?;
-        let r = outcome.report;
+        let r = outcome.into_report()?;
         let (max_state_error, peak_voltage) =
             seed002_in_process(rate_hz, duration_s, &reference)
                 .with_context(|| format!("seed002 in-process run: {}", setpoint.name))?;

@@ -184,7 +184,7 @@ pub fn seed003(rate_hz: f64) -> anyhow::Result<Seed003Table> {
                 .context("seed003 experiment scenario")?;
             let outcome = run_scenario(&scenario, &RunOptions::default())
                 .with_context(|| format!("seed003 run: {method}, step on {excited_name}"))?;
-            let r = outcome.report;
+            let r = outcome.into_report()?;
             // Table 5's units: um for z, urad for the angles.
             let max_um = |axis: usize| -> Option<f64> {
                 (axis != excited).then(|| r.max_tracking_error_m[axis].unwrap_or(f64::NAN) * 1e6)

@@ -3,7 +3,7 @@
 //! 1 error, 3 the plant ended the run with a fault).
 
 use clap::Subcommand;
-use runtime::process::{exit_code, EXIT_FAULT, EXIT_OK};
+use runtime::process::{exit_code, EXIT_OK};
 
 /// gantry-hil: shared-memory hardware-in-the-loop runtime for dual-drive gantry stages.
 #[derive(Debug, clap::Parser)]
@@ -170,36 +170,9 @@ fn run(command: launch::RunCommandArgs) -> i32 {
         };
         launch::run_scenario(&scenario, &options)
     });
-    let outcome = match result {
-        Ok(outcome) => outcome,
-        Err(e) => return exit_code("hil", Err(e)),
-    };
-    if args.json {
-        if let Err(e) = runtime::report::print_table(&outcome.report, true, |_| String::new()) {
-            return exit_code("hil", Err(anyhow::Error::from(e)));
-        }
-    } else {
-        print!("{}", outcome.report.render_text());
-    }
-    if args.keep_workdir {
-        eprintln!(
-            "hil: working directory kept at {}",
-            outcome.workdir.display()
-        );
-    }
-    if let Some(plots) = outcome.plots {
-        match plots {
-            Ok(plots) => plots
-                .lines()
-                .iter()
-                .for_each(|l| eprintln!("hil: plot: {l}")),
-            Err(e) => return exit_code("hil", Err(e)),
-        }
-    }
-    if outcome.report.fault.is_some() {
-        EXIT_FAULT
-    } else {
-        EXIT_OK
+    match result {
+        Ok(outcome) => outcome.print(args.json, args.keep_workdir),
+        Err(e) => exit_code("hil", Err(e)),
     }
 }
 
@@ -277,6 +250,7 @@ mod tests {
                 json: false,
                 expect_recorders: 1,
                 expect_monitors: 1,
+                expect_pids: vec![4711, 4712],
             }),
             ChildCommand::Controller(controllers::cli::Args {
                 scenario: scenario.clone(),

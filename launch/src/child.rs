@@ -11,6 +11,8 @@ pub(crate) struct Supervised {
     pub(crate) role: String,
     pub(crate) child: Child,
     pub(crate) status: Option<ExitStatus>,
+    /// Whether the launcher had to signal it to stop (then its exit is not a failure).
+    pub(crate) stopped_by_launcher: bool,
 }
 
 impl Supervised {
@@ -24,8 +26,9 @@ impl Supervised {
         Ok(self.status)
     }
 
-    pub(crate) fn signal(&self, signal: libc::c_int) {
+    pub(crate) fn signal(&mut self, signal: libc::c_int) {
         if self.status.is_none() {
+            self.stopped_by_launcher = true;
             // SAFETY: kill with a pid we spawned and have not reaped yet.
             unsafe { libc::kill(self.child.id() as libc::pid_t, signal) };
         }
@@ -106,12 +109,13 @@ pub(crate) fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Superv
         role: role.to_string(),
         child,
         status: None,
+        stopped_by_launcher: false,
     })
 }
 
 /// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
 pub(crate) fn stop_all(children: &mut [Supervised]) {
-    for child in children.iter() {
+    for child in children.iter_mut() {
         child.signal(libc::SIGTERM);
     }
     let started = Instant::now();
@@ -129,6 +133,7 @@ pub(crate) fn stop_all(children: &mut [Supervised]) {
     }
     for child in children.iter_mut() {
         if child.status.is_none() {
+            child.stopped_by_launcher = true;
             let _ = child.child.kill();
             child.status = child.child.wait().ok();
         }

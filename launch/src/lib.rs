@@ -14,11 +14,12 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
+use runtime::private::{InstanceLock, WorkDir};
 use runtime::report::RunReport;
 use runtime::scenario::{Mode, Scenario};
 
 pub use crate::child::ChildCommand;
-use crate::child::{describe, spawn, stop_all};
+use crate::child::{describe, spawn, stop_all, Supervised};
 pub use crate::progress::Display;
 use crate::progress::Progress;
 pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
@@ -29,12 +30,66 @@ mod resolve;
 
 /// The outcome of `hil run`.
 pub struct RunOutcome {
-    /// The plant-server's report.
-    pub report: RunReport,
-    /// The working directory (scenario and report files).
+    /// The plant-server's report, if it wrote one (also when the run failed: a crashed
+    /// controller, a timeout or Ctrl-C still leave the report of what ran).
+    pub report: Option<RunReport>,
+    /// Why the run failed, if it did (exit code 1); a fault the plant reported is not a
+    /// failure of the run but its result (exit code 3).
+    pub error: Option<anyhow::Error>,
+    /// The working directory (scenario and report files); removed unless kept.
     pub workdir: PathBuf,
     /// The figures of `--plot`, if asked for and the run ended with a report.
     pub plots: Option<anyhow::Result<plot::PlotOutcome>>,
+}
+
+impl RunOutcome {
+    /// The exit code of `hil run`: 1 if the run failed, else 3 if the plant ended it with a
+    /// fault, else 0.
+    pub fn exit_code(&self) -> i32 {
+        if self.error.is_some() || matches!(self.plots, Some(Err(_))) {
+            runtime::process::EXIT_ERROR
+        } else if self.report.as_ref().is_some_and(|r| r.fault.is_some()) {
+            runtime::process::EXIT_FAULT
+        } else {
+            runtime::process::EXIT_OK
+        }
+    }
+
+    /// Prints what `hil run` prints: the report (text or JSON) on stdout, then on stderr the
+    /// kept working directory, the figures and the error; returns the exit code.
+    pub fn print(&self, json: bool, keep_workdir: bool) -> i32 {
+        if let Some(report) = &self.report {
+            if let Err(e) = runtime::report::print_table(report, json, |r| r.render_text()) {
+                eprintln!("hil: error: {e}");
+                return runtime::process::EXIT_ERROR;
+            }
+        }
+        if keep_workdir {
+            eprintln!("hil: working directory kept at {}", self.workdir.display());
+        }
+        match &self.plots {
+            Some(Ok(plots)) => plots
+                .lines()
+                .iter()
+                .for_each(|l| eprintln!("hil: plot: {l}")),
+            Some(Err(e)) => eprintln!("hil: error: {}", runtime::describe_error(e.as_ref())),
+            None => {}
+        }
+        if let Some(e) = &self.error {
+            eprintln!("hil: error: {}", runtime::describe_error(e.as_ref()));
+        }
+        self.exit_code()
+    }
+
+    /// The report of a run that must have succeeded (benchmarks, experiments): the error,
+    /// if any, else the report.
+    pub fn into_report(self) -> anyhow::Result<RunReport> {
+        if let Some(e) = self.error {
+            return Err(e);
+        }
+        self.report
+            .context("the run ended without a report from the plant-server")
+    }
 }
 
 /// Default supervision timeout: startup plus the expected wall time with a wide margin.
@@ -44,6 +99,21 @@ fn default_timeout_s(scenario: &Scenario) -> f64 {
         Mode::Realtime => startup + 30.0 + 2.0 * scenario.run.duration_s,
         // Lockstep runs far above 1000 cycles/s even under emulation.
         Mode::Lockstep => startup + 60.0 + scenario.n_cycles() as f64 / 1000.0,
+    }
+}
+
+/// Longest supervision timeout `--timeout-s` takes [s] (a year: far beyond any run, far
+/// below what a nanosecond clock can hold).
+pub const MAX_TIMEOUT_S: f64 = 365.0 * 24.0 * 3600.0;
+
+/// Checks a supervision timeout: finite, positive, at most [`MAX_TIMEOUT_S`].
+pub fn check_timeout_s(value: f64) -> Result<f64, String> {
+    if value.is_finite() && value > 0.0 && value <= MAX_TIMEOUT_S {
+        Ok(value)
+    } else {
+        Err(format!(
+            "must be a number of seconds in (0, {MAX_TIMEOUT_S}] (got {value})"
+        ))
     }
 }
 
@@ -73,21 +143,15 @@ impl RunOptions {
     }
 }
 
-/// Runs a resolved scenario: starts, supervises and stops the processes.
+/// Runs a resolved scenario: takes the instance, starts, supervises and stops the
+/// processes. `Err` only when nothing could be started; once processes ran, what went
+/// wrong is in [`RunOutcome::error`], next to the report.
 pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result<RunOutcome> {
-    run_scenario_with(scenario, options)
-}
-
-fn run_scenario_with(scenario: &Scenario, options: &RunOptions) -> anyhow::Result<RunOutcome> {
-    let RunOptions {
-        timeout_s,
-        keep_workdir,
-        record,
-        plot,
-        display,
-    } = options;
-    let (timeout_s, keep_workdir, display) = (*timeout_s, *keep_workdir, *display);
-    let plot = plot.as_deref();
+    let timeout_s = match options.timeout_s {
+        Some(t) => check_timeout_s(t).map_err(|m| anyhow::anyhow!("--timeout-s {m}"))?,
+        None => default_timeout_s(scenario),
+    };
+    let plot = options.plot.as_deref();
     if let Some(dir) = plot {
         plot::prepare_output_dir(dir, "--plot")?;
     }
@@ -97,56 +161,66 @@ fn run_scenario_with(scenario: &Scenario, options: &RunOptions) -> anyhow::Resul
         .instance
         .clone()
         .unwrap_or_else(|| runtime::names::unique_instance("run"));
-    let workdir = std::env::temp_dir().join(format!("gantry-hil-{instance}"));
-    std::fs::create_dir_all(&workdir)
-        .with_context(|| format!("cannot create {}", workdir.display()))?;
-    let scenario_path = workdir.join("scenario.toml");
-    let report_path = workdir.join("report.json");
-    let _ = std::fs::remove_file(&report_path);
-    std::fs::write(&scenario_path, scenario.to_toml())
-        .with_context(|| format!("cannot write {}", scenario_path.display()))?;
-    let record = record
+    // One run per instance: a second one fails here, before it starts anything.
+    let _lock = InstanceLock::acquire(&instance, "hil run")?;
+    let mut workdir = WorkDir::create(&instance)?;
+    let scenario_path = workdir.write_new("scenario.toml", scenario.to_toml().as_bytes())?;
+    let report_path = workdir.path().join("report.json");
+    let record = options
+        .record
         .clone()
-        .or_else(|| plot.map(|_| workdir.join("recording.mcap")));
+        .or_else(|| plot.map(|_| workdir.path().join("recording.mcap")));
 
-    let result = supervise(
+    let error = supervise(
         scenario,
         &instance,
         &scenario_path,
         &report_path,
-        timeout_s,
+        Duration::from_secs_f64(timeout_s),
         stop,
         Observers {
             record: record.as_deref(),
-            display,
+            display: options.display,
         },
-    );
+    )
+    .err();
     // Whatever happened, remove what dead processes of this instance left in shared memory.
     if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
-        eprintln!("hil: warning: {e}");
+        eprintln!("hil: warning: {}", runtime::describe_error(&e));
     }
-    let report = result.and_then(|()| {
-        let text = std::fs::read_to_string(&report_path).with_context(|| {
-            format!(
-                "plant-server finished without writing its report {}",
-                report_path.display()
-            )
-        })?;
-        serde_json::from_str::<RunReport>(&text).context("cannot parse the plant-server report")
-    });
-    let plots = match (&report, plot, &record) {
-        (Ok(_), Some(dir), Some(file)) => Some(plot::plot_recording(file, dir, "--plot")),
+    let report = read_report(&report_path);
+    let (report, error) = match (report, error) {
+        (Ok(report), error) => (Some(report), error),
+        (Err(_), Some(error)) => (None, Some(error)),
+        (Err(e), None) => (None, Some(e)),
+    };
+    let plots = match (&report, &error, plot, &record) {
+        (Some(_), None, Some(dir), Some(file)) => Some(plot::plot_recording(file, dir, "--plot")),
         _ => None,
     };
-    if !keep_workdir {
-        let _ = std::fs::remove_dir_all(&workdir);
+    if options.keep_workdir {
+        workdir.keep();
     }
     Ok(RunOutcome {
-        report: report?,
-        workdir,
+        report,
+        error,
+        workdir: workdir.path().to_path_buf(),
         plots,
     })
 }
+
+fn read_report(path: &Path) -> anyhow::Result<RunReport> {
+    let text = runtime::scenario::read_limited(path, MAX_REPORT_BYTES).with_context(|| {
+        format!(
+            "plant-server finished without writing its report {}",
+            path.display()
+        )
+    })?;
+    serde_json::from_str::<RunReport>(&text).context("cannot parse the plant-server report")
+}
+
+/// The plant-server's report is a few kB; anything beyond this is not a report.
+const MAX_REPORT_BYTES: u64 = 16 << 20;
 
 /// What watches a run besides the plant and the controllers.
 #[derive(Debug, Clone, Copy)]
@@ -157,17 +231,33 @@ struct Observers<'a> {
     display: Display,
 }
 
+/// How long the plant-server may take to end its run and write its report once the
+/// launcher asked it to (SIGTERM) [s].
+const PLANT_STOP: Duration = Duration::from_secs(5);
+/// How long a child that left cleanly (code 0) may precede the plant's exit.
+const CLEAN_EXIT_GRACE: Duration = Duration::from_secs(2);
+/// How long controllers may take to leave after the end-of-run sample.
+const CONTROLLER_GRACE: Duration = Duration::from_secs(3);
+/// How long the recorder may take after the plant finished to drain and close its file.
+const RECORDER_DRAIN: Duration = Duration::from_secs(10);
+
+/// Starts the run's processes and supervises them until the plant-server is gone. `Ok`:
+/// the plant ended the run (completed or with a fault it reported) and every process left
+/// as it should. On a crashed child, Ctrl-C or the timeout, the plant is asked to end the
+/// run (SIGTERM: it writes its report of what ran) and the cause is returned. Processes the
+/// launcher itself had to stop are not failures.
 fn supervise(
     scenario: &Scenario,
     instance: &str,
     scenario_path: &Path,
     report_path: &Path,
-    timeout_s: Option<f64>,
+    timeout: Duration,
     stop: &std::sync::atomic::AtomicBool,
     observers: Observers<'_>,
 ) -> anyhow::Result<()> {
     let Observers { record, display } = observers;
-    // The recorder subscribes before the plant starts; the plant waits for it before cycle 0.
+    // The recorder and the controllers start first and wait for the plant's services; the
+    // plant is told their pids (only those may command), then waits for all of them.
     let mut recorder = match record {
         Some(out) => Some(spawn(
             "recorder",
@@ -179,164 +269,188 @@ fn supervise(
         )?),
         None => None,
     };
+    let mut children: Vec<Supervised> = Vec::new();
+    let mut start = || -> anyhow::Result<()> {
+        for (idx, c) in scenario.controllers.iter().enumerate() {
+            let role = format!("controller {} (law {})", c.id, c.law);
+            children.push(spawn(
+                &role,
+                &ChildCommand::Controller(controllers::cli::Args {
+                    scenario: Some(scenario_path.to_path_buf()),
+                    instance: Some(instance.to_string()),
+                    index: idx,
+                    law: None,
+                }),
+            )?);
+        }
+        let expect_pids = children.iter().map(|c| c.child.id()).collect();
+        children.insert(
+            0,
+            spawn(
+                "plant-server",
+                &ChildCommand::PlantServer(plant_server::cli::Args {
+                    scenario: Some(scenario_path.to_path_buf()),
+                    instance: Some(instance.to_string()),
+                    report_json: Some(report_path.to_path_buf()),
+                    json: false,
+                    expect_recorders: usize::from(record.is_some()),
+                    expect_monitors: usize::from(Progress::wanted(display)),
+                    expect_pids,
+                }),
+            )?,
+        );
+        Ok(())
+    };
+    if let Err(e) = start() {
+        children.extend(recorder.take());
+        stop_all(&mut children);
+        return Err(e);
+    }
     // On a terminal, a progress bar with live round-trip figures (one more telemetry
     // subscriber; the plant waits for it too). Dropped, and so cleared, when this returns.
+    let startup = Duration::from_secs_f64(scenario.run.startup_timeout_s);
     let progress = match display {
         Display::OnTerminal => Progress::start_on_terminal(
             instance,
             scenario.n_cycles(),
             scenario.run.mode == Mode::Realtime,
+            startup,
         ),
         Display::Never => None,
     };
-    let mut children = vec![spawn(
-        "plant-server",
-        &ChildCommand::PlantServer(plant_server::cli::Args {
-            scenario: Some(scenario_path.to_path_buf()),
-            instance: Some(instance.to_string()),
-            report_json: Some(report_path.to_path_buf()),
-            json: false,
-            expect_recorders: usize::from(recorder.is_some()),
-            expect_monitors: usize::from(progress.is_some()),
-        }),
-    )?];
-    for (idx, c) in scenario.controllers.iter().enumerate() {
-        let role = format!("controller {} (law {})", c.id, c.law);
-        match spawn(
-            &role,
-            &ChildCommand::Controller(controllers::cli::Args {
-                scenario: Some(scenario_path.to_path_buf()),
-                instance: Some(instance.to_string()),
-                index: idx,
-                law: None,
-            }),
-        ) {
-            Ok(child) => children.push(child),
-            Err(e) => {
-                stop_all(&mut children);
-                return Err(e);
-            }
-        }
-    }
 
-    let timeout = Duration::from_secs_f64(timeout_s.unwrap_or_else(|| default_timeout_s(scenario)));
     let started = Instant::now();
     let mut clean_exit_at: Option<Instant> = None;
-    let outcome = loop {
+    let failure = loop {
         if stop.load(Ordering::Relaxed) {
-            break Err(anyhow::anyhow!("interrupted: stopped all processes"));
+            break Some(anyhow::anyhow!("interrupted"));
         }
         if started.elapsed() > timeout {
-            break Err(anyhow::anyhow!(
-                "timeout: the run did not finish within {:.1} s; stopped all processes",
+            break Some(anyhow::anyhow!(
+                "timeout: the run did not finish within {:.1} s",
                 timeout.as_secs_f64()
             ));
         }
-        let plant_status = children[0].poll()?;
-        let mut crashed = None;
-        for child in children.iter_mut().skip(1) {
-            if let Some(status) = child.poll()? {
-                // A controller leaves with code 0 on the end-of-run sample, possibly a moment
-                // before the plant-server is reaped; anything else while the plant runs is a
-                // crash. A clean exit with the plant still running 2 s later is one too.
-                let early_clean_exit = status.success()
-                    && *clean_exit_at.get_or_insert_with(Instant::now) + Duration::from_secs(2)
-                        < Instant::now();
-                if plant_status.is_none() && (!status.success() || early_clean_exit) {
-                    crashed = Some(format!(
-                        "{} exited before the run ended ({})",
-                        child.role,
-                        describe(status)
-                    ));
-                    break;
-                }
-            }
-        }
-        if let Some(rec) = recorder.as_mut() {
-            if let (Some(status), None) = (rec.poll()?, plant_status) {
-                // Like a controller, the recorder leaves with code 0 after the end-of-run
-                // sample, and on a loaded machine that can be before the plant-server is
-                // reaped: only a failure, or a clean exit 2 s before the plant's, is a crash.
-                let early_clean_exit = status.success()
-                    && *clean_exit_at.get_or_insert_with(Instant::now) + Duration::from_secs(2)
-                        < Instant::now();
-                if !status.success() || early_clean_exit {
-                    crashed.get_or_insert(format!(
-                        "recorder exited before the run ended ({})",
-                        describe(status)
-                    ));
-                }
-            }
-        }
-        if let Some(message) = crashed {
-            break Err(anyhow::anyhow!("{message}; stopped all processes"));
-        }
-        if let Some(status) = plant_status {
+        if let Some(status) = children[0].poll()? {
             // 0: run complete; 3: the plant ended the run with a fault (reported).
-            if status.code() == Some(0) || status.code() == Some(3) {
-                break Ok(());
+            if status.code() == Some(runtime::process::EXIT_OK)
+                || status.code() == Some(runtime::process::EXIT_FAULT)
+            {
+                break None;
             }
-            break Err(anyhow::anyhow!(
-                "plant-server failed ({}); stopped all processes",
+            break Some(anyhow::anyhow!(
+                "plant-server failed ({})",
                 describe(status)
             ));
         }
+        // A controller or the recorder that leaves while the plant runs has crashed. They
+        // leave with code 0 on the end-of-run sample, possibly a moment before the plant is
+        // reaped: a clean exit counts only if the plant still runs 2 s later.
+        let now = Instant::now();
+        let crashed = children[1..]
+            .iter_mut()
+            .chain(recorder.iter_mut())
+            .find_map(|child| match child.poll() {
+                Ok(Some(status))
+                    if !status.success()
+                        || *clean_exit_at.get_or_insert(now) + CLEAN_EXIT_GRACE < now =>
+                {
+                    Some(format!(
+                        "{} exited before the run ended ({})",
+                        child.role,
+                        describe(status)
+                    ))
+                }
+                _ => None,
+            });
+        if let Some(message) = crashed {
+            break Some(anyhow::anyhow!(message));
+        }
         std::thread::sleep(Duration::from_millis(5));
     };
+    drop(progress);
 
-    // Controllers leave on the end-of-run sample; give them a moment, then stop them.
-    let grace = Instant::now();
-    while grace.elapsed() < Duration::from_secs(3) {
-        let mut all_done = true;
-        for child in children.iter_mut() {
-            all_done &= child.poll()?.is_some();
-        }
-        if all_done {
-            break;
-        }
-        if outcome.is_err() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(5));
+    if let Some(failure) = failure {
+        // Ask the plant to end the run and write the report of what ran, then stop the rest.
+        // The recorder gets its drain time: it closes a valid file with what it has.
+        let plant = &mut children[0];
+        plant.signal(libc::SIGTERM);
+        wait_for_exit(std::slice::from_mut(plant), PLANT_STOP);
+        children.extend(recorder.take().map(|mut r| {
+            wait_for_exit(std::slice::from_mut(&mut r), RECORDER_DRAIN);
+            r
+        }));
+        stop_all(&mut children);
+        return Err(failure.context(format!(
+            "{}; stopped all processes",
+            stopped_text(&children)
+        )));
     }
+
+    // Controllers leave on the end-of-run sample; give them a moment, then stop them (a
+    // stopped or hung controller is not a failure of the run: the plant has reported).
+    wait_for_exit(&mut children[1..], CONTROLLER_GRACE);
+    let failed_controllers: Vec<String> = children[1..]
+        .iter()
+        .filter_map(|c| match c.status {
+            Some(status) if !status.success() => Some(format!(
+                "{} failed at the end of the run ({})",
+                c.role,
+                describe(status)
+            )),
+            _ => None,
+        })
+        .collect();
     stop_all(&mut children);
     if let Some(rec) = recorder.as_mut() {
         // The recorder leaves once it has drained the end of the run and closed the file.
-        let drain = Instant::now();
-        while outcome.is_ok() && rec.poll()?.is_none() && drain.elapsed() < RECORDER_DRAIN {
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        wait_for_exit(std::slice::from_mut(rec), RECORDER_DRAIN);
         let finished = rec.status;
         stop_all(std::slice::from_mut(rec));
-        if outcome.is_ok() {
-            match finished {
-                None => bail!(
-                    "recorder did not finish within {} s after the run; stopped it",
-                    RECORDER_DRAIN.as_secs()
-                ),
-                Some(status) if !status.success() => bail!(
-                    "recorder failed ({}): the recording is incomplete",
-                    describe(status)
-                ),
-                Some(_) => {}
-            }
+        match finished {
+            None => bail!(
+                "recorder did not finish within {} s after the run; stopped it: the recording \
+                 may be cut off (`hil inspect` says how much was recovered)",
+                RECORDER_DRAIN.as_secs()
+            ),
+            Some(status) if !status.success() => bail!(
+                "recorder failed ({}): the recording is incomplete",
+                describe(status)
+            ),
+            Some(_) => {}
         }
     }
-    if outcome.is_ok() {
-        for child in &children[1..] {
-            if let Some(status) = child.status {
-                if !status.success() {
-                    bail!(
-                        "{} failed at the end of the run ({})",
-                        child.role,
-                        describe(status)
-                    );
-                }
-            }
-        }
+    if let Some(first) = failed_controllers.into_iter().next() {
+        bail!(first);
     }
-    outcome
+    Ok(())
 }
 
-/// How long the recorder may take after the plant finished to drain and close its file.
-const RECORDER_DRAIN: Duration = Duration::from_secs(10);
+/// Polls `children` until each has exited or `limit` has passed.
+fn wait_for_exit(children: &mut [Supervised], limit: Duration) {
+    let started = Instant::now();
+    while started.elapsed() < limit {
+        let mut running = false;
+        for child in children.iter_mut() {
+            running |= matches!(child.poll(), Ok(None));
+        }
+        if !running {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Which processes the launcher had to stop, for the error line.
+fn stopped_text(children: &[Supervised]) -> String {
+    let stopped: Vec<&str> = children
+        .iter()
+        .filter(|c| c.stopped_by_launcher)
+        .map(|c| c.role.as_str())
+        .collect();
+    if stopped.is_empty() {
+        "every process had exited".to_string()
+    } else {
+        format!("the launcher stopped {}", stopped.join(", "))
+    }
+}

@@ -142,11 +142,16 @@ impl Progress {
     /// Starts the display for a run of `n_cycles` cycles of `instance` if stderr is a
     /// terminal; `None` otherwise, or if the telemetry subscriber cannot be created (with a
     /// warning: the run itself does not depend on it).
-    pub fn start_on_terminal(instance: &str, n_cycles: u64, realtime: bool) -> Option<Self> {
-        if !std::io::stderr().is_terminal() {
+    pub fn start_on_terminal(
+        instance: &str,
+        n_cycles: u64,
+        realtime: bool,
+        startup: Duration,
+    ) -> Option<Self> {
+        if !Self::wanted(Display::OnTerminal) {
             return None;
         }
-        match Self::start(instance, n_cycles, realtime) {
+        match Self::start(instance, n_cycles, realtime, startup) {
             Ok(progress) => Some(progress),
             Err(e) => {
                 eprintln!(
@@ -158,14 +163,31 @@ impl Progress {
         }
     }
 
-    fn start(instance: &str, n_cycles: u64, realtime: bool) -> anyhow::Result<Self> {
+    /// Whether a display with this setting would be shown (stderr is a terminal).
+    pub fn wanted(display: Display) -> bool {
+        display == Display::OnTerminal && std::io::stderr().is_terminal()
+    }
+
+    fn start(
+        instance: &str,
+        n_cycles: u64,
+        realtime: bool,
+        startup: Duration,
+    ) -> anyhow::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = mpsc::channel::<anyhow::Result<()>>();
         let thread_stop = Arc::clone(&stop);
         let instance = instance.to_string();
         let thread = std::thread::Builder::new()
             .name("progress".into())
-            .spawn(move || display(&instance, n_cycles, realtime, &thread_stop, ready_tx))
+            .spawn(move || {
+                display(
+                    &instance,
+                    (n_cycles, realtime, startup),
+                    &thread_stop,
+                    ready_tx,
+                )
+            })
             .context("cannot start the progress thread")?;
         // iceoryx2 ports stay in the thread that created them; wait until it has subscribed,
         // since the plant will wait for this subscriber before its first cycle.
@@ -210,14 +232,13 @@ impl Drop for Progress {
 /// The thread: subscribe, then drain and redraw until stopped.
 fn display(
     instance: &str,
-    n_cycles: u64,
-    realtime: bool,
+    (n_cycles, realtime, startup): (u64, bool, Duration),
     stop: &AtomicBool,
     ready: mpsc::Sender<anyhow::Result<()>>,
 ) -> anyhow::Result<()> {
     let subscribed = (|| -> anyhow::Result<_> {
         let node = create_node::<ipc::Service>(instance, "progress")?;
-        let services = HilServices::open(&node, instance)?;
+        let services = HilServices::open(&node, instance, startup)?;
         let receiver = services.telemetry_monitor()?;
         Ok((receiver, services, node))
     })();

@@ -32,6 +32,10 @@ pub struct Args {
     /// cycle.
     #[arg(long, default_value_t = 0)]
     pub expect_monitors: usize,
+    /// Pids of the command publishers the launcher started (comma-separated); a command
+    /// publisher of another process is foreign. Empty: whoever is connected at the start.
+    #[arg(long, value_delimiter = ',')]
+    pub expect_pids: Vec<u32>,
 }
 
 impl Args {
@@ -49,6 +53,7 @@ impl Args {
             .flag("json", self.json)
             .value("expect-recorders", self.expect_recorders)
             .value("expect-monitors", self.expect_monitors)
+            .list("expect-pids", &self.expect_pids)
             .finish()
     }
 }
@@ -67,6 +72,7 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
         instance,
         expect_recorders: args.expect_recorders,
         expect_monitors: args.expect_monitors,
+        expect_pids: args.expect_pids.clone(),
     };
     let report = server::run::<ipc::Service>(&scenario, &options, stop)?;
     let json = serde_json::to_string_pretty(&report)?;
@@ -98,6 +104,7 @@ mod tests {
             json: true,
             expect_recorders: 1,
             expect_monitors: 2,
+            expect_pids: vec![12, 345],
         };
         let argv = std::iter::once("plant-server".to_string()).chain(args.to_args());
         assert_eq!(Args::try_parse_from(argv).unwrap(), args);

@@ -15,17 +15,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
 use runtime::iceoryx2::prelude::Service;
-use runtime::ipc::{HilServices, IpcError, Receiver, Sender};
+use runtime::ipc::{HilServices, IpcError, Origin, Receiver, Role, Sender, ServiceLimits};
 use runtime::report::RunReport;
-use runtime::scenario::{MissPolicy, Mode, Scenario};
+use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, Scenario};
 use runtime::stats::CycleStats;
-use runtime::wait::receive_next;
-use runtime::wire::{self, Command, Sample, Telemetry};
+use runtime::wait::receive_next_from;
+use runtime::wire::{self, Command, RecorderProgress, Sample, Telemetry};
 
+use crate::authority::{Authority, Foreign};
 pub use crate::cycle::MAX_CONTROLLERS;
 use crate::cycle::{
-    cycle_sample, cycle_telemetry, next_sample_status, CycleCommands, CycleLimits, Owners,
-    Rejection, Verdict,
+    cycle_sample, cycle_telemetry, next_sample_status, CycleCommands, CycleLimits, Owners, Verdict,
 };
 use crate::io::{SensorError, Sensors};
 
@@ -39,6 +39,9 @@ pub struct ServerOptions {
     /// Telemetry-only subscribers (the launcher's progress display) that must be connected
     /// before the first cycle.
     pub expect_monitors: usize,
+    /// Pids of the command publishers the launcher started; empty: whoever is connected at
+    /// the start handshake.
+    pub expect_pids: Vec<u32>,
 }
 
 /// How many telemetry subscribers a publish must reach to count as delivered: all but the
@@ -148,14 +151,30 @@ struct Counters {
     saturated_cycles: u64,
     consecutive_misses: u64,
     n_logged_rejections: u32,
+    foreign_commands: u64,
+    foreign_publishers: Vec<String>,
 }
 
 impl Counters {
     /// Counts a rejected command; the first ten are logged.
-    fn reject(&mut self, rejection: &Rejection) {
+    fn reject(&mut self, rejection: &dyn std::fmt::Display) {
         self.rejected += 1;
+        self.log(rejection);
+    }
+
+    /// Counts a command from a process the run did not plan for, naming its sender once.
+    fn foreign(&mut self, foreign: &Foreign) {
+        self.foreign_commands += 1;
+        let text = foreign.to_string();
+        if !self.foreign_publishers.contains(&text) && self.foreign_publishers.len() < 8 {
+            self.foreign_publishers.push(text);
+        }
+        self.log(foreign);
+    }
+
+    fn log(&mut self, what: &dyn std::fmt::Display) {
         if self.n_logged_rejections < 10 {
-            eprintln!("plant-server: rejected command: {rejection}");
+            eprintln!("plant-server: rejected command: {what}");
             self.n_logged_rejections += 1;
             if self.n_logged_rejections == 10 {
                 eprintln!("plant-server: further rejections are counted, not logged");
@@ -164,41 +183,55 @@ impl Counters {
     }
 }
 
-/// In lockstep, how often the wait for commands checks that a command publisher is left.
+/// In lockstep, how often the waits (for commands, for recorders) check that the processes
+/// they wait for are alive.
 const PEER_CHECK_NS: u64 = 100_000_000;
 
 /// The open ports and the fixed settings of a run.
 struct Loop<'a, S: Service> {
     scenario: &'a Scenario,
     options: &'a ServerOptions,
+    stop: &'a AtomicBool,
+    node: runtime::iceoryx2::node::Node<S>,
     services: HilServices<S>,
     sample_tx: Sender<S, Sample>,
     telemetry_tx: Sender<S, Telemetry>,
     command_rx: Receiver<S, Command>,
+    progress_rx: Receiver<S, RecorderProgress>,
+    authority: Authority,
     owners: Owners,
     needed_mask: u32,
     period_ns: u64,
     limits: CycleLimits,
     virtual_latency_ns: u64,
     lockstep_timeout_ns: u64,
+    /// Per recorder (its progress publisher): telemetry taken, pid.
+    recorders: Vec<(u128, RecorderProgress)>,
+    /// In lockstep, no cycle is published more than this many cycles ahead of the slowest
+    /// recorder, so its shared-memory buffers never overflow.
+    recorder_window: u64,
 }
 
 /// How the collection of a cycle's commands ended.
 struct Collected {
     cycle: CycleCommands,
-    /// In lockstep: every command publisher left before the cycle was answered.
-    publishers_gone: bool,
+    /// In lockstep: a command publisher died (or all left) before the cycle was answered.
+    publishers_gone: Option<String>,
     /// When the commands were due (CLOCK_MONOTONIC) [ns].
     deadline_ns: u64,
     /// Telemetry flags raised while collecting.
     flags: u32,
+    /// A foreign command under `run.foreign_publisher = "fail"`.
+    foreign_fault: Option<String>,
+    /// In lockstep: a stop request came while waiting.
+    stopped: bool,
 }
 
 impl<S: Service> Loop<'_, S> {
     /// Receives the commands answering sample `seq` until each needed drive has one or the
     /// deadline passes, filling the reference and timestamps of `telemetry`.
     fn collect(
-        &self,
+        &mut self,
         seq: u64,
         due_ns: u64,
         publish_ns: u64,
@@ -211,20 +244,29 @@ impl<S: Service> Loop<'_, S> {
             Mode::Realtime => due_ns + (run.deadline_fraction * self.period_ns as f64) as u64,
             Mode::Lockstep => publish_ns + self.lockstep_timeout_ns,
         };
-        let mut cycle = CycleCommands::new(seq, self.needed_mask);
-        let mut flags = 0u32;
-        let mut publishers_gone = false;
-        while !cycle.is_complete() {
-            // Lockstep waits long: look every 100 ms whether anyone is left to answer.
+        let mut collected = Collected {
+            cycle: CycleCommands::new(seq, self.needed_mask),
+            publishers_gone: None,
+            deadline_ns,
+            flags: 0,
+            foreign_fault: None,
+            stopped: false,
+        };
+        while !collected.cycle.is_complete() {
+            // Lockstep waits long: look every 100 ms whether those it waits for are alive.
             let wait_until = match run.mode {
                 Mode::Realtime => deadline_ns,
                 Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
             };
-            let Some(cmd) = receive_next(&self.command_rx, run.plant_wait, None, wait_until)?
-            else {
+            let received = receive_next_from(&self.command_rx, run.plant_wait, None, wait_until)?;
+            let Some((cmd, origin)) = received else {
                 if wait_until < deadline_ns {
-                    if self.services.command_publisher_count() == 0 {
-                        publishers_gone = true;
+                    if self.stop.load(Ordering::Relaxed) {
+                        collected.stopped = true;
+                        break;
+                    }
+                    collected.publishers_gone = self.publishers_gone();
+                    if collected.publishers_gone.is_some() {
                         break;
                     }
                     continue;
@@ -232,26 +274,59 @@ impl<S: Service> Loop<'_, S> {
                 break;
             };
             let arrival_ns = monotonic_ns();
+            if let Err(foreign) = self.authority.check(cmd.controller_id, &origin) {
+                self.on_foreign(&foreign, &mut collected, counters);
+                continue;
+            }
             let offset_ns = match run.mode {
                 Mode::Realtime => arrival_ns.saturating_sub(due_ns),
                 Mode::Lockstep => self.virtual_latency_ns,
             };
             let owned = self.owners.mask_of(cmd.controller_id);
+            let cycle = &mut collected.cycle;
             match cycle.offer(&cmd, owned, n_drives, offset_ns, arrival_ns, telemetry) {
                 Verdict::Answered => {}
                 Verdict::Late => counters.late_commands += 1,
                 Verdict::Rejected(rejection) => {
                     counters.reject(&rejection);
-                    flags |= wire::TELEMETRY_REJECTED;
+                    collected.flags |= wire::TELEMETRY_REJECTED;
                 }
             }
         }
-        Ok(Collected {
-            cycle,
-            publishers_gone,
-            deadline_ns,
-            flags,
-        })
+        Ok(collected)
+    }
+
+    fn on_foreign(&self, foreign: &Foreign, collected: &mut Collected, counters: &mut Counters) {
+        counters.foreign(foreign);
+        collected.flags |= wire::TELEMETRY_REJECTED | wire::TELEMETRY_FOREIGN;
+        if self.scenario.run.foreign_publisher == ForeignPolicy::Fail
+            && collected.foreign_fault.is_none()
+        {
+            collected.foreign_fault = Some(format!(
+                "foreign command rejected: {foreign} (run.foreign_publisher = \"fail\")"
+            ));
+        }
+    }
+
+    /// In lockstep, why the command publishers of the handshake can no longer answer: some
+    /// died (iceoryx2's dead-node detection; their resources are removed), or all left.
+    fn publishers_gone(&self) -> Option<String> {
+        let dead = runtime::ipc::reap_dead_nodes(&self.node);
+        let pids: Vec<u32> = self.authority.pids().collect();
+        let dead_publishers: Vec<String> = dead
+            .iter()
+            .filter(|d| pids.contains(&d.pid))
+            .map(|d| format!("{} (pid {})", d.name, d.pid))
+            .collect();
+        if !dead_publishers.is_empty() {
+            return Some(format!("{} died", dead_publishers.join(", ")));
+        }
+        if self.services.command_publisher_count() == 0 {
+            return Some(
+                "every command publisher (controller or CAN drive-sim) has gone".to_string(),
+            );
+        }
+        None
     }
 
     /// Counts a missed cycle and applies the miss policy; returns the fault it causes.
@@ -264,10 +339,9 @@ impl<S: Service> Loop<'_, S> {
     ) -> Option<String> {
         let run = &self.scenario.run;
         let missing = collected.cycle.missing();
-        let mut fault = if collected.publishers_gone {
+        let mut fault = if let Some(gone) = &collected.publishers_gone {
             Some(format!(
-                "lockstep: no command for drives {missing:#b} of sample {seq}: every command \
-                 publisher (controller or CAN drive-sim) has gone"
+                "lockstep: no command for drives {missing:#b} of sample {seq}: {gone}"
             ))
         } else if run.mode == Mode::Lockstep {
             Some(format!(
@@ -294,6 +368,58 @@ impl<S: Service> Loop<'_, S> {
         fault
     }
 
+    /// Lockstep back-pressure: waits until every recorder has taken the recording up to
+    /// `seq - recorder_window`, so no buffer of a recorder overflows however long the run
+    /// is. A recorder that died, or made no progress for `run.startup_timeout_s`, ends the
+    /// run with a fault (the plant never waits forever, never drops silently).
+    fn wait_for_recorders(&mut self, seq: u64) -> Result<Option<String>, ServerError> {
+        let needed = seq.saturating_sub(self.recorder_window);
+        let mut waited_since: Option<u64> = None;
+        loop {
+            while let Some((progress, origin)) = self.progress_rx.try_receive_from()? {
+                self.note_progress(progress, &origin);
+            }
+            let slowest = self.recorders.iter().map(|(_, p)| p.telemetry_taken).min();
+            if self.recorders.len() >= self.options.expect_recorders
+                && slowest.is_none_or(|taken| taken >= needed)
+            {
+                return Ok(None);
+            }
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(Some(format!("stopped by signal after {seq} cycles")));
+            }
+            let now = monotonic_ns();
+            let since = *waited_since.get_or_insert(now);
+            let dead = runtime::ipc::reap_dead_nodes(&self.node);
+            if let Some(d) = dead.iter().find(|d| d.name.starts_with("recorder")) {
+                return Ok(Some(format!(
+                    "lockstep: recorder {} (pid {}) died before cycle {seq}",
+                    d.name, d.pid
+                )));
+            }
+            if now - since > self.lockstep_timeout_ns {
+                return Ok(Some(format!(
+                    "lockstep: a recorder made no progress for {} s (it has {} of {seq} cycles); \
+                     the run cannot go on without losing data",
+                    self.scenario.run.startup_timeout_s,
+                    slowest.unwrap_or(0)
+                )));
+            }
+            std::thread::sleep(std::time::Duration::from_micros(50));
+        }
+    }
+
+    fn note_progress(&mut self, progress: RecorderProgress, origin: &Origin) {
+        match self
+            .recorders
+            .iter_mut()
+            .find(|(id, _)| *id == origin.publisher_id)
+        {
+            Some((_, latest)) => *latest = progress,
+            None => self.recorders.push((origin.publisher_id, progress)),
+        }
+    }
+
     fn publish_telemetry(&mut self, telemetry: &Telemetry) -> Result<(), ServerError> {
         let expected = telemetry_expected(&self.services, self.options);
         self.telemetry_tx.send(telemetry, expected)?;
@@ -311,16 +437,26 @@ pub fn run<S: Service>(
     let info = plant.info().clone();
     let run = &scenario.run;
     let period = period_ns(run.rate_hz);
+    let n_controllers = scenario.controllers.len();
 
     let node = runtime::ipc::create_node::<S>(&options.instance, "plant-server")?;
-    let services = HilServices::<S>::open(&node, &options.instance)?;
+    let limits = ServiceLimits::for_run(
+        n_controllers,
+        options.expect_recorders,
+        options.expect_monitors,
+    );
+    let services = HilServices::<S>::join(&node, &options.instance, Role::Owner(limits))?;
     let mut lp = Loop {
         sample_tx: services.sample_publisher()?,
         telemetry_tx: services.telemetry_publisher()?,
         command_rx: services.command_subscriber()?,
+        progress_rx: services.progress_subscriber()?,
+        node,
         services,
         scenario,
         options,
+        stop,
+        authority: Authority::default(),
         owners: Owners::of(scenario),
         needed_mask: scenario.owned_drives_mask(),
         period_ns: period,
@@ -331,22 +467,47 @@ pub fn run<S: Service>(
         },
         virtual_latency_ns: (run.virtual_latency_us * 1000.0).round() as u64,
         lockstep_timeout_ns: (run.startup_timeout_s * 1e9) as u64,
+        recorders: Vec::new(),
+        recorder_window: (runtime::ipc::MAX_SUBSCRIBER_BUFFER / (2 * (n_controllers + 1))) as u64,
     };
     wait_for_peers(&lp.services, scenario, options, stop)?;
+
+    let mut counters = Counters::default();
+    let mut fault: Option<String> = None;
+    // The start handshake: the command publishers connected now are the ones that command.
+    let (authority, unplanned) =
+        Authority::handshake(lp.services.command_publishers(), &options.expect_pids);
+    lp.authority = authority;
+    for foreign in &unplanned {
+        counters.foreign(foreign);
+        if run.foreign_publisher == ForeignPolicy::Fail && fault.is_none() {
+            fault = Some(format!(
+                "start handshake: {foreign} (run.foreign_publisher = \"fail\")"
+            ));
+        }
+    }
 
     let mut sensors = Sensors::new(&scenario.plant, run.seed);
     let mut stats = CycleStats::default();
     let mut tracking = Tracking::default();
-    let mut counters = Counters::default();
     let mut applied = DriveVoltages::default();
-    let mut fault: Option<String> = None;
     let mut sample_status = 0u32;
+    let lockstep_recorders = run.mode == Mode::Lockstep && options.expect_recorders > 0;
 
     let wall_start = monotonic_ns();
     let mut pacer = Pacer::new(wall_start + 2_000_000, period, run.spin_tail_us * 1000);
     let mut cycles_done = 0u64;
 
     for seq in 0..scenario.n_cycles() {
+        if fault.is_some() {
+            break;
+        }
+        if lockstep_recorders {
+            fault = lp.wait_for_recorders(seq)?;
+            if fault.is_some() {
+                break;
+            }
+        }
         let (due_ns, lateness_ns) = match run.mode {
             Mode::Realtime => {
                 let (tick, lateness) = pacer.wait_next();
@@ -380,7 +541,9 @@ pub fn run<S: Service>(
             &mut telemetry,
             &mut counters,
         )?;
-        if collected.cycle.is_complete() {
+        if collected.stopped {
+            fault = Some(format!("stopped by signal in cycle {seq}"));
+        } else if collected.cycle.is_complete() {
             counters.consecutive_misses = 0;
             stats.record_exchange(
                 publish_ns,
@@ -390,6 +553,9 @@ pub fn run<S: Service>(
             );
         } else {
             fault = lp.on_miss(seq, due_ns, &mut collected, &mut counters);
+        }
+        if fault.is_none() {
+            fault = collected.foreign_fault.take();
         }
         if fault.is_some() {
             // Fault reaction: zero voltage (recorded as applied), then the run ends.
@@ -452,7 +618,7 @@ pub fn run<S: Service>(
         undelivered: lp.sample_tx.n_undelivered + lp.telemetry_tx.n_undelivered,
     };
     Ok(report(
-        scenario, options, &info, finished, &counters, &tracking, &stats,
+        scenario, options, &info, finished, counters, &tracking, &stats,
     ))
 }
 
@@ -470,7 +636,7 @@ fn report(
     options: &ServerOptions,
     info: &PlantInfo,
     finished: Finished,
-    counters: &Counters,
+    counters: Counters,
     tracking: &Tracking,
     stats: &CycleStats,
 ) -> RunReport {
@@ -518,6 +684,8 @@ fn report(
         rejected_commands: counters.rejected,
         saturated_cycles: counters.saturated_cycles,
         undelivered_messages: undelivered,
+        foreign_commands: counters.foreign_commands,
+        foreign_publishers: counters.foreign_publishers,
         fault,
         round_trip_ns: latency.round_trip_ns,
         sample_latency_ns: latency.sample_latency_ns,
@@ -574,6 +742,11 @@ fn wait_for_peers<S: Service>(
                 "telemetry subscribers (recorders and monitors)",
                 services.telemetry_subscriber_count(),
                 options.expect_recorders + options.expect_monitors,
+            ),
+            (
+                "recorders",
+                services.recorder_count(),
+                options.expect_recorders,
             ),
         ];
         let missing = checks.iter().find(|(_, have, want)| have < want);

@@ -12,6 +12,9 @@ use runtime::scenario::Scenario;
 use runtime::wait::{receive_next, WaitStrategy};
 use runtime::wire::{self, Command};
 
+/// How long a test's peers wait for the plant's services.
+const STARTUP: std::time::Duration = std::time::Duration::from_secs(5);
+
 fn scenario(n_cycles: u32, virtual_latency_us: f64) -> Scenario {
     let mut s = Scenario::default_scenario();
     s.run.duration_s = n_cycles as f64 / s.run.rate_hz;
@@ -31,6 +34,7 @@ fn run_with(
         instance: instance.to_string(),
         expect_recorders: 0,
         expect_monitors: 0,
+        expect_pids: Vec::new(),
     };
     run_with_options(scenario, &options, script)
 }
@@ -46,7 +50,7 @@ fn run_with_options(
         let inst = options.instance.clone();
         let controller = scope.spawn(move || {
             let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
-            let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
+            let services = HilServices::<local::Service>::open(&node, &inst, STARTUP).unwrap();
             let rx = services.sample_subscriber().unwrap();
             let mut tx = services.command_publisher().unwrap();
             loop {
@@ -155,13 +159,14 @@ fn lockstep_run_ends_with_a_fault_when_every_command_publisher_has_gone() {
         instance: instance.clone(),
         expect_recorders: 0,
         expect_monitors: 0,
+        expect_pids: Vec::new(),
     };
     let report = thread::scope(|scope| {
         let inst = instance.clone();
         // Answers samples 0..=9, then leaves (its publisher goes with it).
         let controller = scope.spawn(move || {
             let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
-            let services = HilServices::<local::Service>::open(&node, &inst).unwrap();
+            let services = HilServices::<local::Service>::open(&node, &inst, STARTUP).unwrap();
             let rx = services.sample_subscriber().unwrap();
             let mut tx = services.command_publisher().unwrap();
             loop {
@@ -191,36 +196,62 @@ fn lockstep_run_ends_with_a_fault_when_every_command_publisher_has_gone() {
     );
 }
 
-/// Runs `n_cycles` with a constant command while `recorders` full recorders and `monitors`
-/// telemetry monitors are connected and never drained (their buffers fill up).
+/// Runs `scenario` with a constant command while `recorders` recorders and `monitors`
+/// telemetry monitors are connected and never drained (their buffers fill up); each
+/// recorder reports its progress once (nothing taken) and then stalls.
 fn run_with_idle_observers(
-    n_cycles: u32,
+    scenario: &Scenario,
     instance: &str,
     recorders: usize,
     monitors: usize,
 ) -> runtime::report::RunReport {
-    let node = runtime::ipc::create_node::<local::Service>(instance, "observers").unwrap();
-    let services = HilServices::<local::Service>::open(&node, instance).unwrap();
-    let _recorders: Vec<_> = (0..recorders)
-        .map(|_| services.recorder_subscribers().unwrap())
-        .collect();
-    let _monitors: Vec<_> = (0..monitors)
-        .map(|_| services.telemetry_monitor().unwrap())
-        .collect();
     let options = ServerOptions {
         instance: instance.to_string(),
         expect_recorders: recorders,
         expect_monitors: monitors,
+        expect_pids: Vec::new(),
     };
-    run_with_options(&scenario(n_cycles, 20.0), &options, |_| vec![constant(0.0)])
+    let done = AtomicBool::new(false);
+    thread::scope(|scope| {
+        scope.spawn(|| {
+            let node = runtime::ipc::create_node::<local::Service>(instance, "observers").unwrap();
+            let services = HilServices::<local::Service>::open(&node, instance, STARTUP).unwrap();
+            let _recorders: Vec<_> = (0..recorders)
+                .map(|_| {
+                    let mut progress = services.progress_publisher().unwrap();
+                    let ports = services.recorder_subscribers().unwrap();
+                    // Until the plant's handshake has seen it, then never again.
+                    for _ in 0..50 {
+                        progress
+                            .send(&wire::RecorderProgress::default(), 1)
+                            .unwrap();
+                        thread::sleep(std::time::Duration::from_millis(2));
+                    }
+                    (progress, ports)
+                })
+                .collect();
+            let _monitors: Vec<_> = (0..monitors)
+                .map(|_| services.telemetry_monitor().unwrap())
+                .collect();
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                thread::sleep(std::time::Duration::from_millis(5));
+            }
+        });
+        let report = run_with_options(scenario, &options, |_| vec![constant(0.0)]);
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        report
+    })
 }
 
 /// More cycles than a subscriber buffer holds (`MAX_SUBSCRIBER_BUFFER` = 8192).
 const OVERFLOW_CYCLES: u32 = 9_000;
 
 #[test]
-fn a_stalled_recorder_shows_as_undelivered_messages() {
-    let report = run_with_idle_observers(OVERFLOW_CYCLES, "local-stalled-rec", 1, 0);
+fn a_stalled_recorder_in_realtime_shows_as_undelivered_messages() {
+    let mut s = scenario(OVERFLOW_CYCLES, 20.0);
+    s.run.mode = runtime::scenario::Mode::Realtime;
+    s.run.fault_after_misses = 0;
+    let report = run_with_idle_observers(&s, "local-stalled-rec", 1, 0);
     assert_eq!(report.cycles, OVERFLOW_CYCLES as u64);
     // Samples and telemetry beyond the buffer did not reach the recorder: counted.
     assert!(
@@ -231,8 +262,23 @@ fn a_stalled_recorder_shows_as_undelivered_messages() {
 }
 
 #[test]
+fn a_stalled_recorder_in_lockstep_holds_the_plant_then_ends_the_run_with_a_fault() {
+    let mut s = scenario(OVERFLOW_CYCLES, 20.0);
+    s.run.startup_timeout_s = 1.0;
+    let report = run_with_idle_observers(&s, "local-stalled-rec-ls", 1, 0);
+    // The plant ran cycles 0..=2048, a window (8192 / 4 cycles) ahead of the recorder's
+    // progress (nothing taken): it never overflowed the recorder's buffers, and it did not
+    // wait forever.
+    assert_eq!(report.undelivered_messages, 0);
+    assert_eq!(report.cycles, 2049);
+    let fault = report.fault.unwrap_or_default();
+    assert!(fault.contains("recorder made no progress"), "{fault}");
+}
+
+#[test]
 fn a_stalled_progress_monitor_does_not_count_as_undelivered() {
-    let report = run_with_idle_observers(OVERFLOW_CYCLES, "local-stalled-mon", 0, 1);
+    let report =
+        run_with_idle_observers(&scenario(OVERFLOW_CYCLES, 20.0), "local-stalled-mon", 0, 1);
     assert_eq!(report.cycles, OVERFLOW_CYCLES as u64);
     assert_eq!(report.undelivered_messages, 0);
 }

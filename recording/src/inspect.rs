@@ -82,6 +82,9 @@ pub struct Inspection {
     pub latency_ns: LatencyPercentiles,
     /// The recorder's own counts (metadata record `recording`).
     pub recorder: BTreeMap<String, String>,
+    /// Whether the file is whole (summary, index and every CRC checked), or how much of a
+    /// cut-off file was recovered.
+    pub integrity: crate::reader::Integrity,
 }
 
 /// Missing sequence numbers in an ascending series starting at 0.
@@ -185,6 +188,7 @@ pub fn inspection(path: &Path, rec: &Recording) -> Inspection {
             tick_lateness_ns: tick_lateness,
         },
         recorder: rec.metadata.clone(),
+        integrity: rec.integrity.clone(),
     }
 }
 
@@ -221,6 +225,17 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<i32> {
         return Ok(0);
     }
     println!("{}", summary.file);
+    let integrity = &summary.integrity;
+    match &integrity.cut_off {
+        None => println!(
+            "  file          complete: {} bytes, {} chunks, every CRC checked",
+            integrity.file_bytes, integrity.chunks
+        ),
+        Some(why) => println!(
+            "  file          CUT OFF: {why}; recovered {} messages in {} complete chunks of {} bytes",
+            integrity.messages, integrity.chunks, integrity.file_bytes
+        ),
+    }
     println!(
         "  duration      {:.4} s simulated, {:.3} s wall{}",
         summary.duration_s,

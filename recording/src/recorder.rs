@@ -18,15 +18,14 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use runtime::iceoryx2::prelude::ipc;
-use runtime::ipc::HilServices;
+use runtime::ipc::{HilServices, Receiver};
 use runtime::scenario::Scenario;
-use runtime::wire::{self, Command, Sample, Telemetry};
+use runtime::wire::{self, Command, RecorderProgress, Sample, Telemetry};
 
 use crate::format::{
     event_kind, CommandRecord, EventRecord, LatencyRecord, SampleRecord, TelemetryRecord,
@@ -68,9 +67,16 @@ const POLL_SLEEP: Duration = Duration::from_micros(200);
 const QUIET_AFTER_END: Duration = Duration::from_millis(50);
 /// Messages taken from one topic per polling round.
 const MAX_PER_ROUND: usize = 1024;
-/// Messages the writer may be behind (about 350 MB); beyond it the recorder stops draining,
-/// the shared-memory buffers fill, and what the plant cannot deliver is counted as lost.
-const MAX_BACKLOG: usize = 1 << 20;
+/// Rounds the writer may be behind (each at most 3 x [`MAX_PER_ROUND`] messages, about 1 MB):
+/// the recorder's memory is bounded; beyond it the drain waits, and so does a lockstep plant.
+const QUEUE_BATCHES: usize = 8;
+/// How often the recorder tells the plant its progress when nothing new came.
+const PROGRESS_PERIOD: Duration = Duration::from_millis(10);
+/// After SIGINT/SIGTERM, how long the recorder keeps taking what the plant still publishes
+/// (its end-of-run sample) before it closes the file.
+const STOP_DRAIN: Duration = Duration::from_secs(2);
+/// Sequence gaps logged one per line; further ones are counted in the final line.
+const MAX_LOGGED_GAPS: u64 = 10;
 
 /// Sequence-number bookkeeping for the whole recording.
 #[derive(Default)]
@@ -88,6 +94,8 @@ struct Tracker {
     telemetry: TopicCount,
     commands: TopicCount,
     n_skipped_commands: u64,
+    /// Sequence gaps seen (the first [`MAX_LOGGED_GAPS`] are logged).
+    n_gaps: u64,
     end_of_run_seq: Option<u64>,
     period_ns: Option<u64>,
 }
@@ -126,8 +134,14 @@ pub fn main_with(args: RecordArgs) -> anyhow::Result<i32> {
         .transpose()?;
 
     let node = runtime::ipc::create_node::<ipc::Service>(&args.instance, "recorder")?;
-    let services = HilServices::<ipc::Service>::open(&node, &args.instance)?;
+    let startup_s = scenario.as_ref().map_or(20.0, |s| s.run.startup_timeout_s);
+    let services = HilServices::<ipc::Service>::open(
+        &node,
+        &args.instance,
+        Duration::from_secs_f64(startup_s),
+    )?;
     let (sample_rx, command_rx, telemetry_rx) = services.recorder_subscribers()?;
+    let mut progress_tx = services.progress_publisher()?;
 
     let mut tracker = Tracker {
         period_ns: scenario
@@ -141,70 +155,70 @@ pub fn main_with(args: RecordArgs) -> anyhow::Result<i32> {
         }
     }
     // Draining (a copy out of shared memory) is far faster than writing JSON into a zstd
-    // stream, so a lockstep plant that outruns the writer fills this in-memory queue instead
-    // of the shared-memory buffers.
-    let (queue_tx, queue_rx) = std::sync::mpsc::channel::<Received>();
-    let backlog = Arc::new(AtomicUsize::new(0));
-    let writer_backlog = Arc::clone(&backlog);
+    // stream. The queue to the writer is bounded (memory stays flat); when it is full the
+    // drain stops, the progress the lockstep plant waits for stops with it, and the plant
+    // waits instead of overflowing our shared-memory buffers.
+    let (queue_tx, queue_rx) = std::sync::mpsc::sync_channel::<Vec<Received>>(QUEUE_BATCHES);
     let writer = std::thread::Builder::new()
         .name("recorder-writer".to_string())
         .spawn(move || -> anyhow::Result<(Writer, Tracker)> {
-            for received in queue_rx {
-                writer_backlog.fetch_sub(1, Ordering::Relaxed);
-                match received {
-                    Received::Sample(s) => on_sample(&mut out, &mut tracker, &s)?,
-                    Received::Command(c) => on_command(&mut out, &mut tracker, &c)?,
-                    Received::Telemetry(t) => on_telemetry(&mut out, &mut tracker, &t)?,
+            for batch in queue_rx {
+                for received in batch {
+                    match received {
+                        Received::Sample(s) => on_sample(&mut out, &mut tracker, &s)?,
+                        Received::Command(c) => on_command(&mut out, &mut tracker, &c)?,
+                        Received::Telemetry(t) => on_telemetry(&mut out, &mut tracker, &t)?,
+                    }
                 }
             }
             Ok((out, tracker))
         })
         .context("cannot start the recorder's writer thread")?;
 
-    let mut commands = Vec::with_capacity(MAX_PER_ROUND);
-    let mut end_of_run_seen = false;
+    let mut progress = RecorderProgress {
+        telemetry_taken: 0,
+        pid: std::process::id(),
+        reserved: 0,
+    };
+    let mut pending: Option<Vec<Received>> = None;
+    let mut drain = Drain::default();
+    let mut last_progress_at: Option<Instant> = None;
     let mut last_message_at = Instant::now();
+    let mut stopped_at: Option<Instant> = None;
     let stopped_by_signal = loop {
-        let mut round = Vec::with_capacity(3 * MAX_PER_ROUND);
-        if backlog.load(Ordering::Relaxed) < MAX_BACKLOG {
-            // Commands first, then samples: a command was sent after the sample it answers,
-            // so the writer sees that sample (and learns the period) first. At most
-            // MAX_PER_ROUND per topic, so that no topic waits while another is drained.
-            while commands.len() < MAX_PER_ROUND {
-                let Some(c) = command_rx.try_receive()? else {
-                    break;
-                };
-                commands.push(c);
-            }
-            for _ in 0..MAX_PER_ROUND {
-                let Some(s) = sample_rx.try_receive()? else {
-                    break;
-                };
-                end_of_run_seen |= s.status & wire::SAMPLE_END_OF_RUN != 0;
-                round.push(Received::Sample(s));
-            }
-            round.extend(commands.drain(..).map(Received::Command));
-            for _ in 0..MAX_PER_ROUND {
-                let Some(t) = telemetry_rx.try_receive()? else {
-                    break;
-                };
-                round.push(Received::Telemetry(t));
-            }
+        if stop.load(Ordering::Relaxed) {
+            stopped_at.get_or_insert_with(Instant::now);
         }
-        let n_received = round.len();
-        backlog.fetch_add(n_received, Ordering::Relaxed);
-        if round.into_iter().any(|r| queue_tx.send(r).is_err()) {
-            // The writer stopped on an error; its result says which.
-            break false;
-        }
+        let batch = match pending.take() {
+            Some(batch) => batch,
+            None => drain.round(&sample_rx, &command_rx, &telemetry_rx)?,
+        };
+        let n_received = batch.len();
+        let taken = drain.telemetry_taken;
         if n_received > 0 {
+            match queue_tx.try_send(batch) {
+                Ok(()) => progress.telemetry_taken = taken,
+                Err(std::sync::mpsc::TrySendError::Full(batch)) => pending = Some(batch),
+                // The writer stopped on an error; its result says which.
+                Err(std::sync::mpsc::TrySendError::Disconnected(_)) => break false,
+            }
             last_message_at = Instant::now();
-        } else {
-            if end_of_run_seen && last_message_at.elapsed() > QUIET_AFTER_END {
+        }
+        // Progress after every hand-off, and every 10 ms anyway (a plant that started after
+        // our last one still learns where we are).
+        if last_progress_at.is_none_or(|at| at.elapsed() > PROGRESS_PERIOD) || n_received > 0 {
+            progress_tx.send(&progress, 1)?;
+            last_progress_at = Some(Instant::now());
+        }
+        if n_received == 0 || pending.is_some() {
+            let quiet = last_message_at.elapsed() > QUIET_AFTER_END;
+            if drain.end_of_run_seen && quiet && pending.is_none() {
                 break false;
             }
-            if stop.load(Ordering::Relaxed) {
-                break true;
+            // Stopped by a signal: the plant ends its run too (it sends the end-of-run
+            // sample); keep taking what it publishes for a while, then close the file.
+            if stopped_at.is_some_and(|at| at.elapsed() > STOP_DRAIN) && pending.is_none() {
+                break !drain.end_of_run_seen;
             }
             std::thread::sleep(POLL_SLEEP);
         }
@@ -214,6 +228,51 @@ pub fn main_with(args: RecordArgs) -> anyhow::Result<i32> {
         .join()
         .map_err(|_| anyhow::anyhow!("the recorder's writer thread panicked"))??;
     finish(out, tracker, stopped_by_signal)
+}
+
+/// What the drain has taken out of shared memory.
+#[derive(Default)]
+struct Drain {
+    end_of_run_seen: bool,
+    /// The next telemetry sequence number (what the plant's back-pressure compares with).
+    telemetry_taken: u64,
+}
+
+impl Drain {
+    /// Takes up to [`MAX_PER_ROUND`] messages of each topic. Commands first, then samples:
+    /// a command was sent after the sample it answers, so the writer sees that sample (and
+    /// learns the period) first; per topic at most a round, so no topic waits for another.
+    fn round(
+        &mut self,
+        sample_rx: &Receiver<ipc::Service, Sample>,
+        command_rx: &Receiver<ipc::Service, Command>,
+        telemetry_rx: &Receiver<ipc::Service, Telemetry>,
+    ) -> anyhow::Result<Vec<Received>> {
+        let mut commands = Vec::new();
+        while commands.len() < MAX_PER_ROUND {
+            let Some(c) = command_rx.try_receive()? else {
+                break;
+            };
+            commands.push(Received::Command(c));
+        }
+        let mut round = Vec::with_capacity(commands.len() + 2 * MAX_PER_ROUND);
+        for _ in 0..MAX_PER_ROUND {
+            let Some(s) = sample_rx.try_receive()? else {
+                break;
+            };
+            self.end_of_run_seen |= s.status & wire::SAMPLE_END_OF_RUN != 0;
+            round.push(Received::Sample(s));
+        }
+        round.extend(commands);
+        for _ in 0..MAX_PER_ROUND {
+            let Some(t) = telemetry_rx.try_receive()? else {
+                break;
+            };
+            self.telemetry_taken = self.telemetry_taken.max(t.seq + 1);
+            round.push(Received::Telemetry(t));
+        }
+        Ok(round)
+    }
 }
 
 /// A message taken out of shared memory, on its way to the writer thread.
@@ -228,8 +287,7 @@ enum Received {
 fn check_sequence(
     out: &mut Writer,
     topic: &'static str,
-    next_seq: &mut u64,
-    count: &mut TopicCount,
+    (next_seq, count, n_gaps): (&mut u64, &mut TopicCount, &mut u64),
     seq: u64,
     (log_time_ns, publish_time_ns): (u64, u64),
 ) -> anyhow::Result<()> {
@@ -237,7 +295,10 @@ fn check_sequence(
         let lost = seq.saturating_sub(*next_seq);
         count.lost += lost;
         let message = format!("{topic}: expected seq {next_seq}, got {seq} ({lost} lost)");
-        eprintln!("recorder: {message}");
+        *n_gaps += 1;
+        if *n_gaps <= MAX_LOGGED_GAPS {
+            eprintln!("recorder: {message}");
+        }
         let event = EventRecord {
             seq,
             kind: event_kind::SEQUENCE_GAP.to_string(),
@@ -253,9 +314,13 @@ fn on_sample(out: &mut Writer, tracker: &mut Tracker, s: &Sample) -> anyhow::Res
     if tracker.period_ns.is_none() && s.seq > 0 {
         tracker.period_ns = Some(s.sim_time_ns / s.seq);
     }
-    let (next, count) = (&mut tracker.next_sample_seq, &mut tracker.samples);
     let at = (s.sim_time_ns, s.publish_ns);
-    check_sequence(out, TOPIC_SAMPLE, next, count, s.seq, at)?;
+    let state = (
+        &mut tracker.next_sample_seq,
+        &mut tracker.samples,
+        &mut tracker.n_gaps,
+    );
+    check_sequence(out, TOPIC_SAMPLE, state, s.seq, at)?;
     if s.status & wire::SAMPLE_END_OF_RUN != 0 {
         // Not a cycle: it only tells the controllers (and us) that the run is over.
         tracker.end_of_run_seq = Some(s.seq);
@@ -297,9 +362,13 @@ fn on_command(out: &mut Writer, tracker: &mut Tracker, c: &Command) -> anyhow::R
 }
 
 fn on_telemetry(out: &mut Writer, tracker: &mut Tracker, t: &Telemetry) -> anyhow::Result<()> {
-    let (next, count) = (&mut tracker.next_telemetry_seq, &mut tracker.telemetry);
     let at = (t.sim_time_ns, t.sample_publish_ns);
-    check_sequence(out, TOPIC_TELEMETRY, next, count, t.seq, at)?;
+    let state = (
+        &mut tracker.next_telemetry_seq,
+        &mut tracker.telemetry,
+        &mut tracker.n_gaps,
+    );
+    check_sequence(out, TOPIC_TELEMETRY, state, t.seq, at)?;
     tracker.telemetry.recorded += 1;
     let (log_time, publish_time) = (t.sim_time_ns, t.sample_publish_ns);
     out.write(
@@ -412,6 +481,12 @@ fn finish(out: Writer, mut tracker: Tracker, stopped_by_signal: bool) -> anyhow:
         eprintln!(
             "recorder: {TOPIC_COMMAND}: {} samples not answered by a controller (deadline misses, not lost)",
             tracker.n_skipped_commands
+        );
+    }
+    if tracker.n_gaps > MAX_LOGGED_GAPS {
+        eprintln!(
+            "recorder: {} sequence gaps in all ({} logged)",
+            tracker.n_gaps, MAX_LOGGED_GAPS
         );
     }
     if stopped_by_signal && tracker.end_of_run_seq.is_none() {

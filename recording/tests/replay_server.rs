@@ -23,13 +23,17 @@ fn record_in_process(scenario: &Scenario, instance: &str) -> Recording {
         instance: instance.to_string(),
         expect_recorders: 1,
         expect_monitors: 0,
+        expect_pids: Vec::new(),
     };
     let stop = AtomicBool::new(false);
     thread::scope(|scope| {
         let recorder = scope.spawn(|| {
             let node = runtime::ipc::create_node::<local::Service>(instance, "rec").unwrap();
-            let services = HilServices::<local::Service>::open(&node, instance).unwrap();
+            let startup = std::time::Duration::from_secs(5);
+            let services = HilServices::<local::Service>::open(&node, instance, startup).unwrap();
             let (samples, commands, telemetry) = services.recorder_subscribers().unwrap();
+            let mut progress_tx = services.progress_publisher().unwrap();
+            let mut progress = wire::RecorderProgress::default();
             let mut rec = Recording {
                 scenario: Some(scenario.to_toml()),
                 ..Recording::default()
@@ -51,8 +55,10 @@ fn record_in_process(scenario: &Scenario, instance: &str) -> Recording {
                 }
                 while let Some(t) = telemetry.try_receive().unwrap() {
                     got = true;
+                    progress.telemetry_taken = t.seq + 1;
                     rec.telemetry.push(TelemetryRecord::new(&t));
                 }
+                progress_tx.send(&progress, 1).unwrap();
                 if end && !got {
                     return rec;
                 }

@@ -8,15 +8,23 @@
 
 use core::time::Duration;
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::node::NodeView;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::publisher::PublisherCreateError;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::subscriber::SubscriberCreateError;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::{EventCreateError, EventOpenError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError,
+};
+use iceoryx2::service::header::payload_header::PayloadHeader;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use crate::names::InstanceNames;
-use crate::wire::{Command, Sample, Telemetry};
+use crate::wire::{Command, RecorderProgress, Sample, Telemetry};
 
 /// Most processes that may attach to one instance (plant, controllers, bridges, recorder, bench).
 pub const MAX_NODES: usize = 16;
@@ -65,6 +73,38 @@ pub enum IpcError {
         /// iceoryx2's error.
         source: Iox2Error,
     },
+    /// The services of the instance exist already: another process owns the instance.
+    #[error("instance {instance:?} is already in use{}", owner_text(owners))]
+    InstanceInUse {
+        /// Instance.
+        instance: String,
+        /// The live processes of the instance: node name and pid.
+        owners: Vec<(String, u32)>,
+    },
+    /// Nobody created the instance's services within the wait.
+    #[error("no plant-server serves instance {instance:?}: its services did not appear within {waited_s} s")]
+    NotServed {
+        /// Instance.
+        instance: String,
+        /// How long we waited [s].
+        waited_s: f64,
+    },
+    /// A port could not be created because every slot the owner planned for is taken: the run
+    /// did not plan for this process, or a process it did not start took a slot.
+    #[error(
+        "cannot create {port} on service {service:?}: all {max} slots the run planned are taken{}",
+        owner_text(holders)
+    )]
+    PortsExhausted {
+        /// Port kind.
+        port: &'static str,
+        /// Service name.
+        service: String,
+        /// Slots.
+        max: usize,
+        /// The live processes of the instance: node name and pid.
+        holders: Vec<(String, u32)>,
+    },
     /// Sending, receiving or waiting failed.
     #[error("{op} on service {service:?} failed")]
     Transfer {
@@ -75,6 +115,18 @@ pub enum IpcError {
         /// iceoryx2's error.
         source: Iox2Error,
     },
+}
+
+fn owner_text(owners: &[(String, u32)]) -> String {
+    if owners.is_empty() {
+        String::new()
+    } else {
+        let list: Vec<String> = owners
+            .iter()
+            .map(|(name, pid)| format!("{name} (pid {pid})"))
+            .collect();
+        format!(" by {}", list.join(", "))
+    }
 }
 
 /// An iceoryx2 error that has only a `Debug` form (name and file-name validation), as a
@@ -177,62 +229,268 @@ pub struct HilServices<S: Service> {
     sample: publish_subscribe::PortFactory<S, Sample, ()>,
     command: publish_subscribe::PortFactory<S, Command, ()>,
     telemetry: publish_subscribe::PortFactory<S, Telemetry, ()>,
+    progress: publish_subscribe::PortFactory<S, RecorderProgress, ()>,
     sample_ready: event::PortFactory<S>,
     command_ready: event::PortFactory<S>,
+}
+
+/// How many ports of each kind the owner of an instance allows when it creates the services:
+/// exactly what the run needs, so that a process the run did not plan for cannot publish
+/// Commands (its publisher is refused while the planned ones are connected, and a slot it
+/// takes first leaves a planned process without one, which fails the run loudly).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceLimits {
+    /// Command publishers: the controllers (or the CAN drive-sims standing in for them).
+    pub command_publishers: usize,
+    /// Sample subscribers: the controllers (or drive-sims) and the recorders.
+    pub sample_subscribers: usize,
+    /// Command subscribers: the plant and the recorders.
+    pub command_subscribers: usize,
+    /// Telemetry subscribers: the recorders and the monitors.
+    pub telemetry_subscribers: usize,
+    /// Recorders (publishers of recorder progress).
+    pub recorders: usize,
+}
+
+impl ServiceLimits {
+    /// The limits of a plant with `n_controllers` controllers, `n_recorders` recorders and
+    /// `n_monitors` monitors.
+    pub fn for_run(n_controllers: usize, n_recorders: usize, n_monitors: usize) -> Self {
+        Self {
+            command_publishers: n_controllers.max(1),
+            sample_subscribers: (n_controllers + n_recorders).max(1),
+            command_subscribers: 1 + n_recorders,
+            telemetry_subscribers: (n_recorders + n_monitors).max(1),
+            recorders: n_recorders.max(1),
+        }
+    }
+}
+
+/// How a process takes part in an instance's services.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Role {
+    /// The owner (the plant-server, or a CAN master standing in for it) creates the services
+    /// with these limits; it fails if they exist and a live process holds them.
+    Owner(ServiceLimits),
+    /// Everyone else opens the services the owner created, waiting for them until
+    /// `deadline_ns` (CLOCK_MONOTONIC).
+    Participant {
+        /// Give up at this time.
+        deadline_ns: u64,
+    },
 }
 
 fn pubsub<S: Service, T: core::fmt::Debug + ZeroCopySend>(
     node: &Node<S>,
     name: &str,
-    max_publishers: usize,
-) -> Result<publish_subscribe::PortFactory<S, T, ()>, IpcError> {
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<T>()
-        .max_publishers(max_publishers)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .max_nodes(MAX_NODES)
-        .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .history_size(0)
-        // No silent overwrite of unread messages: a full subscriber makes `send` report one
-        // recipient fewer, which the sender counts.
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .map_err(|e| IpcError::Service {
-            service: name.to_string(),
-            source: Box::new(e),
-        })
+    limits: Option<(usize, usize)>,
+) -> Result<publish_subscribe::PortFactory<S, T, ()>, Attempt> {
+    let builder = node
+        .service_builder(&service_name(name).map_err(Attempt::Failed)?)
+        .publish_subscribe::<T>();
+    match limits {
+        Some((max_publishers, max_subscribers)) => builder
+            .max_publishers(max_publishers)
+            .max_subscribers(max_subscribers)
+            .max_nodes(MAX_NODES)
+            .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            // No silent overwrite of unread messages: a full subscriber makes `send` report
+            // one recipient fewer, which the sender counts.
+            .enable_safe_overflow(false)
+            .create()
+            .map_err(|e| match e {
+                PublishSubscribeCreateError::AlreadyExists
+                | PublishSubscribeCreateError::IsBeingCreatedByAnotherInstance => Attempt::Exists,
+                e => Attempt::failed(name, e),
+            }),
+        None => builder.open().map_err(|e| match e {
+            PublishSubscribeOpenError::DoesNotExist
+            | PublishSubscribeOpenError::InsufficientPermissions
+            | PublishSubscribeOpenError::ServiceInCorruptedState => Attempt::Missing,
+            e => Attempt::failed(name, e),
+        }),
+    }
 }
 
 fn events<S: Service>(
     node: &Node<S>,
     name: &str,
-    max_notifiers: usize,
-) -> Result<event::PortFactory<S>, IpcError> {
-    node.service_builder(&service_name(name)?)
-        .event()
-        .max_notifiers(max_notifiers)
-        .max_listeners(MAX_SUBSCRIBERS)
-        .max_nodes(MAX_NODES)
-        .open_or_create()
-        .map_err(|e| IpcError::Service {
-            service: name.to_string(),
+    limits: Option<usize>,
+) -> Result<event::PortFactory<S>, Attempt> {
+    let builder = node
+        .service_builder(&service_name(name).map_err(Attempt::Failed)?)
+        .event();
+    match limits {
+        Some(max_notifiers) => builder
+            .max_notifiers(max_notifiers)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .create()
+            .map_err(|e| match e {
+                EventCreateError::AlreadyExists
+                | EventCreateError::IsBeingCreatedByAnotherInstance => Attempt::Exists,
+                e => Attempt::failed(name, e),
+            }),
+        None => builder.open().map_err(|e| match e {
+            EventOpenError::DoesNotExist
+            | EventOpenError::InsufficientPermissions
+            | EventOpenError::ServiceInCorruptedState => Attempt::Missing,
+            e => Attempt::failed(name, e),
+        }),
+    }
+}
+
+/// The outcome of one attempt to create or open a service.
+enum Attempt {
+    /// The owner's create found the service already there.
+    Exists,
+    /// A participant's open found no service (yet).
+    Missing,
+    /// Anything else: final.
+    Failed(IpcError),
+}
+
+impl Attempt {
+    fn failed(service: &str, e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self::Failed(IpcError::Service {
+            service: service.to_string(),
             source: Box::new(e),
         })
+    }
+}
+
+/// The live processes of `instance`: node name and pid (for messages naming who holds it).
+pub fn live_nodes(instance: &str) -> Vec<(String, u32)> {
+    let Ok(config) = instance_config(instance) else {
+        return Vec::new();
+    };
+    let mut live = Vec::new();
+    let _ = Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(details) = view.details() {
+                live.push((
+                    details.name().to_string(),
+                    details.process_id().value() as u32,
+                ));
+            }
+        }
+        CallbackProgression::Continue
+    });
+    live.sort();
+    live
+}
+
+/// A process of the instance that died without cleaning up, found by [`reap_dead_nodes`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DeadNode {
+    /// Node name (`controller-1`, `recorder`, ...).
+    pub name: String,
+    /// Its pid.
+    pub pid: u32,
+}
+
+/// Finds the nodes of `instance` whose process died (iceoryx2's dead-node detection: the
+/// node's monitor lock is free) and removes their resources, so their ports stop counting.
+pub fn reap_dead_nodes<S: Service>(node: &Node<S>) -> Vec<DeadNode> {
+    let mut dead = Vec::new();
+    let _ = Node::<S>::list(node.config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if let Some(details) = view.details() {
+                dead.push(DeadNode {
+                    name: details.name().to_string(),
+                    pid: details.process_id().value() as u32,
+                });
+            }
+            let _ = view.try_remove_stale_resources();
+        }
+        CallbackProgression::Continue
+    });
+    dead
 }
 
 impl<S: Service> HilServices<S> {
-    /// Opens (or creates) all services of `instance`.
-    pub fn open(node: &Node<S>, instance: &str) -> Result<Self, IpcError> {
+    /// Creates (owner) or opens (participant) all services of `instance`. An owner that finds
+    /// them existing removes what dead processes left and tries again once; if a live process
+    /// still holds them the instance is in use. A participant retries every 10 ms until the
+    /// owner has created them or the deadline passes.
+    pub fn join(node: &Node<S>, instance: &str, role: Role) -> Result<Self, IpcError> {
+        let started_ns = crate::clock::monotonic_ns();
+        let mut cleaned = false;
+        loop {
+            match Self::attempt(node, instance, role) {
+                Ok(services) => return Ok(services),
+                Err(Attempt::Failed(e)) => return Err(e),
+                Err(Attempt::Exists) if !cleaned => {
+                    node.try_cleanup_dead_nodes();
+                    cleaned = true;
+                }
+                Err(Attempt::Exists) => {
+                    return Err(IpcError::InstanceInUse {
+                        instance: instance.to_string(),
+                        owners: live_nodes(instance),
+                    })
+                }
+                Err(Attempt::Missing) => {
+                    let Role::Participant { deadline_ns } = role else {
+                        unreachable!("an owner creates, it never finds a service missing");
+                    };
+                    let now = crate::clock::monotonic_ns();
+                    if now >= deadline_ns {
+                        return Err(IpcError::NotServed {
+                            instance: instance.to_string(),
+                            waited_s: (now - started_ns) as f64 * 1e-9,
+                        });
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        }
+    }
+
+    fn attempt(node: &Node<S>, instance: &str, role: Role) -> Result<Self, Attempt> {
         let names = InstanceNames::new(instance);
+        let limits = match role {
+            Role::Owner(limits) => Some(limits),
+            Role::Participant { .. } => None,
+        };
+        let max = |publishers: usize, subscribers: usize| limits.map(|_| (publishers, subscribers));
+        let l = limits.unwrap_or(ServiceLimits::for_run(1, 0, 0));
         Ok(Self {
-            sample: pubsub(node, &names.sample, 2)?,
-            command: pubsub(node, &names.command, MAX_COMMAND_PUBLISHERS)?,
-            telemetry: pubsub(node, &names.telemetry, 2)?,
-            sample_ready: events(node, &names.sample_ready, 2)?,
-            command_ready: events(node, &names.command_ready, MAX_COMMAND_PUBLISHERS)?,
+            sample: pubsub(node, &names.sample, max(1, l.sample_subscribers))?,
+            command: pubsub(
+                node,
+                &names.command,
+                max(l.command_publishers, l.command_subscribers),
+            )?,
+            telemetry: pubsub(node, &names.telemetry, max(1, l.telemetry_subscribers))?,
+            progress: pubsub(node, &names.recorder_progress, max(l.recorders, 1))?,
+            sample_ready: events(node, &names.sample_ready, limits.map(|_| 1))?,
+            command_ready: events(
+                node,
+                &names.command_ready,
+                limits.map(|l| l.command_publishers),
+            )?,
             names,
         })
+    }
+
+    /// The owner's services with generous limits, for tools and tests that make an
+    /// instance of their own.
+    pub fn create(node: &Node<S>, instance: &str) -> Result<Self, IpcError> {
+        Self::join(
+            node,
+            instance,
+            Role::Owner(ServiceLimits::for_run(MAX_COMMAND_PUBLISHERS, 2, 2)),
+        )
+    }
+
+    /// A participant's services, waiting up to `timeout` for the owner to create them.
+    pub fn open(node: &Node<S>, instance: &str, timeout: Duration) -> Result<Self, IpcError> {
+        let deadline_ns = crate::clock::monotonic_ns()
+            .saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
+        Self::join(node, instance, Role::Participant { deadline_ns })
     }
 
     /// Publisher of Samples (the plant-server, or a CAN master bridge).
@@ -294,6 +552,25 @@ impl<S: Service> HilServices<S> {
         )
     }
 
+    /// Publisher of a recorder's progress (the recorder).
+    pub fn progress_publisher(&self) -> Result<Sender<S, RecorderProgress>, IpcError> {
+        Sender::new_without_event(&self.progress, &self.names.recorder_progress)
+    }
+
+    /// Subscriber of the recorders' progress (the lockstep plant, which waits for it).
+    pub fn progress_subscriber(&self) -> Result<Receiver<S, RecorderProgress>, IpcError> {
+        Receiver::new_without_event(
+            &self.progress,
+            &self.names.recorder_progress,
+            CONTROL_SUBSCRIBER_BUFFER,
+        )
+    }
+
+    /// Number of publishers currently connected to the command topic.
+    pub fn recorder_count(&self) -> usize {
+        self.progress.dynamic_config().number_of_publishers()
+    }
+
     /// Number of subscribers currently connected to the telemetry topic.
     pub fn telemetry_subscriber_count(&self) -> usize {
         self.telemetry.dynamic_config().number_of_subscribers()
@@ -307,6 +584,19 @@ impl<S: Service> HilServices<S> {
     /// Number of publishers currently connected to the command topic.
     pub fn command_publisher_count(&self) -> usize {
         self.command.dynamic_config().number_of_publishers()
+    }
+
+    /// The command publishers connected now: the start handshake of the plant.
+    pub fn command_publishers(&self) -> Vec<PublisherInfo> {
+        let mut publishers = Vec::new();
+        self.command.dynamic_config().list_publishers(|details| {
+            publishers.push(PublisherInfo {
+                publisher_id: details.publisher_id.value(),
+                pid: details.node_id.pid::<S>().ok().map(|p| p.value() as u32),
+            });
+            CallbackProgression::Continue
+        });
+        publishers
     }
 
     /// Number of publishers currently connected to the sample topic.
@@ -358,10 +648,18 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
             .max_loaned_samples(2)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
-            .map_err(|e| IpcError::Port {
-                port: "publisher",
-                service: service.to_string(),
-                source: Box::new(e),
+            .map_err(|e| match e {
+                PublisherCreateError::ExceedsMaxSupportedPublishers => IpcError::PortsExhausted {
+                    port: "publisher",
+                    service: service.to_string(),
+                    max: topic.static_config().max_publishers(),
+                    holders: live_nodes(instance_of(service)),
+                },
+                e => IpcError::Port {
+                    port: "publisher",
+                    service: service.to_string(),
+                    source: Box::new(e),
+                },
             })?;
         Ok(Self {
             publisher,
@@ -408,6 +706,32 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
     }
 }
 
+/// Where a received message came from: iceoryx2's ids of the publishing port and node, and
+/// the pid of the node's process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Origin {
+    /// The publisher port (`UniquePublisherId`).
+    pub publisher_id: u128,
+    /// The publishing node (`UniqueNodeId`).
+    pub node_id: u128,
+    /// Process id of the publishing node, if iceoryx2 can tell.
+    pub pid: Option<u32>,
+}
+
+/// A publisher connected to a service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PublisherInfo {
+    /// Its port id (`UniquePublisherId`), as in the [`Origin`] of its messages.
+    pub publisher_id: u128,
+    /// Process id of its node, if iceoryx2 can tell.
+    pub pid: Option<u32>,
+}
+
+/// The instance part of a service name `hil/<instance>/<topic>`.
+fn instance_of(service: &str) -> &str {
+    service.split('/').nth(1).unwrap_or(service)
+}
+
 /// A subscriber plus an optional listener to block on.
 pub struct Receiver<S: Service, T: core::fmt::Debug + ZeroCopySend + 'static> {
     subscriber: Subscriber<S, T, ()>,
@@ -446,10 +770,18 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
             .subscriber_builder()
             .buffer_size(buffer)
             .create()
-            .map_err(|e| IpcError::Port {
-                port: "subscriber",
-                service: service.to_string(),
-                source: Box::new(e),
+            .map_err(|e| match e {
+                SubscriberCreateError::ExceedsMaxSupportedSubscribers => IpcError::PortsExhausted {
+                    port: "subscriber",
+                    service: service.to_string(),
+                    max: topic.static_config().max_subscribers(),
+                    holders: live_nodes(instance_of(service)),
+                },
+                e => IpcError::Port {
+                    port: "subscriber",
+                    service: service.to_string(),
+                    source: Box::new(e),
+                },
             })?;
         Ok(Self {
             subscriber,
@@ -460,8 +792,22 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
 
     /// Takes the oldest unread message, if any, without blocking.
     pub fn try_receive(&self) -> Result<Option<T>, IpcError> {
+        Ok(self.try_receive_from()?.map(|(value, _)| value))
+    }
+
+    /// [`Receiver::try_receive`], with where the message came from.
+    pub fn try_receive_from(&self) -> Result<Option<(T, Origin)>, IpcError> {
         match self.subscriber.receive() {
-            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(Some(sample)) => {
+                let header = sample.header();
+                let node = header.node_id();
+                let origin = Origin {
+                    publisher_id: header.publisher_id().value(),
+                    node_id: node.value(),
+                    pid: node.pid::<S>().ok().map(|pid| pid.value() as u32),
+                };
+                Ok(Some((*sample.payload(), origin)))
+            }
             Ok(None) => Ok(None),
             Err(e) => Err(IpcError::Transfer {
                 op: "receive",
@@ -475,14 +821,16 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
     /// notifications are pending. Without a listener this sleeps for `timeout`.
     pub fn block(&self, timeout: Duration) -> Result<(), IpcError> {
         match &self.listener {
-            Some(listener) => listener
-                .timed_wait(|_| {}, timeout)
-                .map(|_| ())
-                .map_err(|e| IpcError::Transfer {
+            // A signal (SIGCONT after a stop, a profiler's timer) interrupts the wait; that is
+            // a spurious wake-up, not an error: the caller checks for a message and waits again.
+            Some(listener) => match listener.timed_wait(|_| {}, timeout) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+                Err(e) => Err(IpcError::Transfer {
                     op: "wait",
                     service: self.service.clone(),
                     source: Box::new(e),
                 }),
+            },
             None => {
                 std::thread::sleep(timeout);
                 Ok(())
@@ -494,11 +842,16 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S
     /// new one instead of returning at once for a message already received.
     pub fn drain_notifications(&self) -> Result<(), IpcError> {
         if let Some(listener) = &self.listener {
-            listener.try_wait(|_| {}).map_err(|e| IpcError::Transfer {
-                op: "wait",
-                service: self.service.clone(),
-                source: Box::new(e),
-            })?;
+            match listener.try_wait(|_| {}) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => {
+                    return Err(IpcError::Transfer {
+                        op: "wait",
+                        service: self.service.clone(),
+                        source: Box::new(e),
+                    })
+                }
+            }
         }
         Ok(())
     }

@@ -6,6 +6,7 @@
 //! - [`clock`] and [`wait`]: absolute-deadline pacing, real-time setup, wait strategies.
 //! - [`stats`]: HDR latency histograms; [`report`]: the run report every tool prints.
 //! - [`scenario`]: scenario files and their validation.
+//! - [`private`]: the user's private directory, working directories and instance locks.
 //! - [`process`]: child processes that die with their parent, and the exit codes of every
 //!   binary.
 //!
@@ -15,6 +16,7 @@
 pub mod clock;
 pub mod ipc;
 pub mod names;
+pub mod private;
 pub mod process;
 pub mod report;
 pub mod scenario;

@@ -15,6 +15,8 @@ pub struct InstanceNames {
     pub sample_ready: String,
     /// Event: a command was published.
     pub command_ready: String,
+    /// Recorders to the lockstep plant: how far each has taken the recording.
+    pub recorder_progress: String,
 }
 
 impl InstanceNames {
@@ -28,6 +30,7 @@ impl InstanceNames {
             telemetry: format!("{base}/telemetry"),
             sample_ready: format!("{base}/sample_ready"),
             command_ready: format!("{base}/command_ready"),
+            recorder_progress: format!("{base}/recorder_progress"),
         }
     }
 }

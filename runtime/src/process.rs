@@ -37,6 +37,16 @@ impl Argv {
         }
     }
 
+    /// `--name a,b,c` if `values` is not empty.
+    pub fn list(mut self, name: &str, values: &[impl std::fmt::Display]) -> Self {
+        if !values.is_empty() {
+            let joined: Vec<String> = values.iter().map(|v| v.to_string()).collect();
+            self.0.push(format!("--{name}"));
+            self.0.push(joined.join(","));
+        }
+        self
+    }
+
     /// `--name` if `on`.
     pub fn flag(mut self, name: &str, on: bool) -> Self {
         if on {

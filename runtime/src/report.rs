@@ -49,6 +49,12 @@ pub struct RunReport {
     pub saturated_cycles: u64,
     /// Publishes that did not reach every subscriber (a full buffer).
     pub undelivered_messages: u64,
+    /// Commands from processes the run did not plan for (rejected).
+    #[serde(default)]
+    pub foreign_commands: u64,
+    /// Who sent them: one line per sender.
+    #[serde(default)]
+    pub foreign_publishers: Vec<String>,
     /// Why the run stopped early, if it did.
     pub fault: Option<String>,
     /// Sample publish -> plant receives the command answering it.
@@ -110,6 +116,13 @@ impl RunReport {
             self.saturated_cycles,
             self.undelivered_messages
         ));
+        if self.foreign_commands > 0 {
+            line(format!(
+                "foreign commands {} (rejected) from: {}",
+                self.foreign_commands,
+                self.foreign_publishers.join("; ")
+            ));
+        }
         line(format!(
             "samples {}/{}, lost {}",
             self.round_trip_ns.count,

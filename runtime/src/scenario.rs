@@ -74,6 +74,18 @@ pub enum MissPolicy {
     ZeroVoltage,
 }
 
+/// What the plant does with a Command from a process the run did not plan for (a publisher
+/// that was not connected at the start handshake, or one claiming another controller's id).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ForeignPolicy {
+    /// Reject it, count it, and end the run with a fault (the report names the sender).
+    #[default]
+    Fail,
+    /// Reject it and count it; the run goes on (the report names the sender).
+    Reject,
+}
+
 /// `[run]`: how the run is executed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -114,6 +126,9 @@ pub struct RunConfig {
     /// How long the plant waits for all controllers to connect [s].
     #[serde(default = "default_startup_timeout_s")]
     pub startup_timeout_s: f64,
+    /// What to do with a Command from a process the run did not plan for.
+    #[serde(default)]
+    pub foreign_publisher: ForeignPolicy,
     /// Real-time settings applied to every process.
     #[serde(default)]
     pub rt: crate::clock::RtConfig,
@@ -271,6 +286,27 @@ impl ControllerConfig {
     }
 }
 
+/// Largest scenario file read [bytes]; a scenario is a few kB (a load trajectory table maybe
+/// a few hundred), so anything beyond is not one (`/dev/zero` included).
+pub const MAX_SCENARIO_BYTES: u64 = 4 << 20;
+
+/// Reads a text file of at most `max_bytes`: larger files (or endless ones such as
+/// `/dev/zero`) are an error, not a read until memory runs out.
+pub fn read_limited(path: &Path, max_bytes: u64) -> std::io::Result<String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path)?;
+    let mut bytes = Vec::new();
+    file.take(max_bytes + 1).read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("larger than {max_bytes} bytes"),
+        ));
+    }
+    String::from_utf8(bytes)
+        .map_err(|_| std::io::Error::new(std::io::ErrorKind::InvalidData, "not UTF-8 text"))
+}
+
 /// A scenario error, naming where it came from and the field.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
@@ -328,12 +364,13 @@ impl Scenario {
         Ok(instance)
     }
 
-    /// Reads and validates a scenario file.
+    /// Reads and validates a scenario file (at most [`MAX_SCENARIO_BYTES`]).
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            read_limited(path, MAX_SCENARIO_BYTES).map_err(|source| ScenarioError::Read {
+                path: path.to_path_buf(),
+                source,
+            })?;
         Self::parse(&text, &path.display().to_string())
     }
 

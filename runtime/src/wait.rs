@@ -11,7 +11,7 @@ use std::time::Duration;
 use iceoryx2::prelude::{Service, ZeroCopySend};
 
 use crate::clock::{monotonic_ns, sleep_until_ns};
-use crate::ipc::{IpcError, Receiver};
+use crate::ipc::{IpcError, Origin, Receiver};
 
 /// How a process waits for its next message. In scenario files and on the command line it is
 /// written in the form [`WaitStrategy::parse`] reads (`"predictive:150:300"`), and parsed once,
@@ -124,7 +124,17 @@ pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'sta
     expected_ns: Option<u64>,
     deadline_ns: u64,
 ) -> Result<Option<T>, IpcError> {
-    if let Some(msg) = rx.try_receive()? {
+    Ok(receive_next_from(rx, strategy, expected_ns, deadline_ns)?.map(|(value, _)| value))
+}
+
+/// [`receive_next`], with where the message came from.
+pub fn receive_next_from<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    rx: &Receiver<S, T>,
+    strategy: WaitStrategy,
+    expected_ns: Option<u64>,
+    deadline_ns: u64,
+) -> Result<Option<(T, Origin)>, IpcError> {
+    if let Some(msg) = rx.try_receive_from()? {
         return Ok(Some(msg));
     }
     let spin_until = match strategy {
@@ -138,7 +148,7 @@ pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'sta
                     let wake = (expected - guard_us * 1000).min(deadline_ns);
                     rx.drain_notifications()?;
                     sleep_until_ns(wake);
-                    if let Some(msg) = rx.try_receive()? {
+                    if let Some(msg) = rx.try_receive_from()? {
                         return Ok(Some(msg));
                     }
                     expected.saturating_add(spin_us * 1000)
@@ -149,7 +159,7 @@ pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'sta
     }
     .min(deadline_ns);
     while monotonic_ns() < spin_until {
-        if let Some(msg) = rx.try_receive()? {
+        if let Some(msg) = rx.try_receive_from()? {
             return Ok(Some(msg));
         }
         std::hint::spin_loop();
@@ -157,7 +167,7 @@ pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'sta
     if matches!(strategy, WaitStrategy::Spin) || !rx.has_listener() {
         // Spin to the deadline (a receiver without listener cannot block).
         loop {
-            if let Some(msg) = rx.try_receive()? {
+            if let Some(msg) = rx.try_receive_from()? {
                 return Ok(Some(msg));
             }
             if monotonic_ns() >= deadline_ns {
@@ -167,7 +177,7 @@ pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'sta
         }
     }
     loop {
-        if let Some(msg) = rx.try_receive()? {
+        if let Some(msg) = rx.try_receive_from()? {
             return Ok(Some(msg));
         }
         let now = monotonic_ns();

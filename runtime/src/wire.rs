@@ -82,6 +82,8 @@ pub const TELEMETRY_SATURATED: u32 = 1 << 1;
 pub const TELEMETRY_FAULT: u32 = 1 << 2;
 /// Telemetry flag: a command was rejected (drive not owned by its sender, or not finite).
 pub const TELEMETRY_REJECTED: u32 = 1 << 3;
+/// Telemetry flag: a rejected command came from a process the run did not plan for.
+pub const TELEMETRY_FOREIGN: u32 = 1 << 4;
 
 /// Per-cycle record the plant-server publishes for recorders and reports: ground truth
 /// and timing. Controllers never read it (a real drive has no such channel).
@@ -125,6 +127,22 @@ pub struct Telemetry {
     pub reserved: [u16; 3],
 }
 
+/// A recorder's progress, published to the lockstep plant after every drain: the plant
+/// publishes no cycle more than a window ahead of the slowest recorder, so a recording
+/// loses nothing, however long the run (back-pressure instead of drops).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
+#[repr(C)]
+#[type_name("gantry_hil::RecorderProgress")]
+pub struct RecorderProgress {
+    /// Telemetry messages the recorder has taken out of shared memory (the next sequence
+    /// number it expects).
+    pub telemetry_taken: u64,
+    /// The recorder's process id (to name it in a fault).
+    pub pid: u32,
+    /// Padding, always zero.
+    pub reserved: u32,
+}
+
 // Layout is part of the protocol: changing it must be a deliberate act.
 const _: () = assert!(core::mem::size_of::<Sample>() == 128);
 const _: () = assert!(core::mem::align_of::<Sample>() == 8);
@@ -132,6 +150,7 @@ const _: () = assert!(core::mem::size_of::<Command>() == 128);
 const _: () = assert!(core::mem::align_of::<Command>() == 8);
 const _: () = assert!(core::mem::size_of::<Telemetry>() == 328);
 const _: () = assert!(core::mem::align_of::<Telemetry>() == 8);
+const _: () = assert!(core::mem::size_of::<RecorderProgress>() == 16);
 
 /// The bytes of a wire value, as they lie in shared memory.
 pub fn as_bytes<T: Pod>(value: &T) -> &[u8] {

@@ -182,7 +182,8 @@ pub fn run(
     stop: &AtomicBool,
 ) -> Result<DriveSimSummary, RoleError> {
     let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-drive-sim")?;
-    let services = HilServices::<ipc::Service>::open(&node, instance)?;
+    let startup = std::time::Duration::from_nanos(plan.startup_timeout_ns);
+    let services = HilServices::<ipc::Service>::open(&node, instance, startup)?;
     let sample_rx = services.sample_subscriber()?;
     let command_tx = services.command_publisher()?;
     let port = BusPort::open(

@@ -87,7 +87,8 @@ pub fn run(
     stop: &AtomicBool,
 ) -> Result<MasterSummary, RoleError> {
     let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-master")?;
-    let services = HilServices::<ipc::Service>::open(&node, instance)?;
+    // The master stands in for the plant on its instance: it owns the services.
+    let services = HilServices::<ipc::Service>::create(&node, instance)?;
     let sample_tx = services.sample_publisher()?;
     let command_rx = services.command_subscriber()?;
     let port = BusPort::open(
