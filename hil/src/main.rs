@@ -59,7 +59,7 @@ enum ReproduceCommand {
     /// step command (34), load near Y1 and near Y2.
     Seed000 {
         /// Cycle rate [Hz].
-        #[arg(long, default_value_t = 10_000.0)]
+        #[arg(long, default_value_t = 10_000.0, value_parser = runtime::scenario::parse_rate_hz)]
         rate_hz: f64,
         /// Print JSON (`rows`: load, l1_m, law, max_sync_error_mm, ...).
         #[arg(long)]
@@ -69,7 +69,7 @@ enum ReproduceCommand {
     /// setpoints: max tracking errors of the 12 states and peak voltages.
     Seed002 {
         /// Cycle rate [Hz].
-        #[arg(long, default_value_t = 10_000.0)]
+        #[arg(long, default_value_t = 10_000.0, value_parser = runtime::scenario::parse_rate_hz)]
         rate_hz: f64,
         /// Print JSON.
         #[arg(long)]
@@ -79,7 +79,7 @@ enum ReproduceCommand {
     /// estimated dynamic (K2) decoupling on stage3, and the K2 estimates.
     Seed003 {
         /// Cycle rate [Hz]; the seed uses 0.2 ms steps.
-        #[arg(long, default_value_t = 5_000.0)]
+        #[arg(long, default_value_t = 5_000.0, value_parser = runtime::scenario::parse_rate_hz)]
         rate_hz: f64,
         /// Print JSON (`methods`: method, sac, cross_talk; `estimates`: tau2, tau1, ...).
         #[arg(long)]

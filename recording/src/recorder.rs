@@ -117,7 +117,7 @@ pub fn main_with(args: RecordArgs) -> anyhow::Result<i32> {
         .map_err(|m| anyhow::anyhow!("--instance: {m}"))?;
     let scenario_text = match &args.scenario {
         Some(path) => {
-            let text = std::fs::read_to_string(path)
+            let text = runtime::scenario::read_limited(path, runtime::scenario::MAX_SCENARIO_BYTES)
                 .with_context(|| format!("cannot read scenario {}", path.display()))?;
             Scenario::parse(&text, &path.display().to_string())?;
             Some(text)

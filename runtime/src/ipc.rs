@@ -82,7 +82,7 @@ pub enum IpcError {
         owners: Vec<(String, u32)>,
     },
     /// Nobody created the instance's services within the wait.
-    #[error("no plant-server serves instance {instance:?}: its services did not appear within {waited_s} s")]
+    #[error("no plant-server serves instance {instance:?}: its services did not appear within {waited_s:.1} s")]
     NotServed {
         /// Instance.
         instance: String,

@@ -307,6 +307,28 @@ pub fn read_limited(path: &Path, max_bytes: u64) -> std::io::Result<String> {
         .map_err(|_| std::io::Error::new(std::io::ErrorKind::InvalidData, "not UTF-8 text"))
 }
 
+/// Highest cycle rate [Hz] a scenario (and every `--rate-hz`) takes.
+pub const MAX_RATE_HZ: f64 = 100_000.0;
+
+/// Parses a cycle rate given on a command line: a finite number in (0, [`MAX_RATE_HZ`]]
+/// (for clap's `value_parser`).
+pub fn parse_rate_hz(text: &str) -> Result<f64, String> {
+    let rate: f64 = text
+        .parse()
+        .map_err(|_| format!("{text:?} is not a number of Hz"))?;
+    if rate.is_finite() && rate > 0.0 && rate <= MAX_RATE_HZ {
+        Ok(rate)
+    } else {
+        Err(format!(
+            "must be a rate in (0, {MAX_RATE_HZ}] Hz (got {text})"
+        ))
+    }
+}
+
+/// Longest `run.startup_timeout_s` [s]: an hour is far beyond any startup, and every
+/// deadline derived from it stays far inside a 64-bit nanosecond clock.
+pub const MAX_STARTUP_TIMEOUT_S: f64 = 3600.0;
+
 /// A scenario error, naming where it came from and the field.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
@@ -408,13 +430,22 @@ impl Scenario {
             }
         };
         positive("run.rate_hz", run.rate_hz)?;
-        if run.rate_hz > 100_000.0 {
+        if run.rate_hz > MAX_RATE_HZ {
             return Err(invalid(
                 "run.rate_hz",
-                format!("must be at most 100000 Hz (got {})", run.rate_hz),
+                format!("must be at most {MAX_RATE_HZ} Hz (got {})", run.rate_hz),
             ));
         }
         positive("run.duration_s", run.duration_s)?;
+        if (run.duration_s * run.rate_hz).round() < 1.0 {
+            return Err(invalid(
+                "run.duration_s",
+                format!(
+                    "gives no cycle at {} Hz ({} s is shorter than half a period)",
+                    run.rate_hz, run.duration_s
+                ),
+            ));
+        }
         if run.duration_s * run.rate_hz > 1e9 {
             return Err(invalid(
                 "run.duration_s",
@@ -442,6 +473,21 @@ impl Scenario {
             ));
         }
         positive("run.startup_timeout_s", run.startup_timeout_s)?;
+        if run.startup_timeout_s > MAX_STARTUP_TIMEOUT_S {
+            return Err(invalid(
+                "run.startup_timeout_s",
+                format!(
+                    "must be at most {MAX_STARTUP_TIMEOUT_S} s (got {})",
+                    run.startup_timeout_s
+                ),
+            ));
+        }
+        if run.spin_tail_us > 1_000_000 {
+            return Err(invalid(
+                "run.spin_tail_us",
+                format!("must be at most 1000000 us (got {})", run.spin_tail_us),
+            ));
+        }
         if let Some(instance) = &run.instance {
             crate::names::validate_instance(instance).map_err(|m| invalid("run.instance", m))?;
         }
@@ -591,6 +637,28 @@ mod tests {
             ),
             ("mode = \"lockstep\"", "mode = \"fast\"", "mode"),
             ("seed = 1", "seed = 1\nspeed = 2", "speed"),
+            // Numbers that would overflow a nanosecond timer or give no run at all.
+            (
+                "startup_timeout_s = 20.0",
+                "startup_timeout_s = 1e12",
+                "run.startup_timeout_s",
+            ),
+            (
+                "startup_timeout_s = 20.0",
+                "startup_timeout_s = inf",
+                "run.startup_timeout_s",
+            ),
+            ("duration_s = 3.0", "duration_s = 1e-6", "run.duration_s"),
+            (
+                "spin_tail_us = 40",
+                "spin_tail_us = 99999999999",
+                "run.spin_tail_us",
+            ),
+            (
+                "plant_wait = \"spin-then-block:200\"",
+                "plant_wait = \"spin-then-block:18446744073709551615\"",
+                "plant_wait",
+            ),
         ];
         for (from, to, field) in cases {
             let err = Scenario::parse(&with(from, to), "my.toml")

@@ -13,6 +13,10 @@ use iceoryx2::prelude::{Service, ZeroCopySend};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::ipc::{IpcError, Origin, Receiver};
 
+/// Longest spin or guard time a wait strategy takes [us] (one second: beyond it a spin is a
+/// mistake, and `us * 1000` stays far inside a nanosecond clock).
+pub const MAX_WAIT_US: u64 = 1_000_000;
+
 /// How a process waits for its next message. In scenario files and on the command line it is
 /// written in the form [`WaitStrategy::parse`] reads (`"predictive:150:300"`), and parsed once,
 /// when the scenario is loaded.
@@ -47,9 +51,12 @@ impl WaitStrategy {
         let mut number = |name: &str, default: u64| -> Result<u64, String> {
             match parts.next() {
                 None => Ok(default),
-                Some(v) => v
-                    .parse::<u64>()
-                    .map_err(|_| format!("wait strategy {text:?}: {name} must be a whole number of microseconds, got {v:?}")),
+                Some(v) => match v.parse::<u64>() {
+                Ok(us) if us <= MAX_WAIT_US => Ok(us),
+                _ => Err(format!(
+                    "wait strategy {text:?}: {name} must be a whole number of microseconds up to {MAX_WAIT_US}, got {v:?}"
+                )),
+            },
             }
         };
         let strategy = match kind {

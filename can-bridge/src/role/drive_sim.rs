@@ -181,11 +181,7 @@ pub fn run(
     bitrate_bps: u32,
     stop: &AtomicBool,
 ) -> Result<DriveSimSummary, RoleError> {
-    let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-drive-sim")?;
-    let startup = std::time::Duration::from_nanos(plan.startup_timeout_ns);
-    let services = HilServices::<ipc::Service>::open(&node, instance, startup)?;
-    let sample_rx = services.sample_subscriber()?;
-    let command_tx = services.command_publisher()?;
+    // The bus first: a wrong interface fails at once, not after the wait for the plant.
     let port = BusPort::open(
         iface,
         "can-bridge drive-sim",
@@ -193,6 +189,11 @@ pub fn run(
         bitrate_bps,
         plan.emulate_bitrate,
     )?;
+    let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-drive-sim")?;
+    let startup = std::time::Duration::from_nanos(plan.startup_timeout_ns);
+    let services = HilServices::<ipc::Service>::open(&node, instance, startup)?;
+    let sample_rx = services.sample_subscriber()?;
+    let command_tx = services.command_publisher()?;
 
     // The nodes power up when the plant is there, so the master's boot finds a plant.
     let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
