@@ -163,6 +163,7 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
         .unwrap_or_else(|| runtime::names::unique_instance("run"));
     // One run per instance: a second one fails here, before it starts anything.
     let _lock = InstanceLock::acquire(&instance, "hil run")?;
+    runtime::private::remove_stale_workdirs(&instance);
     let mut workdir = WorkDir::create(&instance)?;
     let scenario_path = workdir.write_new("scenario.toml", scenario.to_toml().as_bytes())?;
     let report_path = workdir.path().join("report.json");
@@ -198,13 +199,15 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
         (Some(_), None, Some(dir), Some(file)) => Some(plot::plot_recording(file, dir, "--plot")),
         _ => None,
     };
-    if options.keep_workdir {
-        workdir.keep();
-    }
+    let workdir = if options.keep_workdir {
+        workdir.keep()
+    } else {
+        workdir.path().to_path_buf()
+    };
     Ok(RunOutcome {
         report,
         error,
-        workdir: workdir.path().to_path_buf(),
+        workdir,
         plots,
     })
 }

@@ -134,11 +134,23 @@ impl WorkDir {
         &self.path
     }
 
-    /// Keeps the directory after the run.
-    pub fn keep(&mut self) {
+    /// Keeps the directory after the run, renamed `kept-...` so that no later run takes it
+    /// for the leftover of a killed one; returns where it is now.
+    pub fn keep(&mut self) -> PathBuf {
         if let Some(dir) = self.dir.take() {
-            let _ = dir.keep();
+            let old = dir.keep();
+            let name = old
+                .file_name()
+                .map(|n| n.to_string_lossy().replacen("run-", "kept-", 1))
+                .unwrap_or_default();
+            let new = old.with_file_name(name);
+            if std::fs::rename(&old, &new).is_ok() {
+                self.path = new;
+            } else {
+                self.path = old;
+            }
         }
+        self.path.clone()
     }
 
     /// Writes `contents` to a new file `name` in the directory (created, never through an
@@ -156,6 +168,36 @@ impl WorkDir {
             .map_err(io("cannot write", &path))?;
         Ok(path)
     }
+}
+
+/// Removes the working directories that runs killed with SIGKILL left behind: a
+/// `run-<instance>-*` directory whose instance lock nobody holds (call while holding the lock
+/// of `own_instance`, whose leftovers are then stale too). Returns how many were removed.
+pub fn remove_stale_workdirs(own_instance: &str) -> usize {
+    let Ok(base) = user_dir() else {
+        return 0;
+    };
+    let Ok(entries) = std::fs::read_dir(&base) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix("run-") else {
+            continue;
+        };
+        // `run-<instance>-<random suffix>`; instance names have no '/'.
+        let Some((instance, _)) = rest.rsplit_once('-') else {
+            continue;
+        };
+        let stale = instance == own_instance || InstanceLock::acquire(instance, "cleanup").is_ok();
+        let path = entry.path();
+        let is_dir = std::fs::symlink_metadata(&path).is_ok_and(|m| m.is_dir());
+        if stale && is_dir && std::fs::remove_dir_all(&path).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
 }
 
 /// The lock of an instance, held for a run: a second run on the same instance fails at once
@@ -254,6 +296,23 @@ mod tests {
         let path = a.path().to_path_buf();
         drop(a);
         assert!(!path.exists());
+    }
+
+    #[test]
+    fn a_killed_runs_directory_is_removed_by_the_next_run_but_a_kept_one_stays() {
+        let instance = crate::names::unique_instance("stale");
+        let mut leftover = WorkDir::create(&instance).unwrap();
+        let leftover_path = leftover.path().to_path_buf();
+        // As if the launcher was killed: the directory stays, its lock is gone.
+        std::mem::forget(leftover.dir.take());
+        let mut kept = WorkDir::create(&instance).unwrap();
+        let kept_path = kept.keep();
+        let lock = InstanceLock::acquire("another-instance-than-the-stale-one", "t").unwrap();
+        assert!(remove_stale_workdirs("another-instance-than-the-stale-one") >= 1);
+        assert!(!leftover_path.exists());
+        assert!(kept_path.exists());
+        let _ = std::fs::remove_dir_all(kept_path);
+        let _ = std::fs::remove_file(lock.path());
     }
 
     #[test]
