@@ -42,6 +42,12 @@ enum Commands {
     /// Re-run the plant of a lockstep recording on its commands and check it reproduces the
     /// recorded samples bit for bit.
     Replay(recording::replay::ReplayArgs),
+    /// Fault injection: runs the real processes, injects a fault per case and prints what
+    /// happened (detected, how fast, the plant's reaction, samples lost, exit code).
+    Faults(faults::FaultsArgs),
+    /// A misbehaving process of `hil faults`.
+    #[command(name = "faults-peer", hide = true)]
+    FaultsPeer(faults::PeerArgs),
     /// The plant-server process (started by `hil run`).
     #[command(name = "plant-server")]
     PlantServer(plant_server::cli::Args),
@@ -154,6 +160,8 @@ fn main() {
         Commands::Inspect(args) => exit_code("hil inspect", recording::inspect::inspect(&args)),
         Commands::Replay(args) => exit_code("hil replay", recording::replay::replay(&args)),
         Commands::Plot(args) => exit_code("hil plot", plot::main_with(&args)),
+        Commands::Faults(args) => exit_code("hil faults", faults::run_faults(&args)),
+        Commands::FaultsPeer(args) => exit_code("faults-peer", faults::run_peer(&args)),
     };
     std::process::exit(code);
 }
