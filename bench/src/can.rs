@@ -27,7 +27,6 @@
 //! arrive within [`CYCLE_TIMEOUT_NS`] counts as lost; its late frames are drained before
 //! the next SYNC.
 
-use std::io::Write;
 use std::path::Path;
 use std::time::Duration;
 
@@ -40,14 +39,14 @@ use can_bridge::io::{RecvError, SocketCanBus};
 use can_bridge::master::{Master, MasterConfig, MasterEvent, MAX_NODES};
 use can_bridge::od::index;
 use can_bridge::timing::{frame_bits, BusTiming, Stuffing};
-use runtime::clock::monotonic_ns;
+use runtime::clock::{monotonic_ns, process_cpu_ns};
 use runtime::stats::{LatencyHistogram, Percentiles};
 use serde::Serialize;
 
-use super::transport::{
-    default_controller_wait, hil_parent, hil_peer, ping_pong, pong, Measured, Peer,
-};
-use super::{process_cpu_ns, us};
+use crate::harness::endpoint::{default_controller_wait, HilEndpoint};
+use crate::harness::peer::{Peer, ToParent};
+use crate::harness::round_trip::{ping_pong, pong, Measured};
+use crate::harness::table::{load_average, Latency, MarkdownTable};
 
 /// A bus cycle whose answers take longer than this is lost [ns] (the TCG VM stalls a
 /// process for tens of milliseconds now and then).
@@ -506,13 +505,8 @@ struct CanRow {
     samples: u64,
     /// Cycles whose answers did not arrive within the cycle timeout.
     lost: u64,
-    min_ns: u64,
-    p50_ns: u64,
-    p90_ns: u64,
-    p99_ns: u64,
-    p999_ns: u64,
-    max_ns: u64,
-    mean_ns: f64,
+    #[serde(flatten)]
+    latency: Latency,
     /// CPU time of both processes over the recorded part [s]; the two vcan rows share one
     /// measured part; `None` for computed rows.
     cpu_s: Option<f64>,
@@ -554,13 +548,7 @@ fn row(
         cycles,
         samples: p.count,
         lost,
-        min_ns: p.min,
-        p50_ns: p.p50,
-        p90_ns: p.p90,
-        p99_ns: p.p99,
-        p999_ns: p.p999,
-        max_ns: p.max,
-        mean_ns: p.mean,
+        latency: Latency::new(p),
         cpu_s,
         p50_over_shm: 0.0,
     }
@@ -572,11 +560,11 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
     let timing = BusTiming::new(args.bitrate);
     let mut bus = BenchBus::new(open_bus(&args.iface)?);
     bus.drain()?;
-    let load_average = super::load_average();
+    let load_average = load_average();
     let instance = runtime::names::unique_instance("bench-can");
     let shm_wait = default_controller_wait();
     let result = (|| -> anyhow::Result<(Measured, CanMeasured, MasterRig)> {
-        let mut endpoint = hil_parent(&instance, shm_wait)?;
+        let mut endpoint = HilEndpoint::parent(&instance, shm_wait)?;
         let mut peer = Peer::start(&[
             "bench".to_string(),
             "can-peer".to_string(),
@@ -592,8 +580,13 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
                 args.warmup, args.cycles
             );
         }
-        let shm = ping_pong(&mut endpoint, &mut peer, args.warmup, args.cycles)
-            .context("shared-memory round trips")?;
+        let shm = ping_pong(
+            &mut endpoint,
+            std::slice::from_mut(&mut peer),
+            args.warmup,
+            args.cycles,
+        )
+        .context("shared-memory round trips")?;
         peer.expect_line("ready")?;
         if !args.json {
             eprintln!(
@@ -612,7 +605,7 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
     let (shm, can, rig) = result?;
 
     let cycles = args.cycles;
-    let shm_cpu_s = (shm.cpu_parent_ns + shm.cpu_peer_ns) as f64 / 1e9;
+    let shm_cpu_s = shm.cpu_ns() as f64 / 1e9;
     let can_cpu_s = (can.cpu_bench_ns + can.cpu_peer_ns) as f64 / 1e9;
     let bitrate = format_bitrate(args.bitrate);
     let mut rows = vec![
@@ -662,9 +655,9 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
             None,
         ),
     ];
-    let shm_p50 = rows[0].p50_ns.max(1) as f64;
+    let shm_p50 = rows[0].latency.p50_ns.max(1) as f64;
     for r in &mut rows {
-        r.p50_over_shm = r.p50_ns as f64 / shm_p50;
+        r.p50_over_shm = r.latency.p50_ns as f64 / shm_p50;
     }
     let table = CanTable {
         iface: args.iface.clone(),
@@ -705,26 +698,32 @@ fn render(table: &CanTable) -> String {
         table.load_average,
         table.bits_per_full_cycle,
     );
-    out.push_str(
-        "| round trip | p50 | p90 | p99 | p99.9 | max | samples | lost | CPU s | p50 / shm |\n",
-    );
-    out.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+    let mut rows = MarkdownTable::new(&[
+        "round trip",
+        "p50",
+        "p90",
+        "p99",
+        "p99.9",
+        "max",
+        "samples",
+        "lost",
+        "CPU s",
+        "p50 / shm",
+    ]);
     for r in &table.rows {
-        out.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {}/{} | {} | {} | {:.1} |\n",
-            r.label,
-            us(r.p50_ns),
-            us(r.p90_ns),
-            us(r.p99_ns),
-            us(r.p999_ns),
-            us(r.max_ns),
-            r.samples,
-            r.cycles,
-            r.lost,
-            r.cpu_s.map_or("-".to_string(), |cpu| format!("{cpu:.3}")),
-            r.p50_over_shm,
-        ));
+        rows.row(
+            [r.label.clone()]
+                .into_iter()
+                .chain(r.latency.cells())
+                .chain([
+                    format!("{}/{}", r.samples, r.cycles),
+                    r.lost.to_string(),
+                    r.cpu_s.map_or("-".to_string(), |cpu| format!("{cpu:.3}")),
+                    format!("{:.1}", r.p50_over_shm),
+                ]),
+        );
     }
+    out.push_str(&rows.into_text());
     out
 }
 
@@ -737,7 +736,7 @@ pub fn run_can_peer(args: &CanPeerArgs) -> anyhow::Result<i32> {
     let ids = node_ids(args.nodes)?;
     let mut bus = open_bus(&args.iface)?;
     pong(
-        hil_peer(&args.instance, default_controller_wait())?,
+        HilEndpoint::peer(&args.instance, default_controller_wait())?,
         args.warmup,
         "",
     )?;
@@ -753,9 +752,8 @@ pub fn run_can_peer(args: &CanPeerArgs) -> anyhow::Result<i32> {
         .collect();
     // Stale frames from before the nodes existed are not theirs.
     while bus.recv_timeout(Duration::ZERO).ok().flatten().is_some() {}
-    let mut stdout = std::io::stdout().lock();
-    writeln!(stdout, "ready")?;
-    stdout.flush()?;
+    let mut to_parent = ToParent::new();
+    to_parent.ready("")?;
 
     let mut out: Vec<CanFrame> = Vec::with_capacity(64);
     let mut cpu_start_ns = None;
@@ -800,8 +798,7 @@ pub fn run_can_peer(args: &CanPeerArgs) -> anyhow::Result<i32> {
     if n_dropped > 0 {
         eprintln!("hil bench can-peer: the drive nodes dropped {n_dropped} frame(s)");
     }
-    writeln!(stdout, "cpu_ns {cpu_ns}")?;
-    stdout.flush()?;
+    to_parent.cpu_ns(cpu_ns)?;
     Ok(0)
 }
 

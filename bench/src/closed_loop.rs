@@ -10,7 +10,7 @@ use runtime::report::RunReport;
 use runtime::scenario::Mode;
 use serde::Serialize;
 
-use super::us;
+use crate::harness::table::{us, MarkdownTable};
 use launch::{resolve_scenario, run_scenario, RunArgs, RunOptions};
 
 /// A miss rate below this counts as holding the rate.
@@ -157,16 +157,24 @@ fn render(table: &LoopTable) -> String {
                 .map_or(String::new(), |f| format!(", FAULT: {f}"))
         ));
     }
-    out.push_str(
-        "\n| rate Hz | miss rate | late cmds | lateness p50 | p99 | p99.9 | max | round trip p50 | p99 | p99.9 | max |\n",
-    );
-    out.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+    let mut rates = MarkdownTable::new(&[
+        "rate Hz",
+        "miss rate",
+        "late cmds",
+        "lateness p50",
+        "p99",
+        "p99.9",
+        "max",
+        "round trip p50",
+        "p99",
+        "p99.9",
+        "max",
+    ]);
     for row in &table.rows {
-        out.push_str(&format!(
-            "| {:.0} | {:.1e} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
-            row.rate_hz,
-            row.miss_rate,
-            row.late_commands,
+        rates.row([
+            format!("{:.0}", row.rate_hz),
+            format!("{:.1e}", row.miss_rate),
+            row.late_commands.to_string(),
             us(row.tick_lateness_p50_ns),
             us(row.tick_lateness_p99_ns),
             us(row.tick_lateness_p999_ns),
@@ -175,8 +183,10 @@ fn render(table: &LoopTable) -> String {
             us(row.round_trip_p99_ns),
             us(row.round_trip_p999_ns),
             us(row.round_trip_max_ns),
-        ));
+        ]);
     }
+    out.push('\n');
+    out.push_str(&rates.into_text());
     out.push_str(&format!(
         "\nhighest rate with miss rate < {MAX_MISS_RATE:.0e}: {}\n",
         table

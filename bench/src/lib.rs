@@ -16,10 +16,32 @@
 //! - `hil bench model`: ns per RK4 step of each plant model.
 //!
 //! Benchmarks print what they measure; nothing here asserts on timing.
+//!
+//! # Modules
+//!
+//! ```text
+//! scaling     -> transport, harness
+//! transport   -> seqlock, harness
+//! seqlock     -> harness
+//! can         -> harness
+//! closed_loop -> harness
+//! model       -> (no module of this crate)
+//! harness     -> (no module of this crate; inside it round_trip -> endpoint, peer and
+//!                 raw -> endpoint)
+//! ```
+//!
+//! Each line names what a module uses; there are no cycles. `harness` is at the
+//! bottom and imports no benchmark: the `Endpoint` trait, our runtime's endpoint, plain
+//! iceoryx2 ports, starting peers and the pipe to them, the measuring loop and the
+//! Sample/Command ping-pong, table cells. `transport` owns the transports compared and the
+//! `hil bench peer` process; `scaling` reuses that peer for its controller fan-out (its
+//! `--wait` is a `hil-*` transport). `seqlock` is the transport benchmark's shared-memory
+//! baseline. `model` uses only the `models` crate.
 #![deny(missing_docs)]
 
 mod can;
 mod closed_loop;
+mod harness;
 mod model;
 mod scaling;
 mod seqlock;
@@ -30,23 +52,3 @@ pub use closed_loop::{run_loop, LoopArgs};
 pub use model::{run_model, ModelArgs};
 pub use scaling::{run_payload_peer, run_scaling, PayloadPeerArgs, ScalingArgs};
 pub use transport::{run_peer, run_transport, PeerArgs, TransportArgs};
-
-use runtime::clock::process_cpu_ns;
-
-/// The 1, 5 and 15 minute load averages (`/proc/loadavg`), for the table headers; empty
-/// if unreadable.
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|text| {
-            text.split_whitespace()
-                .take(3)
-                .collect::<Vec<_>>()
-                .join(" ")
-        })
-        .unwrap_or_default()
-}
-
-/// Microseconds with one decimal, for table cells.
-fn us(value_ns: u64) -> String {
-    format!("{:.1}", value_ns as f64 / 1000.0)
-}

@@ -23,18 +23,15 @@ use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context};
 use runtime::clock::monotonic_ns;
-use runtime::iceoryx2::port::publisher::Publisher;
-use runtime::iceoryx2::port::subscriber::Subscriber;
-use runtime::iceoryx2::prelude::*;
-use runtime::iceoryx2::service::ipc;
-use runtime::iceoryx2::service::port_factory::publish_subscribe::PortFactory;
-use runtime::ipc::create_node;
-use runtime::stats::{LatencyHistogram, Percentiles};
-use runtime::wire::{Sample, SAMPLE_END_OF_RUN};
+use runtime::stats::LatencyHistogram;
 use serde::Serialize;
 
-use super::transport::{hil_parent, poll_iceoryx2, Endpoint, Peer, Transport, RECEIVE_TIMEOUT_NS};
-use super::{process_cpu_ns, us};
+use crate::harness::endpoint::{HilEndpoint, RECEIVE_TIMEOUT_NS};
+use crate::harness::peer::{serve, Answering, Peer};
+use crate::harness::raw::{RawPorts, RawQos};
+use crate::harness::round_trip::{ping_pong, record_round_trips, Measured};
+use crate::harness::table::{load_average, us, Latency, MarkdownTable};
+use crate::transport::{spawn_peer, Transport};
 
 /// Payload sizes the benchmark is compiled for [bytes] (iceoryx2 payloads are fixed-size
 /// types, one instantiation per size).
@@ -117,7 +114,17 @@ const END_OF_RUN_SEQ: u64 = u64::MAX;
 /// Writes a whole payload: every byte (as a producer would), then the sequence number at
 /// the head and at the tail, so the receiver can check that all of it arrived.
 fn fill_payload(payload: &mut [u8], seq: u64) {
-    payload.fill(seq as u8);
+    payload.fill(fill_byte(seq));
+    stamp_payload(payload, seq);
+}
+
+/// The byte every payload byte of message `seq` holds, but for the stamps.
+fn fill_byte(seq: u64) -> u8 {
+    seq as u8
+}
+
+/// Writes the sequence number at the head and at the tail of a filled payload.
+fn stamp_payload(payload: &mut [u8], seq: u64) {
     let n = payload.len();
     payload[..8].copy_from_slice(&seq.to_le_bytes());
     payload[n - 8..].copy_from_slice(&seq.to_le_bytes());
@@ -155,88 +162,39 @@ trait PayloadEndpoint {
 const PING_SERVICE: &str = "bench/payload/ping";
 const PONG_SERVICE: &str = "bench/payload/pong";
 
-/// iceoryx2 with a `[u8; N]` payload. One publisher and one subscriber per direction and at
-/// most one message in flight, so buffers of 2 never overflow; safe overflow is off, so a
-/// message that could not be delivered would show as a failed send, never as a silent
-/// overwrite.
+/// iceoryx2 with a `[u8; N]` payload, written and read in place in shared memory, at most
+/// one message in flight per direction ([`RawQos::OneInFlight`]).
 struct ZeroCopyEndpoint<const N: usize> {
-    // Ports first: fields drop in order, ports before their services and node.
-    publisher: Publisher<ipc::Service, [u8; N], ()>,
-    subscriber: Subscriber<ipc::Service, [u8; N], ()>,
-    _tx_service: PortFactory<ipc::Service, [u8; N], ()>,
-    _rx_service: PortFactory<ipc::Service, [u8; N], ()>,
-    _node: Node<ipc::Service>,
-}
-
-fn payload_service<const N: usize>(
-    node: &Node<ipc::Service>,
-    name: &str,
-) -> anyhow::Result<PortFactory<ipc::Service, [u8; N], ()>> {
-    let service_name =
-        ServiceName::new(name).map_err(|e| anyhow!("invalid service name {name:?}: {e:?}"))?;
-    node.service_builder(&service_name)
-        .publish_subscribe::<[u8; N]>()
-        .max_publishers(1)
-        .max_subscribers(1)
-        .max_nodes(2)
-        .subscriber_max_buffer_size(2)
-        .subscriber_max_borrowed_samples(1)
-        .history_size(0)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .map_err(|e| anyhow!("cannot open service {name:?} ({N} bytes): {e:?}"))
+    ports: RawPorts<[u8; N], [u8; N]>,
 }
 
 impl<const N: usize> ZeroCopyEndpoint<N> {
     fn open(instance: &str, node_name: &str, tx: &str, rx: &str) -> anyhow::Result<Self> {
-        let node = create_node::<ipc::Service>(instance, node_name)?;
-        let tx_service = payload_service::<N>(&node, tx)?;
-        let rx_service = payload_service::<N>(&node, rx)?;
-        Ok(Self {
-            publisher: tx_service
-                .publisher_builder()
-                .max_loaned_samples(1)
-                .backpressure_strategy(BackpressureStrategy::DiscardData)
-                .create()
-                .map_err(|e| anyhow!("cannot create a publisher on {tx:?}: {e:?}"))?,
-            subscriber: rx_service
-                .subscriber_builder()
-                .buffer_size(2)
-                .create()
-                .map_err(|e| anyhow!("cannot create a subscriber on {rx:?}: {e:?}"))?,
-            _tx_service: tx_service,
-            _rx_service: rx_service,
-            _node: node,
-        })
+        let ports = RawPorts::open(instance, node_name, tx, rx, RawQos::OneInFlight)?;
+        Ok(Self { ports })
     }
 }
 
 impl<const N: usize> PayloadEndpoint for ZeroCopyEndpoint<N> {
     fn send(&mut self, seq: u64) -> anyhow::Result<()> {
-        let mut sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| anyhow!("iceoryx2 loan failed: {e:?}"))?;
+        let mut sample = self.ports.loan()?;
         // Written in place in shared memory: no copy of the payload on either side.
-        let payload = sample.payload_mut().as_mut_ptr().cast::<u8>();
+        let payload: *mut [u8; N] = sample.payload_mut().as_mut_ptr();
         // SAFETY: the loaned slot holds N bytes that only this publisher may write until it
-        // is sent; `fill_payload` initialises all of them, so `assume_init` holds.
+        // is sent. `write_bytes` initialises all of them (the fill of `fill_payload`), so the
+        // reference `stamp_payload` gets points to initialised bytes and `assume_init`
+        // holds.
         let sample = unsafe {
-            fill_payload(std::slice::from_raw_parts_mut(payload, N), seq);
+            payload.cast::<u8>().write_bytes(fill_byte(seq), N);
+            stamp_payload(&mut *payload, seq);
             sample.assume_init()
         };
-        let delivered = sample
-            .send()
-            .map_err(|e| anyhow!("iceoryx2 send failed: {e:?}"))?;
-        if delivered < 1 {
-            bail!("iceoryx2 ({N} bytes): the peer did not get message {seq}");
-        }
-        Ok(())
+        self.ports
+            .send(sample, || format!("iceoryx2 ({N} bytes), message {seq}"))
     }
 
     fn receive(&mut self) -> anyhow::Result<u64> {
-        poll_iceoryx2(
-            &self.subscriber,
+        self.ports.poll(
             || format!("iceoryx2 ({N} bytes)"),
             |payload: &[u8; N]| payload_seq(payload),
         )
@@ -279,45 +237,24 @@ impl PayloadEndpoint for UdsStreamEndpoint {
 // ---------------------------------------------------------------------------------------
 // Measuring.
 
-/// What one row measured.
-struct Measured {
-    round_trip: Percentiles,
-    cpu_ns: u64,
-    wall_ns: u64,
-}
-
 fn ping_payload(
     endpoint: &mut dyn PayloadEndpoint,
-    peer: Peer,
+    mut peer: Peer,
     warmup: u64,
     iterations: u64,
 ) -> anyhow::Result<Measured> {
-    let mut histogram = LatencyHistogram::new();
-    let (mut cpu_start_ns, mut wall_start_ns) = (0, 0);
-    for seq in 0..warmup + iterations {
-        if seq == warmup {
-            cpu_start_ns = process_cpu_ns();
-            wall_start_ns = monotonic_ns();
-        }
-        let start_ns = monotonic_ns();
+    let recorded = record_round_trips(warmup, iterations, |seq, _start_ns| {
         endpoint.send(seq)?;
         let answer = endpoint.receive()?;
         if answer != seq {
             bail!("sent payload {seq}, got {answer} back");
         }
-        if seq >= warmup {
-            histogram.record((monotonic_ns() - start_ns) as i64);
-        }
-    }
-    let wall_ns = monotonic_ns() - wall_start_ns;
-    let cpu_parent_ns = process_cpu_ns() - cpu_start_ns;
+        Ok(())
+    })?;
     endpoint.send(END_OF_RUN_SEQ)?;
-    let cpu_peer_ns = peer.cpu_and_finish()?;
-    Ok(Measured {
-        round_trip: histogram.summary(),
-        cpu_ns: cpu_parent_ns + cpu_peer_ns,
-        wall_ns,
-    })
+    let cpu_peer_ns = peer.cpu_ns()?;
+    peer.finish()?;
+    Ok(Measured::new(recorded, cpu_peer_ns))
 }
 
 fn payload_peer_args(
@@ -407,73 +344,22 @@ fn measure_fan_out(
     let strategy = wait
         .wait_strategy()
         .ok_or_else(|| anyhow!("--wait: {} is not a hil-* transport", wait.name()))?;
-    let result = hil_parent(&instance, strategy).and_then(|endpoint| {
+    let result = HilEndpoint::parent(&instance, strategy).and_then(|endpoint| {
         let mut endpoint = endpoint.with_receivers(n_controllers);
         let mut peers = Vec::with_capacity(n_controllers);
         for _ in 0..n_controllers {
-            let mut peer = Peer::spawn(wait, &instance, warmup, None)?;
+            let mut peer = spawn_peer(wait, &instance, warmup, None)?;
             peer.expect_line("ready")?;
             peers.push(peer);
         }
-        fan_out(&mut endpoint, peers, warmup, iterations)
+        let measured = ping_pong(&mut endpoint, &mut peers, warmup, iterations)?;
+        for peer in peers {
+            peer.finish()?;
+        }
+        Ok(measured)
     });
     runtime::ipc::cleanup_instance(&instance)?;
     result
-}
-
-fn fan_out<E: Endpoint<Sample, runtime::wire::Command>>(
-    endpoint: &mut E,
-    peers: Vec<Peer>,
-    warmup: u64,
-    iterations: u64,
-) -> anyhow::Result<Measured> {
-    let n_controllers = peers.len();
-    let mut histogram = LatencyHistogram::new();
-    let mut sample = Sample {
-        n_encoders: 2,
-        n_drives: 2,
-        ..Sample::default()
-    };
-    let (mut cpu_start_ns, mut wall_start_ns) = (0, 0);
-    for seq in 0..warmup + iterations {
-        if seq == warmup {
-            cpu_start_ns = process_cpu_ns();
-            wall_start_ns = monotonic_ns();
-        }
-        let start_ns = monotonic_ns();
-        sample.seq = seq;
-        sample.publish_ns = start_ns;
-        endpoint.send(&sample)?;
-        // Every peer answers each Sample once; the round trip ends with the last answer.
-        let mut n_answers = 0;
-        while n_answers < n_controllers {
-            let command = endpoint.receive()?;
-            match command.sample_seq.cmp(&seq) {
-                std::cmp::Ordering::Equal => n_answers += 1,
-                std::cmp::Ordering::Greater => bail!(
-                    "got an answer to sample {} before sending it",
-                    command.sample_seq
-                ),
-                std::cmp::Ordering::Less => {}
-            }
-        }
-        if seq >= warmup {
-            histogram.record((monotonic_ns() - start_ns) as i64);
-        }
-    }
-    let wall_ns = monotonic_ns() - wall_start_ns;
-    let mut cpu_ns = process_cpu_ns() - cpu_start_ns;
-    sample.seq = warmup + iterations;
-    sample.status = SAMPLE_END_OF_RUN;
-    endpoint.send(&sample)?;
-    for peer in peers {
-        cpu_ns += peer.cpu_and_finish()?;
-    }
-    Ok(Measured {
-        round_trip: histogram.summary(),
-        cpu_ns,
-        wall_ns,
-    })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -498,25 +384,22 @@ fn zero_copy_peer<const N: usize>(args: &PayloadPeerArgs) -> anyhow::Result<i32>
     echo(&mut endpoint, args.warmup)
 }
 
-fn echo(endpoint: &mut dyn PayloadEndpoint, warmup: u64) -> anyhow::Result<i32> {
-    let mut out = std::io::stdout().lock();
-    writeln!(out, "ready")?;
-    out.flush()?;
-    let mut cpu_start_ns = None;
-    loop {
-        let seq = endpoint.receive()?;
-        if seq == END_OF_RUN_SEQ {
-            break;
-        }
-        if seq == warmup {
-            cpu_start_ns = Some(process_cpu_ns());
-        }
-        endpoint.send(seq)?;
+/// A payload endpoint echoing every payload until the end-of-run sequence number.
+struct Echo<'a>(&'a mut dyn PayloadEndpoint);
+
+impl Answering for Echo<'_> {
+    fn next(&mut self) -> anyhow::Result<Option<u64>> {
+        let seq = self.0.receive()?;
+        Ok((seq != END_OF_RUN_SEQ).then_some(seq))
     }
-    let cpu_ns = cpu_start_ns.map_or(0, |start| process_cpu_ns() - start);
-    writeln!(out, "cpu_ns {cpu_ns}")?;
-    out.flush()?;
-    Ok(0)
+
+    fn answer(&mut self, seq: u64) -> anyhow::Result<()> {
+        self.0.send(seq)
+    }
+}
+
+fn echo(endpoint: &mut dyn PayloadEndpoint, warmup: u64) -> anyhow::Result<i32> {
+    serve(&mut Echo(endpoint), warmup, "")
 }
 
 // ---------------------------------------------------------------------------------------
@@ -526,13 +409,8 @@ fn echo(endpoint: &mut dyn PayloadEndpoint, warmup: u64) -> anyhow::Result<i32> 
 #[derive(Debug, Clone, Serialize)]
 struct Figures {
     samples: u64,
-    min_ns: u64,
-    p50_ns: u64,
-    p90_ns: u64,
-    p99_ns: u64,
-    p999_ns: u64,
-    max_ns: u64,
-    mean_ns: f64,
+    #[serde(flatten)]
+    latency: Latency,
     /// CPU time of all processes over the recorded round trips [s].
     cpu_s: f64,
     /// Wall time of the recorded round trips [s].
@@ -544,36 +422,39 @@ struct Figures {
 impl Figures {
     fn new(measured: &Measured) -> Self {
         let p = measured.round_trip;
+        let cpu_ns = measured.cpu_ns();
         Self {
             samples: p.count,
-            min_ns: p.min,
-            p50_ns: p.p50,
-            p90_ns: p.p90,
-            p99_ns: p.p99,
-            p999_ns: p.p999,
-            max_ns: p.max,
-            mean_ns: p.mean,
-            cpu_s: measured.cpu_ns as f64 / 1e9,
+            latency: Latency::new(&p),
+            cpu_s: cpu_ns as f64 / 1e9,
             wall_s: measured.wall_ns as f64 / 1e9,
-            cpu_ns_per_round_trip: measured.cpu_ns as f64 / p.count.max(1) as f64,
+            cpu_ns_per_round_trip: cpu_ns as f64 / p.count.max(1) as f64,
         }
     }
 
-    fn cells(&self) -> String {
-        format!(
-            "{} | {} | {} | {} | {} | {} | {:.3} | {:.2} | {:.2}",
-            us(self.p50_ns),
-            us(self.p90_ns),
-            us(self.p99_ns),
-            us(self.p999_ns),
-            us(self.max_ns),
-            us(self.mean_ns as u64),
-            self.cpu_s,
-            self.cpu_s / self.wall_s.max(1e-9),
-            self.cpu_ns_per_round_trip / 1000.0,
-        )
+    /// The cells under `p50 | p90 | p99 | p99.9 | max | avg | CPU s | CPU cores | CPU us/rt`.
+    fn cells(&self) -> impl Iterator<Item = String> {
+        self.latency.cells().into_iter().chain([
+            us(self.latency.mean_ns as u64),
+            format!("{:.3}", self.cpu_s),
+            format!("{:.2}", self.cpu_s / self.wall_s.max(1e-9)),
+            format!("{:.2}", self.cpu_ns_per_round_trip / 1000.0),
+        ])
     }
 }
+
+/// The columns [`Figures::cells`] fills.
+const FIGURE_COLUMNS: [&str; 9] = [
+    "p50",
+    "p90",
+    "p99",
+    "p99.9",
+    "max",
+    "avg",
+    "CPU s",
+    "CPU cores",
+    "CPU us/rt",
+];
 
 /// One row of the controller table.
 #[derive(Debug, Clone, Serialize)]
@@ -647,7 +528,7 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
             eprintln!("hil bench scaling: {what} ({warmup} + {iterations} round trips)");
         }
     };
-    let load_average = super::load_average();
+    let load_average = load_average();
 
     let mut controllers = Vec::new();
     for &n in &args.controllers {
@@ -661,9 +542,11 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
             p50_over_first: 0.0,
         });
     }
-    let first_p50 = controllers.first().map_or(1, |r| r.figures.p50_ns.max(1));
+    let first_p50 = controllers
+        .first()
+        .map_or(1, |r| r.figures.latency.p50_ns.max(1));
     for row in &mut controllers {
-        row.p50_over_first = row.figures.p50_ns as f64 / first_p50 as f64;
+        row.p50_over_first = row.figures.latency.p50_ns as f64 / first_p50 as f64;
     }
 
     let mut payload = Vec::new();
@@ -683,7 +566,7 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
                 bytes: n_bytes,
                 transport: transport.name(),
                 fill_ns,
-                p50_minus_fill_ns: figures.p50_ns.saturating_sub(2 * fill_ns),
+                p50_minus_fill_ns: figures.latency.p50_ns.saturating_sub(2 * fill_ns),
                 figures,
                 p50_over_smallest: 0.0,
             });
@@ -694,12 +577,12 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
             .iter()
             .filter(|r| r.transport == transport)
             .min_by_key(|r| r.bytes)
-            .map_or(1, |r| r.figures.p50_ns.max(1))
+            .map_or(1, |r| r.figures.latency.p50_ns.max(1))
     };
     let smallest_p50 = [smallest("iceoryx2"), smallest("uds")];
     for row in &mut payload {
         let base = smallest_p50[usize::from(row.transport == "uds")];
-        row.p50_over_smallest = row.figures.p50_ns as f64 / base as f64;
+        row.p50_over_smallest = row.figures.latency.p50_ns as f64 / base as f64;
     }
 
     let table = ScalingTable {
@@ -731,19 +614,21 @@ fn render(table: &ScalingTable) -> String {
              arrived\n\n",
             table.wait
         ));
-        out.push_str(
-            "| controllers | processes | p50 | p90 | p99 | p99.9 | max | avg | CPU s | CPU cores | CPU us/rt | p50 / first |\n",
-        );
-        out.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        let columns = [
+            &["controllers", "processes"][..],
+            &FIGURE_COLUMNS,
+            &["p50 / first"],
+        ];
+        let mut rows = MarkdownTable::new(&columns.concat());
         for row in &table.controllers {
-            out.push_str(&format!(
-                "| {} | {} | {} | {:.2} |\n",
-                row.n_controllers,
-                row.n_processes,
-                row.figures.cells(),
-                row.p50_over_first
-            ));
+            rows.row(
+                [row.n_controllers.to_string(), row.n_processes.to_string()]
+                    .into_iter()
+                    .chain(row.figures.cells())
+                    .chain([format!("{:.2}", row.p50_over_first)]),
+            );
         }
+        out.push_str(&rows.into_text());
     }
     if !table.payload.is_empty() {
         out.push_str(
@@ -751,21 +636,25 @@ fn render(table: &ScalingTable) -> String {
              ways;\niceoryx2 written and read in place (zero-copy, busy polling) vs a Unix \
              stream socket (copies, blocking)\n\n",
         );
-        out.push_str(
-            "| bytes | transport | p50 | p90 | p99 | p99.9 | max | avg | CPU s | CPU cores | CPU us/rt | p50 / smallest | write | p50 - 2 writes |\n",
-        );
-        out.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        let columns = [
+            &["bytes", "transport"][..],
+            &FIGURE_COLUMNS,
+            &["p50 / smallest", "write", "p50 - 2 writes"],
+        ];
+        let mut rows = MarkdownTable::new(&columns.concat());
         for row in &table.payload {
-            out.push_str(&format!(
-                "| {} | {} | {} | {:.2} | {} | {} |\n",
-                row.bytes,
-                row.transport,
-                row.figures.cells(),
-                row.p50_over_smallest,
-                us(row.fill_ns),
-                us(row.p50_minus_fill_ns)
-            ));
+            rows.row(
+                [row.bytes.to_string(), row.transport.to_string()]
+                    .into_iter()
+                    .chain(row.figures.cells())
+                    .chain([
+                        format!("{:.2}", row.p50_over_smallest),
+                        us(row.fill_ns),
+                        us(row.p50_minus_fill_ns),
+                    ]),
+            );
         }
+        out.push_str(&rows.into_text());
         out.push_str(
             "\nwrite = median time to write one payload in this process (both sides write one \
              per round trip, whatever the transport);\np50 - 2 writes = what the transport \

@@ -13,8 +13,9 @@ use std::path::Path;
 use std::sync::atomic::{fence, AtomicU64, Ordering};
 
 use anyhow::{bail, Context};
+use bytemuck::Pod;
 
-use super::transport::{Endpoint, Pod, RECEIVE_TIMEOUT_NS};
+use crate::harness::endpoint::{Endpoint, RECEIVE_TIMEOUT_NS};
 
 /// Room for one message of up to 128 bytes (Sample and Command are 128 bytes).
 const PAYLOAD_WORDS: usize = 16;
