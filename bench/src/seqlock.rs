@@ -2,14 +2,49 @@
 //! `hil bench transport`.
 //!
 //! Two cache-line-aligned slots (parent to peer, peer to parent) live in one file in
-//! `/dev/shm` that both processes map. A writer makes the slot's sequence counter odd, copies
-//! the payload, then makes it even again; a reader busy-polls the counter until it becomes a
-//! new even value, copies the payload and checks that the counter did not move meanwhile.
-//! Nothing else: no notification, no allocation, no system call per message.
+//! `/dev/shm` that both processes map. A writer makes the slot's sequence counter odd, stores
+//! the payload, then makes the counter even again; a reader busy-polls the counter until it
+//! becomes a new even value, loads the payload and checks that the counter did not move
+//! meanwhile. Nothing else: no notification, no allocation, no system call per message.
+//! A message is 16 words (128 bytes, the size of a Sample and of a Command), stored and
+//! loaded one word at a time.
+//!
+//! # Why this is sound
+//!
+//! Every byte the two processes share is an atomic ([`Region`] holds only `AtomicU64`s),
+//! and every access to it is an atomic load or store: there is no data race, so no
+//! undefined behaviour, however the accesses interleave. The processes hold shared
+//! references to the mapping; atomics have interior mutability, so that is allowed, and a
+//! lock-free `AtomicU64` is address-free (it works through two mappings of the same memory,
+//! as C++ [atomics.lockfree] intends). The scheme is the seqlock with atomics of H.-J. Boehm,
+//! "Can Seqlocks Get Along with Programming Language Memory Models?" (MSPC 2012), as in
+//! crossbeam's `AtomicCell` fallback:
+//!
+//! - writer: `seq = odd` (Relaxed); `fence(Release)`; payload words (Relaxed);
+//!   `seq = even` (Release);
+//! - reader: `s1 = seq` (Acquire); payload words (Relaxed); `fence(Acquire)`; `s2 = seq`
+//!   (Relaxed); the copy counts only if `s1 == s2` and `s1` is even.
+//!
+//! # Why a torn copy is discarded
+//!
+//! Say the reader's `s1` is `2k` (the end of write `k`). Its Acquire load reads the Release
+//! store of `2k`, so every word of write `k` happens-before the word loads: they return write
+//! `k`'s words or later ones. If any word load returns a word of a later write `k + 1`, the
+//! writer's `fence(Release)` (after storing `2k + 1`) synchronizes with the reader's
+//! `fence(Acquire)` (after that load), so the store of `2k + 1` happens-before the load of
+//! `s2`: `s2` is at least `2k + 1`, not `s1`, and the copy is dropped. So a copy that is kept
+//! is exactly write `k`. Each slot has one writer (its process), which keeps the counter
+//! values of one slot in one sequence.
+//!
+//! The in-process slot logic (the `slot_*` unit tests, one of them a writer thread racing a
+//! reader) also passes under Miri, which checks for data races and explores weak-memory
+//! outcomes: `MIRIFLAGS=-Zmiri-many-seeds=0..32 cargo +nightly miri test -p bench
+//! seqlock::tests::slot`.
 
 use std::fs::OpenOptions;
 use std::marker::PhantomData;
 use std::path::Path;
+use std::ptr::NonNull;
 use std::sync::atomic::{fence, AtomicU64, Ordering};
 
 use anyhow::{bail, Context};
@@ -20,15 +55,64 @@ use crate::harness::endpoint::{Endpoint, RECEIVE_TIMEOUT_NS};
 /// Room for one message of up to 128 bytes (Sample and Command are 128 bytes).
 const PAYLOAD_WORDS: usize = 16;
 
+/// A message as the words a slot stores.
+type Words = [u64; PAYLOAD_WORDS];
+
 /// One direction: the sequence counter and the payload share the first cache lines, so a
 /// reader that sees the new counter usually has the payload's first line as well.
 #[repr(C, align(64))]
 struct Slot {
+    /// Even: the payload holds message `seq / 2` (0: nothing written yet). Odd: a write is
+    /// under way.
     seq: AtomicU64,
-    payload: [u64; PAYLOAD_WORDS],
+    payload: [AtomicU64; PAYLOAD_WORDS],
 }
 
-/// The mapped file: slot 0 carries parent-to-peer messages, slot 1 peer-to-parent.
+impl Slot {
+    /// Stores the first `words.len()` payload words as the message after `seq` (even);
+    /// returns the new counter value. Only one thread or process may write a slot.
+    fn write(&self, seq: u64, words: &[u64]) -> u64 {
+        self.seq.store(seq + 1, Ordering::Relaxed);
+        fence(Ordering::Release);
+        for (slot_word, &word) in self.payload.iter().zip(words) {
+            slot_word.store(word, Ordering::Relaxed);
+        }
+        self.seq.store(seq + 2, Ordering::Release);
+        seq + 2
+    }
+
+    /// The counter, if it says a complete message newer than `newer_than` is there.
+    fn begin_read(&self, newer_than: u64) -> Option<u64> {
+        let seq = self.seq.load(Ordering::Acquire);
+        (seq & 1 == 0 && seq > newer_than).then_some(seq)
+    }
+
+    /// Loads the first `words.len()` payload words; they may be torn until
+    /// [`Slot::end_read`] says otherwise.
+    fn load_words(&self, words: &mut [u64]) {
+        for (word, slot_word) in words.iter_mut().zip(&self.payload) {
+            *word = slot_word.load(Ordering::Relaxed);
+        }
+    }
+
+    /// Whether the words loaded since [`Slot::begin_read`] returned `seq` are message `seq`
+    /// (no write started meanwhile).
+    fn end_read(&self, seq: u64) -> bool {
+        fence(Ordering::Acquire);
+        self.seq.load(Ordering::Relaxed) == seq
+    }
+
+    /// One attempt to read a message newer than `newer_than` into `words`: its counter, or
+    /// `None` if there is none or a write overlapped the copy.
+    fn try_read(&self, newer_than: u64, words: &mut [u64]) -> Option<u64> {
+        let seq = self.begin_read(newer_than)?;
+        self.load_words(words);
+        self.end_read(seq).then_some(seq)
+    }
+}
+
+/// The mapped file: slot 0 carries parent-to-peer messages, slot 1 peer-to-parent. Only
+/// atomics: both processes hold shared references to it.
 #[repr(C)]
 struct Region {
     slots: [Slot; 2],
@@ -45,7 +129,7 @@ pub enum Side {
 
 /// The region mapped into this process; unmapped on drop.
 struct Mapping {
-    region: *mut Region,
+    region: NonNull<Region>,
 }
 
 impl Mapping {
@@ -58,14 +142,25 @@ impl Mapping {
             .truncate(create)
             .open(path)
             .with_context(|| format!("cannot open {}", path.display()))?;
-        let len = core::mem::size_of::<Region>();
+        let len = size_of::<Region>();
         if create {
             // A fresh file reads as zeros: both counters start at 0 (nothing written yet).
             file.set_len(len as u64)
                 .with_context(|| format!("cannot size {}", path.display()))?;
         }
-        // SAFETY: mapping a file we opened read-write with its full length; the mapping stays
-        // valid after the descriptor is closed.
+        // Touching a page beyond the end of the file would raise SIGBUS.
+        let file_len = file
+            .metadata()
+            .with_context(|| format!("cannot stat {}", path.display()))?
+            .len();
+        if file_len < len as u64 {
+            bail!(
+                "{} has {file_len} bytes, a seqlock region needs {len}",
+                path.display()
+            );
+        }
+        // SAFETY: mapping `len` bytes of a file we opened read-write and that is at least
+        // that long; the mapping stays valid after the descriptor is closed.
         let ptr = unsafe {
             libc::mmap(
                 std::ptr::null_mut(),
@@ -84,23 +179,30 @@ impl Mapping {
             );
         }
         // mmap returns page-aligned memory, so the 64-byte alignment of `Region` holds.
-        Ok(Self {
-            region: ptr.cast::<Region>(),
-        })
+        let region = NonNull::new(ptr.cast::<Region>()).expect("mmap does not return null");
+        Ok(Self { region })
     }
 
-    fn slot(&self, idx: usize) -> &Slot {
-        // SAFETY: the region is mapped and initialised (zeros are a valid `Region`) for the
-        // lifetime of `self`; `Slot` is only accessed through atomics and volatile copies.
-        unsafe { &(*self.region).slots[idx] }
+    fn region(&self) -> &Region {
+        // SAFETY: the region is mapped for the lifetime of `self`, aligned, and its bytes form
+        // a valid `Region` whatever they hold (all-zero when created, and every bit pattern
+        // is a valid `AtomicU64`). The other process changes it only through atomics, which
+        // a shared reference allows.
+        unsafe { self.region.as_ref() }
     }
 }
 
 impl Drop for Mapping {
     fn drop(&mut self) {
-        // SAFETY: unmapping exactly the region mapped in `open`, which nothing uses any more.
-        unsafe { libc::munmap(self.region.cast(), core::mem::size_of::<Region>()) };
+        // SAFETY: unmapping exactly the region mapped in `open`; no reference to it outlives
+        // `self`.
+        unsafe { libc::munmap(self.region.as_ptr().cast(), size_of::<Region>()) };
     }
+}
+
+/// Words needed for a `T`.
+const fn n_words<T>() -> usize {
+    size_of::<T>().div_ceil(8)
 }
 
 /// One side of the seqlock channel, sending `Tx` and receiving `Rx`.
@@ -115,11 +217,9 @@ pub struct SeqlockEndpoint<Tx, Rx> {
 impl<Tx: Pod, Rx: Pod> SeqlockEndpoint<Tx, Rx> {
     /// Maps `path`; the parent creates (and zeroes) it, the peer opens the existing file.
     pub fn open(path: &Path, side: Side) -> anyhow::Result<Self> {
-        const _: () = assert!(core::mem::size_of::<runtime::wire::Sample>() <= PAYLOAD_WORDS * 8);
-        const _: () = assert!(core::mem::size_of::<runtime::wire::Command>() <= PAYLOAD_WORDS * 8);
-        if core::mem::size_of::<Tx>() > PAYLOAD_WORDS * 8
-            || core::mem::size_of::<Rx>() > PAYLOAD_WORDS * 8
-        {
+        const _: () = assert!(size_of::<runtime::wire::Sample>() == PAYLOAD_WORDS * 8);
+        const _: () = assert!(size_of::<runtime::wire::Command>() == PAYLOAD_WORDS * 8);
+        if size_of::<Tx>() > PAYLOAD_WORDS * 8 || size_of::<Rx>() > PAYLOAD_WORDS * 8 {
             bail!("seqlock slots hold at most {} bytes", PAYLOAD_WORDS * 8);
         }
         Ok(Self {
@@ -133,36 +233,35 @@ impl<Tx: Pod, Rx: Pod> SeqlockEndpoint<Tx, Rx> {
             _types: PhantomData,
         })
     }
+
+    /// One attempt to receive: the next message if a complete one is there.
+    fn try_receive(&mut self) -> Option<Rx> {
+        let slot = &self.mapping.region().slots[1 - self.tx_idx];
+        let mut words: Words = [0; PAYLOAD_WORDS];
+        let seq = slot.try_read(self.rx_seq, &mut words[..n_words::<Rx>()])?;
+        self.rx_seq = seq;
+        Some(bytemuck::pod_read_unaligned(
+            &bytemuck::bytes_of(&words)[..size_of::<Rx>()],
+        ))
+    }
 }
 
 impl<Tx: Pod, Rx: Pod> Endpoint<Tx, Rx> for SeqlockEndpoint<Tx, Rx> {
     fn send(&mut self, value: &Tx) -> anyhow::Result<()> {
-        let slot = self.mapping.slot(self.tx_idx);
-        slot.seq.store(self.tx_seq + 1, Ordering::Relaxed);
-        fence(Ordering::Release);
-        // SAFETY: the payload area is large enough (checked in `open`) and 8-byte aligned;
-        // `Tx` is plain old data. Only this process writes this slot.
-        unsafe { std::ptr::write_volatile(slot.payload.as_ptr() as *mut Tx, *value) };
-        self.tx_seq += 2;
-        slot.seq.store(self.tx_seq, Ordering::Release);
+        let mut words: Words = [0; PAYLOAD_WORDS];
+        bytemuck::bytes_of_mut(&mut words)[..size_of::<Tx>()]
+            .copy_from_slice(runtime::wire::as_bytes(value));
+        let slot = &self.mapping.region().slots[self.tx_idx];
+        self.tx_seq = slot.write(self.tx_seq, &words[..n_words::<Tx>()]);
         Ok(())
     }
 
     fn receive(&mut self) -> anyhow::Result<Rx> {
-        let slot = self.mapping.slot(1 - self.tx_idx);
         let mut n_polls = 0u32;
         let mut give_up_ns = None;
         loop {
-            let before = slot.seq.load(Ordering::Acquire);
-            if before & 1 == 0 && before > self.rx_seq {
-                // SAFETY: as in `send`; `Rx` is plain old data, so any bytes read form a
-                // value, and a copy torn by a concurrent write is discarded below.
-                let value = unsafe { std::ptr::read_volatile(slot.payload.as_ptr() as *const Rx) };
-                fence(Ordering::Acquire);
-                if slot.seq.load(Ordering::Relaxed) == before {
-                    self.rx_seq = before;
-                    return Ok(value);
-                }
+            if let Some(value) = self.try_receive() {
+                return Ok(value);
             }
             n_polls = n_polls.wrapping_add(1);
             if n_polls & 4095 == 0 {
@@ -185,6 +284,86 @@ mod tests {
     use super::*;
     use runtime::wire::{Command, Sample};
 
+    fn zeroed_slot() -> Box<Slot> {
+        Box::new(Slot {
+            seq: AtomicU64::new(0),
+            payload: std::array::from_fn(|_| AtomicU64::new(0)),
+        })
+    }
+
+    #[test]
+    fn slot_returns_each_written_message_once() {
+        let slot = zeroed_slot();
+        let mut words = [0u64; PAYLOAD_WORDS];
+        assert_eq!(slot.try_read(0, &mut words), None, "nothing written yet");
+        let seq = slot.write(0, &[7; PAYLOAD_WORDS]);
+        assert_eq!(slot.try_read(0, &mut words), Some(seq));
+        assert_eq!(words, [7; PAYLOAD_WORDS]);
+        assert_eq!(slot.try_read(seq, &mut words), None, "already read");
+    }
+
+    #[test]
+    fn slot_does_not_return_a_message_being_written() {
+        let slot = zeroed_slot();
+        let seq = slot.write(0, &[1; PAYLOAD_WORDS]);
+        // A writer stopped half-way through the next message: odd counter, half the words.
+        slot.seq.store(seq + 1, Ordering::Relaxed);
+        for word in &slot.payload[..PAYLOAD_WORDS / 2] {
+            word.store(2, Ordering::Relaxed);
+        }
+        let mut words = [0u64; PAYLOAD_WORDS];
+        assert_eq!(slot.try_read(seq, &mut words), None);
+        assert_eq!(
+            slot.try_read(0, &mut words),
+            None,
+            "not even as an older message"
+        );
+    }
+
+    #[test]
+    fn slot_discards_a_copy_overlapped_by_a_write() {
+        let slot = zeroed_slot();
+        let first = slot.write(0, &[1; PAYLOAD_WORDS]);
+        let mut words = [0u64; PAYLOAD_WORDS];
+        let seq = slot.begin_read(0).expect("a complete message");
+        slot.load_words(&mut words[..PAYLOAD_WORDS / 2]);
+        // The writer replaces the message while the reader is half-way through its copy.
+        let second = slot.write(first, &[2; PAYLOAD_WORDS]);
+        slot.load_words(&mut words[PAYLOAD_WORDS / 2..]);
+        assert!(
+            !slot.end_read(seq),
+            "a torn copy (1s and 2s) must not count"
+        );
+        assert_eq!(slot.try_read(0, &mut words), Some(second));
+        assert_eq!(words, [2; PAYLOAD_WORDS]);
+    }
+
+    #[test]
+    fn slot_never_returns_a_torn_message_to_a_concurrent_reader() {
+        // Each message is one value in every word; a torn copy would mix two values.
+        let n_messages: u64 = if cfg!(miri) { 50 } else { 20_000 };
+        let slot = zeroed_slot();
+        std::thread::scope(|scope| {
+            scope.spawn(|| {
+                let mut seq = 0;
+                for value in 1..=n_messages {
+                    seq = slot.write(seq, &[value; PAYLOAD_WORDS]);
+                }
+            });
+            let (mut last_seq, mut last_value) = (0, 0);
+            let mut words = [0u64; PAYLOAD_WORDS];
+            while last_value < n_messages {
+                if let Some(seq) = slot.try_read(last_seq, &mut words) {
+                    assert!(words.iter().all(|&w| w == words[0]), "torn: {words:?}");
+                    assert!(words[0] > last_value, "old message {} again", words[0]);
+                    assert_eq!(seq, 2 * words[0], "counter and message disagree");
+                    (last_seq, last_value) = (seq, words[0]);
+                }
+                std::hint::spin_loop();
+            }
+        });
+    }
+
     #[test]
     fn seqlock_carries_messages_both_ways_between_two_mappings() {
         let instance = runtime::names::unique_instance("seqlock-test");
@@ -192,13 +371,18 @@ mod tests {
         let mut parent = SeqlockEndpoint::<Sample, Command>::open(&path, Side::Parent).unwrap();
         let mut peer = SeqlockEndpoint::<Command, Sample>::open(&path, Side::Peer).unwrap();
         for seq in 0..3 {
-            parent
-                .send(&Sample {
-                    seq,
-                    ..Sample::default()
-                })
-                .unwrap();
-            assert_eq!(peer.receive().unwrap().seq, seq);
+            let sample = Sample {
+                seq,
+                publish_ns: 11 + seq,
+                encoder_counts: [1, -2, 3, -4],
+                current_q_a: [0.5, -0.25, f64::MAX, 0.0],
+                n_encoders: 2,
+                n_drives: 2,
+                ..Sample::default()
+            };
+            parent.send(&sample).unwrap();
+            assert_eq!(peer.receive().unwrap(), sample, "every byte arrives");
+            assert!(peer.try_receive().is_none(), "each message once");
             peer.send(&Command {
                 sample_seq: seq,
                 ..Command::default()
@@ -208,5 +392,18 @@ mod tests {
         }
         drop((parent, peer));
         std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn a_peer_refuses_a_file_too_short_for_the_region() {
+        let instance = runtime::names::unique_instance("seqlock-test");
+        let path = std::path::PathBuf::from(format!("/dev/shm/gantry-hil-{instance}.seqlock"));
+        std::fs::write(&path, [0u8; 64]).unwrap();
+        let err = SeqlockEndpoint::<Command, Sample>::open(&path, Side::Peer)
+            .err()
+            .expect("too short")
+            .to_string();
+        std::fs::remove_file(&path).unwrap();
+        assert!(err.contains("has 64 bytes"), "{err}");
     }
 }
