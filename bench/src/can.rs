@@ -855,6 +855,42 @@ mod tests {
     }
 
     #[test]
+    fn the_table_shows_recorded_of_requested_cycles_and_no_cpu_for_computed_rows() {
+        let p = Percentiles {
+            count: 9,
+            min: 900,
+            p50: 1_000,
+            p90: 2_000,
+            p99: 3_000,
+            p999: 4_000,
+            max: 5_000,
+            mean: 1_500.0,
+        };
+        let table = CanTable {
+            iface: "vcan0".to_string(),
+            nodes: 2,
+            cycles: 10,
+            warmup: 0,
+            bitrate_bps: 1_000_000,
+            shm_wait: "block".to_string(),
+            load_average: String::new(),
+            bits_per_full_cycle: 500.0,
+            unsupported_frames: 0,
+            rows: vec![
+                row("shm", "shm".to_string(), true, 10, 1, &p, Some(0.25)),
+                row("wire-sync-tpdo", "wire".to_string(), false, 10, 1, &p, None),
+            ],
+        };
+        let text = render(&table);
+        assert!(text.contains(
+            "| round trip | p50 | p90 | p99 | p99.9 | max | samples | lost | CPU s | p50 / shm |\n\
+             | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n"
+        ));
+        assert!(text.contains("| shm | 1.0 | 2.0 | 3.0 | 4.0 | 5.0 | 9/10 | 1 | 0.250 | 0.0 |\n"));
+        assert!(text.contains("| wire | 1.0 | 2.0 | 3.0 | 4.0 | 5.0 | 9/10 | 1 | - | 0.0 |\n"));
+    }
+
+    #[test]
     fn the_read_back_voltage_changes_every_cycle_within_limits() {
         for cycle_idx in 0..5_000u64 {
             let uq_mv = cycle_uq_mv(cycle_idx);
