@@ -103,8 +103,12 @@ const CASES: &[(&str, Case)] = &[
     ("controller-stall", controller_stall_lockstep),
     ("controller-stall-realtime", controller_stall_realtime),
     ("controller-stop-continue", controller_stop_continue),
-    ("nan-command", |env| bad_commands(env, PeerKind::NanController)),
-    ("inf-command", |env| bad_commands(env, PeerKind::InfController)),
+    ("nan-command", |env| {
+        bad_commands(env, PeerKind::NanController)
+    }),
+    ("inf-command", |env| {
+        bad_commands(env, PeerKind::InfController)
+    }),
     ("out-of-range-command", |env| {
         bad_commands(env, PeerKind::HugeController)
     }),
@@ -605,9 +609,8 @@ fn controller_stall_realtime(env: &Env) -> anyhow::Result<Row> {
 /// retried, the run goes on (counting the missed deadlines) and completes.
 fn controller_stop_continue(env: &Env) -> anyhow::Result<Row> {
     let mut s = scenario(Mode::Realtime, 1_000.0, 3.0);
-    s.run.controller_wait = runtime::scenario::ControllerWait::Fixed(
-        runtime::wait::WaitStrategy::Block,
-    );
+    s.run.controller_wait =
+        runtime::scenario::ControllerWait::Fixed(runtime::wait::WaitStrategy::Block);
     let run = start_run(env, "stop-continue", &s, &[])?;
     let controller = run.descendant(" controller ")?;
     settle(Duration::from_millis(1000));
@@ -830,7 +833,10 @@ fn recording_state(path: &Path) -> String {
             "recording cut off, {} messages recovered",
             extras.integrity.messages
         ),
-        Err(e) => format!("recording unreadable: {}", runtime::describe_error(e.as_ref())),
+        Err(e) => format!(
+            "recording unreadable: {}",
+            runtime::describe_error(e.as_ref())
+        ),
     }
 }
 
@@ -883,10 +889,7 @@ fn recorder_stall(env: &Env) -> anyhow::Result<Row> {
     let mut r = row(
         Mode::Lockstep,
         detected,
-        format!(
-            "plant: {}; {undelivered} undelivered",
-            short(&fault)
-        ),
+        format!("plant: {}; {undelivered} undelivered", short(&fault)),
         ended.exit_text(),
         ok,
     );
@@ -931,8 +934,8 @@ fn disk_full(env: &Env) -> anyhow::Result<Row> {
     let run = start_run(env, "disk-full", &s, &["--record", "/dev/full"])?;
     let started = run.started;
     let ended = run.wait(Duration::from_secs(60))?;
-    let detected = ended.stderr.contains("No space left on device")
-        && ended.error_line().contains("recorder");
+    let detected =
+        ended.stderr.contains("No space left on device") && ended.error_line().contains("recorder");
     let ok = detected && ended.code == Some(1);
     let r = row(
         Mode::Lockstep,
