@@ -58,7 +58,9 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     ) {
         eprintln!("controller: warning: {warning}");
     }
-    let summary = crate::process::run::<ipc::Service>(&scenario, &instance, args.index, stop)?;
+    let result = crate::process::run::<ipc::Service>(&scenario, &instance, args.index, stop);
+    runtime::ipc::leave_instance(&instance);
+    let summary = result?;
     if summary.n_skipped > 0 {
         eprintln!(
             "controller {}: answered {} samples, skipped {} stale ones",

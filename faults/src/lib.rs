@@ -699,7 +699,8 @@ fn bad_commands(env: &Env, kind: PeerKind) -> anyhow::Result<Row> {
 /// with exactly the publishers the run needs, so it is refused at once; the run is not
 /// disturbed.
 fn foreign_publisher(env: &Env) -> anyhow::Result<Row> {
-    let s = scenario(Mode::Lockstep, 10_000.0, 5.0);
+    // Realtime, so the run is still there when the peer comes, and completes.
+    let s = scenario(Mode::Realtime, 1_000.0, 3.0);
     let inst = instance("foreign");
     let run = start_run(env, "foreign", &s, &["--instance", &inst])?;
     run.descendant(" controller ")?;
@@ -722,7 +723,7 @@ fn foreign_publisher(env: &Env) -> anyhow::Result<Row> {
         .unwrap_or(u64::MAX);
     let ok = detected && ended.code == Some(0) && foreign == 0;
     let r = row(
-        Mode::Lockstep,
+        Mode::Realtime,
         detected,
         format!("publisher refused: {}; the run completed", short(&refusal)),
         ended.exit_text(),
@@ -787,7 +788,7 @@ fn peer_pid_text(ended: &Ended) -> String {
 /// A second `hil run` on an instance that is running fails at once naming the owner; the
 /// first run is not disturbed.
 fn second_run(env: &Env) -> anyhow::Result<Row> {
-    let s = scenario(Mode::Lockstep, 10_000.0, 5.0);
+    let s = scenario(Mode::Realtime, 1_000.0, 3.0);
     let inst = instance("second");
     let first = start_run(env, "second-a", &s, &["--instance", &inst])?;
     first.descendant(" controller ")?;
@@ -800,7 +801,7 @@ fn second_run(env: &Env) -> anyhow::Result<Row> {
     let detected = error.contains("is in use by hil run (pid");
     let ok = detected && second.code == Some(1) && first.code == Some(0);
     let r = row(
-        Mode::Lockstep,
+        Mode::Realtime,
         detected,
         format!(
             "second run refused ({owner}); first completed with exit {}",
@@ -950,7 +951,7 @@ fn disk_full(env: &Env) -> anyhow::Result<Row> {
 /// A process whose Command has another layout (same type name, another size) cannot open
 /// the service: iceoryx2 compares the type details; the run is not disturbed.
 fn layout_mismatch(env: &Env) -> anyhow::Result<Row> {
-    let s = scenario(Mode::Lockstep, 10_000.0, 5.0);
+    let s = scenario(Mode::Realtime, 1_000.0, 3.0);
     let inst = instance("layout");
     let run = start_run(env, "layout", &s, &["--instance", &inst])?;
     run.descendant(" controller ")?;
@@ -968,7 +969,7 @@ fn layout_mismatch(env: &Env) -> anyhow::Result<Row> {
     let detected = refused.code == Some(1) && refusal.contains("refuses our layout");
     let ok = detected && ended.code == Some(0);
     Ok(row(
-        Mode::Lockstep,
+        Mode::Realtime,
         detected,
         format!("refused: {}; the run completed", short(&refusal)),
         ended.exit_text(),

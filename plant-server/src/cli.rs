@@ -74,7 +74,9 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
         expect_monitors: args.expect_monitors,
         expect_pids: args.expect_pids.clone(),
     };
-    let report = server::run::<ipc::Service>(&scenario, &options, stop)?;
+    let result = server::run::<ipc::Service>(&scenario, &options, stop);
+    runtime::ipc::leave_instance(&options.instance);
+    let report = result?;
     let json = serde_json::to_string_pretty(&report)?;
     if let Some(path) = &args.report_json {
         std::fs::write(path, &json)

@@ -112,9 +112,15 @@ impl Tracker {
 /// Runs the recorder until the end-of-run sample has been seen and everything is drained, or
 /// until SIGINT/SIGTERM. Exit code 0 if nothing was lost, 1 otherwise.
 pub fn main_with(args: RecordArgs) -> anyhow::Result<i32> {
-    let stop = runtime::signals::install_stop_flag();
     runtime::names::validate_instance(&args.instance)
         .map_err(|m| anyhow::anyhow!("--instance: {m}"))?;
+    let result = record(&args);
+    runtime::ipc::leave_instance(&args.instance);
+    result
+}
+
+fn record(args: &RecordArgs) -> anyhow::Result<i32> {
+    let stop = runtime::signals::install_stop_flag();
     let scenario_text = match &args.scenario {
         Some(path) => {
             let text = runtime::scenario::read_limited(path, runtime::scenario::MAX_SCENARIO_BYTES)

@@ -175,18 +175,63 @@ pub fn create_node<S: Service>(instance: &str, node_name: &str) -> Result<Node<S
     let config = instance_config(instance)?;
     let name =
         NodeName::new(node_name).map_err(|e| err(invalid(format!("invalid node name: {e:?}"))))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&name)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<S>()
-        .map_err(|e| err(Box::new(e)))
+        .map_err(|e| err(Box::new(e)))?;
+    restrict_instance_files(instance);
+    Ok(node)
+}
+
+/// Takes group and other access away from the shared-memory files of `instance` that this
+/// user owns. iceoryx2 0.10 creates its per-domain management segment in /dev/shm with mode
+/// 0666 (every other file it creates is 0600 or 0640, its directories 0750); with the
+/// instance's own prefix that segment belongs to one run, so no other user needs it.
+fn restrict_instance_files(instance: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let prefix = instance_prefix(instance);
+    // SAFETY: getuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::getuid() };
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    for entry in entries.flatten() {
+        if !entry.file_name().to_string_lossy().starts_with(&prefix) {
+            continue;
+        }
+        let Ok(meta) = entry.path().symlink_metadata() else {
+            continue;
+        };
+        let mode = meta.permissions().mode() & 0o777;
+        if meta.is_file() && meta.uid() == uid && mode & 0o077 != 0 {
+            let _ = std::fs::set_permissions(
+                entry.path(),
+                std::fs::Permissions::from_mode(mode & 0o700),
+            );
+        }
+    }
+}
+
+/// Called by every process of an instance on its way out: removes what dead processes
+/// left and, if it is the last one, the instance's management segment (so that a run whose
+/// launcher was killed leaves nothing in shared memory). Waits up to 200 ms for processes
+/// that are leaving at the same moment.
+pub fn leave_instance(instance: &str) {
+    for _ in 0..20 {
+        if matches!(cleanup_instance(instance), Ok(0)) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// Removes what the processes of `instance` left behind: the resources of crashed nodes
 /// (shared memory, sockets) and, once no node of the instance is alive, the instance's
 /// global management segment. Call after all processes of the run are gone.
-pub fn cleanup_instance(instance: &str) -> Result<(), IpcError> {
+/// Returns how many nodes of the instance are still alive.
+pub fn cleanup_instance(instance: &str) -> Result<usize, IpcError> {
     let config = instance_config(instance)?;
     let mut n_alive = 0usize;
     let result = Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
@@ -212,7 +257,7 @@ pub fn cleanup_instance(instance: &str) -> Result<(), IpcError> {
             )
         };
     }
-    Ok(())
+    Ok(n_alive)
 }
 
 /// The three deep-buffered receivers of a recorder: samples, commands, telemetry.
