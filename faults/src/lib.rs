@@ -9,6 +9,7 @@
 #![deny(missing_docs)]
 
 mod peer;
+mod soak;
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -20,6 +21,7 @@ use runtime::scenario::{Mode, Scenario};
 use serde::Serialize;
 
 pub use peer::{run_peer, PeerArgs, PeerKind};
+pub use soak::{run_soak, SoakArgs, SoakTable};
 
 /// `hil faults` arguments.
 #[derive(Debug, Clone, clap::Args)]

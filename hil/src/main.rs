@@ -45,6 +45,9 @@ enum Commands {
     /// Fault injection: runs the real processes, injects a fault per case and prints what
     /// happened (detected, how fast, the plant's reaction, samples lost, exit code).
     Faults(faults::FaultsArgs),
+    /// Long recorded runs (lockstep cycles, realtime minutes): resident memory of every
+    /// process sampled, messages recorded and lost.
+    Soak(faults::SoakArgs),
     /// A misbehaving process of `hil faults`.
     #[command(name = "faults-peer", hide = true)]
     FaultsPeer(faults::PeerArgs),
@@ -161,6 +164,7 @@ fn main() {
         Commands::Replay(args) => exit_code("hil replay", recording::replay::replay(&args)),
         Commands::Plot(args) => exit_code("hil plot", plot::main_with(&args)),
         Commands::Faults(args) => exit_code("hil faults", faults::run_faults(&args)),
+        Commands::Soak(args) => exit_code("hil soak", faults::run_soak(&args)),
         Commands::FaultsPeer(args) => exit_code("faults-peer", faults::run_peer(&args)),
     };
     std::process::exit(code);
