@@ -1,5 +1,6 @@
 //! Helpers shared by the integration tests: locating the `hil` binary, running it, and
 //! checking that a run left nothing behind in shared memory.
+pub mod python;
 pub mod vm;
 
 use std::path::{Path, PathBuf};

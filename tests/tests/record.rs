@@ -163,3 +163,78 @@ fn recorder_that_cannot_write_its_file_fails_the_run_naming_the_recorder() {
         leftover_files(&inst)
     );
 }
+
+/// Counts the messages of an MCAP file with the Python `mcap` package (an independent
+/// reader), every CRC checked, stopping where a cut-off file ends: (messages, error).
+const PY_COUNT: &str = r#"
+import sys
+from mcap.stream_reader import StreamReader
+from mcap.records import Message
+n = 0
+error = ""
+try:
+    with open(sys.argv[1], "rb") as f:
+        for record in StreamReader(f, validate_crcs=True).records:
+            if isinstance(record, Message):
+                n += 1
+except Exception as e:
+    error = type(e).__name__
+print(n, error)
+"#;
+
+fn python_count(path: &Path) -> (u64, String) {
+    let (ok, stdout, stderr) = tests::python::run(PY_COUNT, &[path.to_str().unwrap()]);
+    assert!(ok, "python mcap reader failed: {stderr}");
+    let mut words = stdout.split_whitespace();
+    let n = words.next().and_then(|w| w.parse().ok()).expect("a count");
+    (n, words.next().unwrap_or("").to_string())
+}
+
+#[test]
+fn recordings_read_the_same_in_the_python_mcap_reader_whole_and_cut_off() {
+    let path = record_run("pymcap");
+    let summary = json(&hil_ok(&["inspect", path.to_str().unwrap(), "--json"]));
+    let ours = summary["integrity"]["messages"].as_u64().unwrap();
+    assert_eq!(summary["integrity"]["complete"], true);
+    assert_eq!(python_count(&path), (ours, String::new()));
+
+    // Cut off as by kill -9 or a full disk: both readers recover the same complete chunks.
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = path.with_extension("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let out = hil_ok(&["inspect", cut.to_str().unwrap(), "--json"]);
+    let summary = json(&out);
+    let recovered = summary["integrity"]["messages"].as_u64().unwrap();
+    assert_eq!(summary["integrity"]["complete"], false);
+    assert!(summary["integrity"]["cut_off"].is_string());
+    assert!(recovered > 0 && recovered < ours, "{recovered} of {ours}");
+    let (theirs, error) = python_count(&cut);
+    assert_eq!(theirs, recovered, "python stopped with {error}");
+    assert!(
+        !error.is_empty(),
+        "python read a cut-off file without noticing"
+    );
+    let text =
+        String::from_utf8_lossy(&hil_ok(&["inspect", cut.to_str().unwrap()]).stdout).into_owned();
+    assert!(
+        text.contains("CUT OFF") && text.contains("recovered"),
+        "{text}"
+    );
+
+    // One flipped byte in the index (summary section) is found by its CRC.
+    let mut damaged = bytes.clone();
+    let at = bytes.len() - 200;
+    damaged[at] ^= 0x40;
+    let bad = path.with_extension("bad.mcap");
+    std::fs::write(&bad, &damaged).unwrap();
+    for command in ["inspect", "replay"] {
+        let stderr = tests::hil_fails(&[command, bad.to_str().unwrap()]);
+        assert!(
+            stderr.contains("damaged") && stderr.contains("CRC"),
+            "{command}: {stderr}"
+        );
+    }
+    for p in [path, cut, bad] {
+        let _ = std::fs::remove_file(p);
+    }
+}
