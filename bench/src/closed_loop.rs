@@ -77,6 +77,7 @@ fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result
         timeout_s: None,
         json: false,
         keep_workdir: false,
+        attach: Vec::new(),
     };
     let scenario = resolve_scenario(&args)?;
     run_scenario(&scenario, &RunOptions::benchmark())?.into_report()

@@ -1,16 +1,16 @@
-//! The controller process: receives Samples, runs a [`ControlLaw`], publishes Commands.
+//! The controller process: receives Samples, runs a [`ControlLaw`], publishes Commands,
+//! over the controller SDK (`hil_sdk::Controller`), the same path a user's controller takes.
 //!
 //! This is the only module of the crate that touches shared memory; it converts between the
 //! runtime's wire types and the law's [`ControlInput`]/[`ControlOutput`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use runtime::clock::{monotonic_ns, period_ns};
+use runtime::clock::period_ns;
 use runtime::iceoryx2::prelude::Service;
-use runtime::ipc::{HilServices, IpcError};
-use runtime::scenario::{Mode, Scenario};
-use runtime::wait::receive_next;
-use runtime::wire::{self, Command, Sample};
+use runtime::ipc::IpcError;
+use runtime::scenario::Scenario;
+use runtime::wire;
 
 use crate::law::{ControlInput, ControlLaw, ControlOutput, MAX_ENCODERS};
 use crate::reference::{Reference, ReferencePoint};
@@ -42,6 +42,9 @@ pub enum ControllerError {
     /// Shared memory failed.
     #[error(transparent)]
     Ipc(#[from] IpcError),
+    /// The SDK failed (connection, configuration).
+    #[error(transparent)]
+    Sdk(#[from] hil_sdk::SdkError),
     /// The plant stopped sending samples.
     #[error("no sample from the plant-server of instance {instance:?} for {timeout_s} s")]
     PlantSilent {
@@ -101,52 +104,52 @@ pub fn run<S: Service>(
     index: usize,
     stop: &AtomicBool,
 ) -> Result<ControllerSummary, ControllerError> {
-    let (mut law, reference) = build_for_scenario(scenario, index)?;
-    let config = &scenario.controllers[index];
-    let strategy = scenario.controller_wait(index, runtime::clock::online_cpus());
-    let node_name = format!("controller-{}", config.id);
-    let node = runtime::ipc::create_node::<S>(instance, &node_name)?;
-    let startup = std::time::Duration::from_secs_f64(scenario.run.startup_timeout_s);
-    let services = HilServices::<S>::open(&node, instance, startup)?;
-    let sample_rx = services.sample_subscriber()?;
-    let mut command_tx = services.command_publisher()?;
+    let (law, reference) = build_for_scenario(scenario, index)?;
+    let config = hil_sdk::Config::for_scenario(scenario, index, instance).ok_or(
+        ControllerError::NoSuchController {
+            index,
+            n: scenario.controllers.len(),
+        },
+    )?;
+    let controller = hil_sdk::Controller::<S>::connect_with(config)?;
+    run_law(controller, law, &reference, stop)
+}
 
-    let period = period_ns(scenario.run.rate_hz);
-    let period_s = period as f64 * 1e-9;
-    let drive_mask = config.drive_mask();
-    let silence_ns = (scenario.run.startup_timeout_s * 1e9) as u64;
-    let mut summary = ControllerSummary::default();
-    let mut expected_ns = None;
+/// Runs a [`ControlLaw`] on an SDK controller until the end of the run or `stop`: for each
+/// sample the law sees the encoder counts, the measured currents and the reference at the
+/// sample's time, and its voltages (and the reference, for the report) are sent back. The
+/// built-in controllers run this way, and so can a user's own law written against
+/// [`ControlLaw`].
+pub fn run_law<S: Service>(
+    mut controller: hil_sdk::Controller<S>,
+    mut law: Box<dyn ControlLaw>,
+    reference: &Reference,
+    stop: &AtomicBool,
+) -> Result<ControllerSummary, ControllerError> {
+    let period_s = controller.config().period_ns() as f64 * 1e-9;
+    let resolution_m = controller.config().encoder_resolution_m;
     let mut point = ReferencePoint::default();
     let mut output = ControlOutput::default();
     let mut counts = [0i64; MAX_ENCODERS];
-    let mut last_sample_ns = monotonic_ns();
-
+    let summary = |c: &hil_sdk::Controller<S>| ControllerSummary {
+        n_answered: c.summary().n_answered,
+        n_skipped: c.summary().n_skipped,
+    };
     loop {
         if stop.load(Ordering::Relaxed) {
-            return Ok(summary);
+            return Ok(summary(&controller));
         }
-        // Wake at least every 100 ms to notice a stop request or a silent plant.
-        let deadline = monotonic_ns() + 100_000_000;
-        let Some(mut sample) = receive_next(&sample_rx, strategy, expected_ns, deadline)? else {
-            if monotonic_ns() - last_sample_ns > silence_ns {
-                return Err(ControllerError::PlantSilent {
-                    instance: instance.to_string(),
-                    timeout_s: scenario.run.startup_timeout_s,
-                });
+        // Wake at least every 100 ms to notice a stop request.
+        let sample = match controller.next_timeout(std::time::Duration::from_millis(100)) {
+            Ok(Some(hil_sdk::Next::Sample(sample))) => sample,
+            Ok(Some(hil_sdk::Next::EndOfRun { .. })) => return Ok(summary(&controller)),
+            Ok(None) => {
+                // Silent plant: the SDK's own wait gives up after the startup timeout.
+                continue_or_silent(&controller)?;
+                continue;
             }
-            continue;
+            Err(e) => return Err(e.into()),
         };
-        // Answer the newest sample; older ones are stale (counted).
-        while let Some(newer) = sample_rx.try_receive()? {
-            summary.n_skipped += 1;
-            sample = newer;
-        }
-        let rx_ns = monotonic_ns();
-        last_sample_ns = rx_ns;
-        if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
-            return Ok(summary);
-        }
         let time_s = sample.sim_time_ns as f64 * 1e-9;
         reference.evaluate(time_s, &mut point);
         let n_enc = (sample.n_encoders as usize).min(MAX_ENCODERS);
@@ -156,43 +159,31 @@ pub fn run<S: Service>(
             time_s,
             period_s,
             encoder_counts: &counts[..n_enc],
-            encoder_resolution_m: scenario.plant.encoder_resolution_m,
+            encoder_resolution_m: resolution_m,
             current_d_a: &sample.current_d_a[..n_drives],
             current_q_a: &sample.current_q_a[..n_drives],
             reference: &point,
         };
         law.step(&input, &mut output);
         let n_tracked = n_enc.min(reference.tracked_channels());
-        let mut command = command_for(&sample, &output, &point, config.id, drive_mask, n_tracked);
-        command.rx_ns = rx_ns;
-        command.tx_ns = monotonic_ns();
-        command_tx.send(&command, services.command_subscriber_count())?;
-        summary.n_answered += 1;
-        // Lockstep: the next sample follows this command at once, not a period later.
-        if scenario.run.mode == Mode::Realtime {
-            expected_ns = Some(sample.publish_ns + period);
-        }
+        controller.send_with(|command| {
+            *command.ud_v = output.ud_v;
+            *command.uq_v = output.uq_v;
+            command.reference_m[..n_tracked].copy_from_slice(&point.position_m[..n_tracked]);
+        })?;
     }
 }
 
-fn command_for(
-    sample: &Sample,
-    output: &ControlOutput,
-    point: &ReferencePoint,
-    controller_id: u32,
-    drive_mask: u32,
-    n_encoders: usize,
-) -> Command {
-    let mut reference_m = [f64::NAN; wire::MAX_ENCODERS];
-    reference_m[..n_encoders].copy_from_slice(&point.position_m[..n_encoders]);
-    Command {
-        sample_seq: sample.seq,
-        rx_ns: 0,
-        tx_ns: 0,
-        ud_v: output.ud_v,
-        uq_v: output.uq_v,
-        reference_m,
-        controller_id,
-        drive_mask,
+/// After a wait without a sample: an error once the plant has been silent for the startup
+/// timeout.
+fn continue_or_silent<S: Service>(
+    controller: &hil_sdk::Controller<S>,
+) -> Result<(), ControllerError> {
+    if controller.silent_for() > controller.config().startup_timeout {
+        return Err(ControllerError::PlantSilent {
+            instance: controller.config().instance.clone(),
+            timeout_s: controller.config().startup_timeout.as_secs_f64(),
+        });
     }
+    Ok(())
 }

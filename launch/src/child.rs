@@ -4,6 +4,8 @@
 use std::process::{Child, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+use std::os::fd::AsFd;
+
 use anyhow::Context;
 
 /// A supervised child process.
@@ -105,6 +107,111 @@ pub(crate) fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Superv
     let child = process
         .spawn()
         .with_context(|| format!("cannot start {role} ({})", exe.display()))?;
+    Ok(Supervised {
+        role: role.to_string(),
+        child,
+        status: None,
+        stopped_by_launcher: false,
+    })
+}
+
+/// The user's own controller program (`law = "external"`): what to start and how.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ExternalCommand {
+    /// Program and arguments, placeholders already replaced.
+    pub argv: Vec<String>,
+    /// Working directory.
+    pub cwd: Option<std::path::PathBuf>,
+    /// Environment: the `GANTRY_HIL_*` variables and the scenario's `env`.
+    pub env: Vec<(String, String)>,
+}
+
+impl ExternalCommand {
+    /// The external command of controller `c`, joining `config` (its SDK configuration).
+    pub fn new(c: &runtime::scenario::ControllerConfig, config: &hil_sdk::Config) -> Self {
+        let drives: Vec<String> = c.drives.iter().map(|d| d.to_string()).collect();
+        let scenario = config
+            .scenario
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        let argv = c
+            .command
+            .iter()
+            .map(|arg| {
+                arg.replace("{instance}", &config.instance)
+                    .replace("{controller_id}", &c.id.to_string())
+                    .replace("{drives}", &drives.join(","))
+                    .replace("{scenario}", &scenario)
+            })
+            .collect();
+        let mut env: Vec<(String, String)> = config
+            .to_env()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        env.extend(c.env.iter().map(|(k, v)| (k.clone(), v.clone())));
+        Self {
+            argv,
+            cwd: c.cwd.clone(),
+            env,
+        }
+    }
+
+    /// The line a user pastes to start it by hand (attach mode).
+    pub fn shell_line(&self, program: &str) -> String {
+        let vars: Vec<String> = self
+            .env
+            .iter()
+            .map(|(k, v)| format!("{k}={}", shell_quote(v)))
+            .collect();
+        format!("{} {program}", vars.join(" "))
+    }
+}
+
+fn shell_quote(text: &str) -> String {
+    if text
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || "-_./:,=+".contains(c))
+    {
+        text.to_string()
+    } else {
+        format!("'{}'", text.replace('\'', "'\\''"))
+    }
+}
+
+/// Starts the user's controller program; it dies with the launcher like ours, its stdout
+/// goes to our stderr (the report owns stdout).
+pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::Result<Supervised> {
+    let Some((program, args)) = command.argv.split_first() else {
+        anyhow::bail!("{role}: empty command");
+    };
+    let mut process = std::process::Command::new(program);
+    process
+        .args(args)
+        .envs(command.env.iter().map(|(k, v)| (k.as_str(), v.as_str())))
+        .stdin(Stdio::null())
+        .stdout(Stdio::from(
+            std::io::stderr()
+                .as_fd()
+                .try_clone_to_owned()
+                .context("cannot pass stderr to a controller")?,
+        ))
+        .stderr(Stdio::inherit());
+    if let Some(cwd) = &command.cwd {
+        process.current_dir(cwd);
+    }
+    runtime::process::die_with_parent(&mut process);
+    let child = process.spawn().with_context(|| {
+        format!(
+            "cannot start {role}: {program}{}",
+            command
+                .cwd
+                .as_ref()
+                .map(|d| format!(" in {}", d.display()))
+                .unwrap_or_default()
+        )
+    })?;
     Ok(Supervised {
         role: role.to_string(),
         child,

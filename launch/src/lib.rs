@@ -19,7 +19,8 @@ use runtime::report::RunReport;
 use runtime::scenario::{Mode, Scenario};
 
 pub use crate::child::ChildCommand;
-use crate::child::{describe, spawn, stop_all, Supervised};
+pub use crate::child::ExternalCommand;
+use crate::child::{describe, spawn, spawn_external, stop_all, Supervised};
 pub use crate::progress::Display;
 use crate::progress::Progress;
 pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
@@ -274,19 +275,45 @@ fn supervise(
     };
     let mut children: Vec<Supervised> = Vec::new();
     let mut start = || -> anyhow::Result<()> {
+        let mut attached = false;
         for (idx, c) in scenario.controllers.iter().enumerate() {
             let role = format!("controller {} (law {})", c.id, c.law);
-            children.push(spawn(
-                &role,
-                &ChildCommand::Controller(controllers::cli::Args {
-                    scenario: Some(scenario_path.to_path_buf()),
-                    instance: Some(instance.to_string()),
-                    index: idx,
-                    law: None,
-                }),
-            )?);
+            if !c.is_external() {
+                children.push(spawn(
+                    &role,
+                    &ChildCommand::Controller(controllers::cli::Args {
+                        scenario: Some(scenario_path.to_path_buf()),
+                        instance: Some(instance.to_string()),
+                        index: idx,
+                        law: None,
+                    }),
+                )?);
+                continue;
+            }
+            let mut config = hil_sdk::Config::for_scenario(scenario, idx, instance)
+                .context("the controller is in the scenario")?;
+            config.scenario = Some(scenario_path.to_path_buf());
+            let external = ExternalCommand::new(c, &config);
+            if c.attach {
+                attached = true;
+                eprintln!(
+                    "hil: controller {} is attached: the plant waits {} s for it; start it with\n  {}",
+                    c.id,
+                    scenario.run.startup_timeout_s,
+                    external.shell_line("<your controller>")
+                );
+            } else {
+                let role = format!("controller {} ({})", c.id, external.argv[0]);
+                children.push(spawn_external(&role, &external)?);
+            }
         }
-        let expect_pids = children.iter().map(|c| c.child.id()).collect();
+        // An attached controller's pid is not known: then the start handshake takes the
+        // publishers connected at the start (the port limits leave no room for others).
+        let expect_pids = if attached {
+            Vec::new()
+        } else {
+            children.iter().map(|c| c.child.id()).collect()
+        };
         children.insert(
             0,
             spawn(

@@ -42,6 +42,10 @@ pub struct RunArgs {
     /// Keep the working directory (scenario, report) and print its path.
     #[arg(long)]
     pub keep_workdir: bool,
+    /// Attach controller ID: you start it yourself (your own program, under a debugger);
+    /// `hil run` prints the variables it needs and the plant waits for it. Repeatable.
+    #[arg(long, value_name = "ID")]
+    pub attach: Vec<u32>,
 }
 
 /// `hil run` arguments: the scenario ([`RunArgs`]) plus where to record the run.
@@ -92,6 +96,27 @@ pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
     if let Some(instance) = &args.instance {
         scenario.run.instance = Some(instance.clone());
     }
+    for id in &args.attach {
+        let known: Vec<String> = scenario
+            .controllers
+            .iter()
+            .map(|c| c.id.to_string())
+            .collect();
+        let c = scenario
+            .controllers
+            .iter_mut()
+            .find(|c| c.id == *id)
+            .with_context(|| {
+                format!(
+                    "--attach {id}: the scenario has no controller {id} (its controllers: {})",
+                    known.join(", ")
+                )
+            })?;
+        c.law = runtime::scenario::EXTERNAL_LAW.to_string();
+        c.params = toml::Table::new();
+        c.command.clear();
+        c.attach = true;
+    }
     let origin = if args_override_anything(args) {
         format!("{origin} with command-line overrides")
     } else {
@@ -99,8 +124,12 @@ pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
     };
     scenario.validate(&origin)?;
     plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
-    for idx in 0..scenario.controllers.len() {
-        controllers::process::build_for_scenario(&scenario, idx).with_context(|| origin.clone())?;
+    for (idx, c) in scenario.controllers.iter().enumerate() {
+        // The user's own programs are validated by starting them; ours are built here.
+        if !c.is_external() {
+            controllers::process::build_for_scenario(&scenario, idx)
+                .with_context(|| origin.clone())?;
+        }
     }
     Ok(scenario)
 }
@@ -112,4 +141,5 @@ fn args_override_anything(args: &RunArgs) -> bool {
         || args.duration_s.is_some()
         || args.mode.is_some()
         || args.load_position_m.is_some()
+        || !args.attach.is_empty()
 }

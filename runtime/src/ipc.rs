@@ -105,6 +105,13 @@ pub enum IpcError {
         /// The live processes of the instance: node name and pid.
         holders: Vec<(String, u32)>,
     },
+    /// The service's payload type has another layout than this program's (another version
+    /// of gantry-hil, or a binding whose structure does not match `runtime::wire`).
+    #[error("wire layout mismatch on service {service:?}: its payload type has the same name but another size or alignment than this program's (`hil wire-layout` lists ours)")]
+    WireLayout {
+        /// Service name.
+        service: String,
+    },
     /// Sending, receiving or waiting failed.
     #[error("{op} on service {service:?} failed")]
     Transfer {
@@ -354,6 +361,9 @@ fn pubsub<S: Service, T: core::fmt::Debug + ZeroCopySend>(
             PublishSubscribeOpenError::DoesNotExist
             | PublishSubscribeOpenError::InsufficientPermissions
             | PublishSubscribeOpenError::ServiceInCorruptedState => Attempt::Missing,
+            PublishSubscribeOpenError::IncompatibleTypes => Attempt::Failed(IpcError::WireLayout {
+                service: name.to_string(),
+            }),
             e => Attempt::failed(name, e),
         }),
     }
@@ -726,6 +736,35 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, 
         let delivered = sample
             .send()
             .map_err(|e| self.transfer_error("send", Box::new(e)))?;
+        self.after_send(delivered, expected_receivers)
+    }
+
+    /// Publishes a message written in place: `fill` gets the loaned shared-memory slot
+    /// (initialized to `T::default()`) and writes it; nothing is copied afterwards.
+    pub fn send_in_place(
+        &mut self,
+        expected_receivers: usize,
+        fill: impl FnOnce(&mut T),
+    ) -> Result<usize, IpcError>
+    where
+        T: Default,
+    {
+        let mut sample = self
+            .publisher
+            .loan()
+            .map_err(|e| self.transfer_error("loan", Box::new(e)))?;
+        fill(sample.payload_mut());
+        let delivered = sample
+            .send()
+            .map_err(|e| self.transfer_error("send", Box::new(e)))?;
+        self.after_send(delivered, expected_receivers)
+    }
+
+    fn after_send(
+        &mut self,
+        delivered: usize,
+        expected_receivers: usize,
+    ) -> Result<usize, IpcError> {
         if delivered < expected_receivers {
             self.n_undelivered += 1;
         }

@@ -262,24 +262,49 @@ fn default_bus_voltage_v() -> f64 {
     300.0
 }
 
+/// The law name of a controller the user provides (`law = "external"`).
+pub const EXTERNAL_LAW: &str = "external";
+
 /// `[[controller]]`: one controller process.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ControllerConfig {
     /// Identifier carried in each Command; unique within the scenario.
     pub id: u32,
-    /// Law name (`gslqr`, ...).
+    /// Law name (`gslqr`, ...), or `external` for the user's own controller program.
     pub law: String,
     /// Drives this controller owns (indices into the plant's drives).
     pub drives: Vec<usize>,
     /// Wait strategy of this controller; `run.controller_wait` if absent.
     #[serde(default)]
     pub wait: Option<ControllerWait>,
+    /// `law = "external"`: the program and its arguments that `hil run` starts, supervises
+    /// and stops like its own controllers. `{instance}`, `{controller_id}`, `{drives}` and
+    /// `{scenario}` in an argument are replaced; the `GANTRY_HIL_*` variables are set too.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub command: Vec<String>,
+    /// `law = "external"`: working directory of the program (relative to where `hil run`
+    /// runs); `hil run`'s own if absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cwd: Option<PathBuf>,
+    /// `law = "external"`: more environment variables for the program.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub env: std::collections::BTreeMap<String, String>,
+    /// `law = "external"`: the user starts the program (under a debugger, on another
+    /// terminal); `hil run` prints what to run and the plant waits for it up to
+    /// `run.startup_timeout_s`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub attach: bool,
     /// Law parameters, validated by the law.
     #[serde(flatten)]
     pub params: toml::Table,
 }
 
 impl ControllerConfig {
+    /// Whether this controller is the user's own program.
+    pub fn is_external(&self) -> bool {
+        self.law == EXTERNAL_LAW
+    }
+
     /// Bit mask of the owned drives.
     pub fn drive_mask(&self) -> u32 {
         self.drives.iter().fold(0, |mask, d| mask | (1 << d))
@@ -557,6 +582,35 @@ impl Scenario {
                 return Err(invalid(
                     &field("drives"),
                     "must name at least one drive".into(),
+                ));
+            }
+            if c.is_external() {
+                if c.command.is_empty() != c.attach {
+                    return Err(invalid(
+                        &field("command"),
+                        "law \"external\" needs either `command = [PROGRAM, ARGS...]` (hil run \
+                         starts it) or `attach = true` (you start it), not both"
+                            .into(),
+                    ));
+                }
+                if c.command.first().is_some_and(|p| p.is_empty()) {
+                    return Err(invalid(&field("command"), "names an empty program".into()));
+                }
+                if let Some(key) = c.params.keys().next() {
+                    return Err(invalid(
+                        &field(key),
+                        "is a law parameter; an external controller takes its parameters from \
+                         its own command line or `env`"
+                            .into(),
+                    ));
+                }
+            } else if !c.command.is_empty() || c.cwd.is_some() || !c.env.is_empty() || c.attach {
+                return Err(invalid(
+                    &field("command"),
+                    format!(
+                        "command, cwd, env and attach are for law = \"external\" (this one is {:?})",
+                        c.law
+                    ),
                 ));
             }
             for &d in &c.drives {

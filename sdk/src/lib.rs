@@ -1,0 +1,237 @@
+//! Put your own controller in the loop: the controller side of a gantry-hil instance.
+//!
+//! A controller connects to a running instance as controller `id` owning some drives,
+//! takes the next Sample, and publishes the Command that answers it. The SDK fills in what
+//! the plant checks (the sample's sequence number echoed, the receive and send timestamps,
+//! the controller id and the drive mask); the voltages are written in place into the
+//! shared-memory slot that is published (zero-copy).
+//!
+//! ```no_run
+//! use hil_sdk::{Config, Controller};
+//!
+//! // `hil run` starts the program with GANTRY_HIL_* variables (see [`Config::from_env`]).
+//! let mut controller = Controller::connect(Config::from_env()?)?;
+//! let resolution_m = controller.config().encoder_resolution_m;
+//! let summary = controller.run(|sample, command| {
+//!     let y1_m = sample.encoder_counts[0] as f64 * resolution_m;
+//!     command.uq_v[0] = 200.0 * (0.001 - y1_m);
+//! })?;
+//! eprintln!("answered {} samples", summary.n_answered);
+//! # Ok::<(), hil_sdk::SdkError>(())
+//! ```
+//!
+//! The C API over the same code is in [`ffi`] (header `sdk/include/gantry_hil.h`); the
+//! Python package in `sdk/python/` speaks the same wire types through the iceoryx2 Python
+//! bindings.
+#![deny(missing_docs)]
+
+pub mod config;
+pub mod ffi;
+
+use std::time::Duration;
+
+use runtime::clock::monotonic_ns;
+use runtime::iceoryx2::prelude::{ipc, Service};
+use runtime::ipc::{HilServices, IpcError, Receiver, Sender};
+use runtime::scenario::Mode;
+use runtime::wait::receive_next;
+pub use runtime::wire::{Command, Sample, MAX_DRIVES, MAX_ENCODERS};
+use runtime::wire::{SAMPLE_END_OF_RUN, SAMPLE_FAULT};
+
+pub use config::{Config, ConfigError};
+
+/// Why a controller cannot go on.
+#[derive(Debug, thiserror::Error)]
+pub enum SdkError {
+    /// The configuration is incomplete or invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// Shared memory failed (no plant serves the instance, a wire-layout mismatch, ...).
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The plant stopped sending samples.
+    #[error("no sample from the plant-server of instance {instance:?} for {timeout_s} s")]
+    PlantSilent {
+        /// Instance.
+        instance: String,
+        /// How long it waited [s].
+        timeout_s: f64,
+    },
+    /// A command was sent with no sample to answer.
+    #[error("no sample to answer: call next() first (each sample is answered once)")]
+    NoSample,
+}
+
+/// What [`Controller::next`] got.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Next {
+    /// The sample to answer.
+    Sample(Sample),
+    /// The plant ended the run (`fault`: with a fault); the controller should exit.
+    EndOfRun {
+        /// Whether the plant ended the run with a fault.
+        fault: bool,
+    },
+}
+
+/// What a controller did, for its exit message.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Summary {
+    /// Samples answered.
+    pub n_answered: u64,
+    /// Samples skipped because a newer one was already waiting (a late controller).
+    pub n_skipped: u64,
+    /// Whether the plant ended the run with a fault.
+    pub fault: bool,
+}
+
+/// The values of a Command the controller writes; the SDK fills in the rest.
+#[derive(Debug)]
+pub struct CommandValues<'a> {
+    /// d-axis voltage per drive [V] (only the drives the controller owns are applied).
+    pub ud_v: &'a mut [f64; MAX_DRIVES],
+    /// q-axis voltage per drive [V].
+    pub uq_v: &'a mut [f64; MAX_DRIVES],
+    /// The reference tracked per encoder channel [m or rad] (NaN: none), for the report.
+    pub reference_m: &'a mut [f64; MAX_ENCODERS],
+}
+
+/// A controller connected to an instance.
+pub struct Controller<S: Service = ipc::Service> {
+    config: Config,
+    rx: Receiver<S, Sample>,
+    tx: Sender<S, Command>,
+    services: HilServices<S>,
+    _node: runtime::iceoryx2::node::Node<S>,
+    /// The sample to answer and when it was received.
+    current: Option<(Sample, u64)>,
+    expected_ns: Option<u64>,
+    last_sample_ns: u64,
+    summary: Summary,
+}
+
+impl Controller<ipc::Service> {
+    /// Connects to the instance of `config` (between processes), waiting up to the startup
+    /// timeout for its plant-server.
+    pub fn connect(config: Config) -> Result<Self, SdkError> {
+        Self::connect_with(config)
+    }
+}
+
+impl<S: Service> Controller<S> {
+    /// [`Controller::connect`] over any iceoryx2 service variant (`local::Service` for
+    /// in-process tests).
+    pub fn connect_with(config: Config) -> Result<Self, SdkError> {
+        config.check()?;
+        let node_name = format!("controller-{}", config.controller_id);
+        let node = runtime::ipc::create_node::<S>(&config.instance, &node_name)?;
+        let services = HilServices::<S>::open(&node, &config.instance, config.startup_timeout)?;
+        Ok(Self {
+            rx: services.sample_subscriber()?,
+            tx: services.command_publisher()?,
+            services,
+            _node: node,
+            current: None,
+            expected_ns: None,
+            last_sample_ns: monotonic_ns(),
+            summary: Summary::default(),
+            config,
+        })
+    }
+
+    /// The configuration it connected with.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// What it did so far.
+    pub fn summary(&self) -> Summary {
+        self.summary
+    }
+
+    /// How long since the last sample (or the connection).
+    pub fn silent_for(&self) -> Duration {
+        Duration::from_nanos(monotonic_ns().saturating_sub(self.last_sample_ns))
+    }
+
+    /// Waits for the next sample with the configured wait strategy: the newest one (older
+    /// ones still waiting are skipped and counted), or the end of the run.
+    pub fn next(&mut self) -> Result<Next, SdkError> {
+        loop {
+            if let Some(next) = self.next_timeout(Duration::from_millis(100))? {
+                return Ok(next);
+            }
+            if self.silent_for() > self.config.startup_timeout {
+                return Err(SdkError::PlantSilent {
+                    instance: self.config.instance.clone(),
+                    timeout_s: self.config.startup_timeout.as_secs_f64(),
+                });
+            }
+        }
+    }
+
+    /// [`Controller::next`], giving up after `timeout` (`Ok(None)`).
+    pub fn next_timeout(&mut self, timeout: Duration) -> Result<Option<Next>, SdkError> {
+        let deadline = monotonic_ns().saturating_add(timeout.as_nanos() as u64);
+        let Some(mut sample) =
+            receive_next(&self.rx, self.config.wait, self.expected_ns, deadline)?
+        else {
+            return Ok(None);
+        };
+        while let Some(newer) = self.rx.try_receive()? {
+            self.summary.n_skipped += 1;
+            sample = newer;
+        }
+        let rx_ns = monotonic_ns();
+        self.last_sample_ns = rx_ns;
+        if sample.status & SAMPLE_END_OF_RUN != 0 {
+            self.current = None;
+            self.summary.fault = sample.status & SAMPLE_FAULT != 0;
+            return Ok(Some(Next::EndOfRun {
+                fault: self.summary.fault,
+            }));
+        }
+        if self.config.mode == Mode::Realtime {
+            self.expected_ns = Some(sample.publish_ns + self.config.period_ns());
+        }
+        self.current = Some((sample, rx_ns));
+        Ok(Some(Next::Sample(sample)))
+    }
+
+    /// Publishes the Command answering the last sample. `fill` writes the voltages (and the
+    /// reference) directly into the shared-memory slot; the SDK sets the echoed sequence
+    /// number, the timestamps, the controller id and the drive mask.
+    pub fn send_with(&mut self, fill: impl FnOnce(CommandValues<'_>)) -> Result<(), SdkError> {
+        let (sample, rx_ns) = self.current.take().ok_or(SdkError::NoSample)?;
+        let (controller_id, drive_mask) = (self.config.controller_id, self.config.drive_mask());
+        let expected = self.services.command_subscriber_count();
+        self.tx.send_in_place(expected, |command| {
+            command.reference_m = [f64::NAN; MAX_ENCODERS];
+            fill(CommandValues {
+                ud_v: &mut command.ud_v,
+                uq_v: &mut command.uq_v,
+                reference_m: &mut command.reference_m,
+            });
+            command.sample_seq = sample.seq;
+            command.controller_id = controller_id;
+            command.drive_mask = drive_mask;
+            command.rx_ns = rx_ns;
+            command.tx_ns = monotonic_ns();
+        })?;
+        self.summary.n_answered += 1;
+        Ok(())
+    }
+
+    /// Runs `step` for every sample until the end of the run: the common case.
+    pub fn run(
+        mut self,
+        mut step: impl FnMut(&Sample, CommandValues<'_>),
+    ) -> Result<Summary, SdkError> {
+        loop {
+            match self.next()? {
+                Next::Sample(sample) => self.send_with(|values| step(&sample, values))?,
+                Next::EndOfRun { .. } => return Ok(self.summary),
+            }
+        }
+    }
+}
