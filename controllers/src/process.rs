@@ -140,7 +140,7 @@ pub fn run_law<S: Service>(
             return Ok(summary(&controller));
         }
         // Wake at least every 100 ms to notice a stop request.
-        let sample = match controller.next_timeout(std::time::Duration::from_millis(100)) {
+        let sample = match controller.next_sample_timeout(std::time::Duration::from_millis(100)) {
             Ok(Some(hil_sdk::Next::Sample(sample))) => sample,
             Ok(Some(hil_sdk::Next::EndOfRun { .. })) => return Ok(summary(&controller)),
             Ok(None) => {

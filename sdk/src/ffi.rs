@@ -177,7 +177,7 @@ pub unsafe extern "C" fn hil_controller_wait_sample(
     // SAFETY: an open handle (the caller's contract), not aliased during the call.
     let handle = unsafe { &mut *controller };
     let timeout = Duration::from_millis(u64::from(timeout_ms));
-    let result = catch_unwind(AssertUnwindSafe(|| handle.controller.next_timeout(timeout)));
+    let result = catch_unwind(AssertUnwindSafe(|| handle.controller.next_sample_timeout(timeout)));
     match result {
         Ok(Ok(Some(Next::Sample(s)))) => {
             // SAFETY: valid for a write (checked non-null; the caller's contract).

@@ -62,7 +62,7 @@ pub enum SdkError {
     NoSample,
 }
 
-/// What [`Controller::next`] got.
+/// What [`Controller::next_sample`] got.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Next {
     /// The sample to answer.
@@ -156,9 +156,9 @@ impl<S: Service> Controller<S> {
 
     /// Waits for the next sample with the configured wait strategy: the newest one (older
     /// ones still waiting are skipped and counted), or the end of the run.
-    pub fn next(&mut self) -> Result<Next, SdkError> {
+    pub fn next_sample(&mut self) -> Result<Next, SdkError> {
         loop {
-            if let Some(next) = self.next_timeout(Duration::from_millis(100))? {
+            if let Some(next) = self.next_sample_timeout(Duration::from_millis(100))? {
                 return Ok(next);
             }
             if self.silent_for() > self.config.startup_timeout {
@@ -170,8 +170,8 @@ impl<S: Service> Controller<S> {
         }
     }
 
-    /// [`Controller::next`], giving up after `timeout` (`Ok(None)`).
-    pub fn next_timeout(&mut self, timeout: Duration) -> Result<Option<Next>, SdkError> {
+    /// [`Controller::next_sample`], giving up after `timeout` (`Ok(None)`).
+    pub fn next_sample_timeout(&mut self, timeout: Duration) -> Result<Option<Next>, SdkError> {
         let deadline = monotonic_ns().saturating_add(timeout.as_nanos() as u64);
         let Some(mut sample) =
             receive_next(&self.rx, self.config.wait, self.expected_ns, deadline)?
@@ -228,7 +228,7 @@ impl<S: Service> Controller<S> {
         mut step: impl FnMut(&Sample, CommandValues<'_>),
     ) -> Result<Summary, SdkError> {
         loop {
-            match self.next()? {
+            match self.next_sample()? {
                 Next::Sample(sample) => self.send_with(|values| step(&sample, values))?,
                 Next::EndOfRun { .. } => return Ok(self.summary),
             }
