@@ -58,7 +58,7 @@ pub enum SdkError {
         timeout_s: f64,
     },
     /// A command was sent with no sample to answer.
-    #[error("no sample to answer: call next() first (each sample is answered once)")]
+    #[error("no sample to answer: call next_sample() first (each sample is answered once)")]
     NoSample,
 }
 
