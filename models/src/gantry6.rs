@@ -5,11 +5,18 @@
 //! beam's small rotation `alpha = (y2 - y1) / L`. State `(y1, y2, y1', y2', i1, i2)`,
 //! inputs `(u1, u2)`; `x' = A(l1) x + B u` (seed 000, eq. (11)).
 //!
-//! The load may move along the beam during a run ([`LoadTrajectory`]); `A` is then
-//! re-evaluated at every RK4 stage time from `l1(t)`, which is the seed's model read as a
-//! linear parameter-varying system (the seed itself only uses fixed `l1`). The extra
-//! forces of a *moving* load (its own inertia along the beam, Coriolis terms) are not in
-//! the seed and are not added here; `hgantry12` models them.
+//! The seed's cases fix the centroid distance `l1` directly (0.2 m and 0.5 m, Tables 2-3),
+//! as the paper states them. The load may instead move along the beam during a run
+//! ([`LoadTrajectory`], the load's position `s(t)` from Y1's rail): then the centroid
+//! follows from the masses, `l1 = ((M - M_l) L/2 + M_l s) / M` (it stays within
+//! `[0.24, 0.56] m` for Table 1; the seed's 0.2 m is outside what a 10 kg load on a 15 kg
+//! beam allows), `J` is eq. (4) at that `l1`, and the equations get the two terms a
+//! moving centroid adds to eqs. (5)-(6) written in momentum form: `M y_C'' = F` with the
+//! centroid `y_C = y1 + l1 alpha` moving along the beam (`2 l1' alpha' + l1'' alpha`), and
+//! `d/dt (J alpha') = tau` (`J' alpha'`). See [`moving_load_matrix`].
+//!
+//! Plant effects the seed does not model (Coulomb friction, cogging, thrust ripple) come
+//! from the parameter file's `[effects]` table ([`crate::effects`]); none by default.
 //!
 //! ```
 //! use models::gantry6::{linear_matrices, Gantry6Params};
@@ -22,9 +29,12 @@ use std::path::Path;
 use nalgebra::{Matrix2, SMatrix, SVector, Vector2};
 use serde::{Deserialize, Serialize};
 
+use crate::effects::PlantEffects;
 use crate::params::{self, Checker, ParamSet, ParamsError};
 use crate::simulated::{check_substeps, padded, PlantModel, Simulated};
-use crate::{ContinuousModel, DriveVoltages, ModelError, PlantInfo, MAX_DRIVES, MAX_ENCODERS};
+use crate::{
+    ContinuousModel, DriveVoltages, ModelError, PlantInfo, PowerFlow, MAX_DRIVES, MAX_ENCODERS,
+};
 
 /// Number of states of the seed-000 model.
 pub const N_STATES: usize = 6;
@@ -36,6 +46,11 @@ pub const N_STATES: usize = 6;
 /// With these units the seed's a31..a46 are exactly `-W K`, `-W b`, `W k_t`, where
 /// `W = G diag(1/M, 1/J) G^T` is the inverse mass matrix seen at the two motors; the
 /// printed matrix confirms the numbers.
+///
+/// `k_t = 61 N/A` and `k_e = 49.6 V/(m/s)` are datasheet constants of a three-phase motor
+/// (force per A rms, line-to-line peak back-EMF); their ratio is about `sqrt(1.5)`, and the
+/// electrical power of eq. (8)'s port is `(k_t / k_e) u i`, which makes the model
+/// power-consistent (see [`ContinuousModel::power_flow`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Gantry6Params {
@@ -67,6 +82,8 @@ pub struct Gantry6Params {
     pub resistance1_ohm: f64,
     /// Coil resistance of the Y2 motor, `R_a2` \[Ohm\].
     pub resistance2_ohm: f64,
+    /// Effects the seed does not model, per drive (Y1, Y2); none by default.
+    pub effects: PlantEffects,
 }
 
 impl Gantry6Params {
@@ -87,6 +104,7 @@ impl Gantry6Params {
             inductance2_h: 5.07e-3,
             resistance1_ohm: 8.4,
             resistance2_ohm: 8.4,
+            effects: PlantEffects::default(),
         }
     }
 
@@ -100,6 +118,38 @@ impl Gantry6Params {
         let l2_m = self.beam_length_m - l1_m;
         // seed 000, eq. (4) (equal to eq. (3) with l2 = L - l1).
         self.mass_crossbeam_kg / 3.0 * (l1_m * l1_m - l1_m * l2_m + l2_m * l2_m)
+    }
+
+    /// Centroid distance from Y1 `l1` for the load at `load_position_m` from Y1's rail
+    /// \[m\]: the beam (`M - M_l`, uniform) and the load (`M_l`) weighted by their masses.
+    pub fn centroid_m(&self, load_position_m: f64) -> f64 {
+        let beam_kg = self.mass_crossbeam_kg - self.mass_load_kg;
+        (beam_kg * 0.5 * self.beam_length_m + self.mass_load_kg * load_position_m)
+            / self.mass_crossbeam_kg
+    }
+
+    /// `k_t / k_e` per motor: the factor on `u i` that gives the electrical power of the
+    /// seed's datasheet constants (`sqrt(1.5)` for a motor with rms force constant and
+    /// line-to-line back-EMF; 1.2298 for Table 1).
+    pub fn electrical_power_factors(&self) -> [f64; 2] {
+        [
+            self.force_constant1_n_per_a / self.back_emf1_v_s_per_m,
+            self.force_constant2_n_per_a / self.back_emf2_v_s_per_m,
+        ]
+    }
+
+    /// The inverse mass matrix seen at the two motors, `W = G diag(1/M, 1/J) G^T` with
+    /// `G = [[1, -l1], [1, l2]]`, for the centroid at `l1_m`.
+    pub fn inverse_mass_matrix(&self, l1_m: f64) -> Matrix2<f64> {
+        let l2_m = self.beam_length_m - l1_m;
+        let inertia = self.inertia_kg_m2(l1_m);
+        let mass = self.mass_crossbeam_kg;
+        Matrix2::new(
+            1.0 / mass + l1_m * l1_m / inertia,
+            1.0 / mass - l1_m * l2_m / inertia,
+            1.0 / mass - l1_m * l2_m / inertia,
+            1.0 / mass + l2_m * l2_m / inertia,
+        )
     }
 }
 
@@ -132,12 +182,13 @@ impl ParamSet for Gantry6Params {
         )?;
         check.positive("force_constant1_n_per_a", self.force_constant1_n_per_a)?;
         check.positive("force_constant2_n_per_a", self.force_constant2_n_per_a)?;
-        check.non_negative("back_emf1_v_s_per_m", self.back_emf1_v_s_per_m)?;
-        check.non_negative("back_emf2_v_s_per_m", self.back_emf2_v_s_per_m)?;
+        check.positive("back_emf1_v_s_per_m", self.back_emf1_v_s_per_m)?;
+        check.positive("back_emf2_v_s_per_m", self.back_emf2_v_s_per_m)?;
         check.positive("inductance1_h", self.inductance1_h)?;
         check.positive("inductance2_h", self.inductance2_h)?;
         check.non_negative("resistance1_ohm", self.resistance1_ohm)?;
-        check.non_negative("resistance2_ohm", self.resistance2_ohm)
+        check.non_negative("resistance2_ohm", self.resistance2_ohm)?;
+        self.effects.validate(file, 2)
     }
 }
 
@@ -194,62 +245,81 @@ pub fn linear_matrices(
     (a, b)
 }
 
-/// How the load's centroid distance from Y1, `l1`, moves during a run.
+/// How the load moves along the beam during a run: its position `s(t)` measured from Y1's
+/// rail \[m\]. The centroid `l1` follows from the masses ([`Gantry6Params::centroid_m`]).
 ///
-/// Both kinds start at `from_m` at `t = 0` and stay between `from_m` and `to_m`. In a TOML
-/// scenario: `{ kind = "sinusoidal", from_m = 0.2, to_m = 0.6, period_s = 2.0 }`.
+/// Both kinds start at `load_from_m` at `t = 0` and stay between `load_from_m` and
+/// `load_to_m`, both inside the beam. In a TOML scenario:
+/// `{ kind = "sinusoidal", load_from_m = 0.1, load_to_m = 0.7, period_s = 2.0 }`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LoadTrajectory {
-    /// Back and forth between the bounds at constant speed (a triangle wave).
+    /// Back and forth between the bounds at constant speed (a triangle wave). The
+    /// reversals are instantaneous: their impulse (`l1''`) is not applied.
     ConstantVelocity {
         /// Start and first bound \[m\].
-        from_m: f64,
+        load_from_m: f64,
         /// Second bound \[m\].
-        to_m: f64,
+        load_to_m: f64,
         /// Speed along the beam [m/s].
         speed_m_per_s: f64,
     },
-    /// `l1(t) = from + (to - from) (1 - cos(2 pi t / T)) / 2`.
+    /// `s(t) = from + (to - from) (1 - cos(2 pi t / T)) / 2`.
     Sinusoidal {
         /// Start and first bound \[m\].
-        from_m: f64,
+        load_from_m: f64,
         /// Second bound \[m\].
-        to_m: f64,
+        load_to_m: f64,
         /// Period of one full oscillation `T` \[s\].
         period_s: f64,
     },
 }
 
 impl LoadTrajectory {
-    /// Distance of the centroid from Y1 at time `t_s` \[m\]; times before 0 count as 0.
+    /// Load position from Y1's rail at time `t_s` \[m\]; times before 0 count as 0.
     pub fn position_m(&self, t_s: f64) -> f64 {
+        self.kinematics(t_s).0
+    }
+
+    /// Position \[m\], velocity [m/s] and acceleration [m/s²] of the load at `t_s`.
+    pub fn kinematics(&self, t_s: f64) -> (f64, f64, f64) {
         let t_s = t_s.max(0.0);
         match *self {
             Self::ConstantVelocity {
-                from_m,
-                to_m,
+                load_from_m,
+                load_to_m,
                 speed_m_per_s,
             } => {
-                let span_m = (to_m - from_m).abs();
+                let span_m = (load_to_m - load_from_m).abs();
                 if span_m == 0.0 {
-                    return from_m;
+                    return (load_from_m, 0.0, 0.0);
                 }
+                let direction = (load_to_m - load_from_m).signum();
                 let travelled_m = (speed_m_per_s * t_s) % (2.0 * span_m);
-                let offset_m = if travelled_m <= span_m {
-                    travelled_m
+                let (offset_m, velocity) = if travelled_m <= span_m {
+                    (travelled_m, speed_m_per_s)
                 } else {
-                    2.0 * span_m - travelled_m
+                    (2.0 * span_m - travelled_m, -speed_m_per_s)
                 };
-                from_m + offset_m.copysign(to_m - from_m)
+                (
+                    load_from_m + offset_m * direction,
+                    velocity * direction,
+                    0.0,
+                )
             }
             Self::Sinusoidal {
-                from_m,
-                to_m,
+                load_from_m,
+                load_to_m,
                 period_s,
             } => {
-                let phase_rad = 2.0 * std::f64::consts::PI * t_s / period_s;
-                from_m + (to_m - from_m) * 0.5 * (1.0 - phase_rad.cos())
+                let rate_rad_s = 2.0 * std::f64::consts::PI / period_s;
+                let half_span_m = 0.5 * (load_to_m - load_from_m);
+                let (sin, cos) = (rate_rad_s * t_s).sin_cos();
+                (
+                    load_from_m + half_span_m * (1.0 - cos),
+                    half_span_m * rate_rad_s * sin,
+                    half_span_m * rate_rad_s * rate_rad_s * cos,
+                )
             }
         }
     }
@@ -259,18 +329,28 @@ impl LoadTrajectory {
     pub fn validate(&self, beam_length_m: f64) -> Result<(), ModelError> {
         let (from_m, to_m, rate, rate_name) = match *self {
             Self::ConstantVelocity {
-                from_m,
-                to_m,
+                load_from_m,
+                load_to_m,
                 speed_m_per_s,
-            } => (from_m, to_m, speed_m_per_s, "load_trajectory.speed_m_per_s"),
+            } => (
+                load_from_m,
+                load_to_m,
+                speed_m_per_s,
+                "load_trajectory.speed_m_per_s",
+            ),
             Self::Sinusoidal {
-                from_m,
-                to_m,
+                load_from_m,
+                load_to_m,
                 period_s,
-            } => (from_m, to_m, period_s, "load_trajectory.period_s"),
+            } => (
+                load_from_m,
+                load_to_m,
+                period_s,
+                "load_trajectory.period_s",
+            ),
         };
-        check_load_position("load_trajectory.from_m", from_m, beam_length_m)?;
-        check_load_position("load_trajectory.to_m", to_m, beam_length_m)?;
+        check_load_position("load_trajectory.load_from_m", from_m, beam_length_m)?;
+        check_load_position("load_trajectory.load_to_m", to_m, beam_length_m)?;
         if !(rate.is_finite() && rate > 0.0) {
             return Err(ModelError::InvalidOption {
                 option: rate_name.to_string(),
@@ -281,6 +361,46 @@ impl LoadTrajectory {
     }
 }
 
+/// The terms a moving centroid adds to `x' = A(l1) x + B u`, as a matrix `E` (rows 3-4,
+/// columns `y1, y2, y1', y2'`) so that `x' = (A + E) x + B u`, for the centroid at `l1_m`
+/// moving at `l1_rate_m_per_s` with acceleration `l1_accel_m_per_s2`.
+///
+/// From `M y_C'' = F` and `d/dt (J alpha') = tau` (seed 000, eqs. (5)-(6) in momentum form)
+/// with `y1 = y_C - l1 alpha`, `y2 = y_C + l2 alpha`, `alpha = (y2 - y1) / L`:
+///
+/// ```text
+/// y1'' = [A x + B u]_3 - (2 l1' alpha' + l1'' alpha) + l1 (J'/J) alpha'
+/// y2'' = [A x + B u]_4 - (2 l1' alpha' + l1'' alpha) - l2 (J'/J) alpha'
+/// ```
+///
+/// with `J' = M (l1 - l2) l1'` (eq. (4) differentiated). Zero for a load at rest.
+pub fn moving_load_matrix(
+    params: &Gantry6Params,
+    l1_m: f64,
+    l1_rate_m_per_s: f64,
+    l1_accel_m_per_s2: f64,
+) -> SMatrix<f64, 6, 6> {
+    let length_m = params.beam_length_m;
+    let l2_m = length_m - l1_m;
+    let inertia = params.inertia_kg_m2(l1_m);
+    let inertia_rate = params.mass_crossbeam_kg * (l1_m - l2_m) * l1_rate_m_per_s;
+    // Coefficients of alpha' and alpha in each row; alpha = (y2 - y1)/L, alpha' likewise.
+    let common_rate = -2.0 * l1_rate_m_per_s;
+    let common_angle = -l1_accel_m_per_s2;
+    let rate_terms = [
+        common_rate + l1_m * inertia_rate / inertia,
+        common_rate - l2_m * inertia_rate / inertia,
+    ];
+    let mut terms = SMatrix::<f64, 6, 6>::zeros();
+    for (row_idx, rate_term) in rate_terms.iter().enumerate() {
+        let row = 2 + row_idx;
+        terms[(row, 0)] = -common_angle / length_m;
+        terms[(row, 1)] = common_angle / length_m;
+        terms[(row, 2)] = -rate_term / length_m;
+        terms[(row, 3)] = rate_term / length_m;
+    }
+    terms
+}
 /// Fails unless `value_m` lies strictly inside `(0, beam_length_m)`; hgantry12 checks its
 /// load position with it too.
 pub(crate) fn check_load_position(
@@ -354,9 +474,9 @@ impl Gantry6 {
             Some(trajectory) => trajectory.validate(params.beam_length_m)?,
             None => check_load_position("l1_m", options.l1_m, params.beam_length_m)?,
         }
-        let l1_start_m = options
-            .load_trajectory
-            .map_or(options.l1_m, |trajectory| trajectory.position_m(0.0));
+        let l1_start_m = options.load_trajectory.map_or(options.l1_m, |trajectory| {
+            params.centroid_m(trajectory.position_m(0.0))
+        });
         let (a_fixed, b) = linear_matrices(&params, l1_start_m);
         let physics = Gantry6Physics {
             params,
@@ -376,35 +496,85 @@ impl Gantry6 {
         &self.model().params
     }
 
-    /// Centroid distance from Y1 at time `t_s` \[m\].
-    pub fn load_position_m(&self, t_s: f64) -> f64 {
-        self.model().load_position_m(t_s)
+    /// Centroid distance from Y1, `l1`, at time `t_s` \[m\].
+    pub fn centroid_m(&self, t_s: f64) -> f64 {
+        self.model().centroid(t_s).0
     }
 }
 
 impl Gantry6Physics {
-    /// Centroid distance from Y1 at time `t_s` \[m\].
-    fn load_position_m(&self, t_s: f64) -> f64 {
-        self.options
-            .load_trajectory
-            .map_or(self.options.l1_m, |trajectory| trajectory.position_m(t_s))
+    /// Centroid distance from Y1 at `t_s` \[m\], with its rate [m/s] and acceleration
+    /// [m/s²]: the fixed `l1`, or the centroid of the moving load.
+    fn centroid(&self, t_s: f64) -> (f64, f64, f64) {
+        match self.options.load_trajectory {
+            None => (self.options.l1_m, 0.0, 0.0),
+            Some(trajectory) => {
+                let p = &self.params;
+                let (position_m, velocity, acceleration) = trajectory.kinematics(t_s);
+                let share = p.mass_load_kg / p.mass_crossbeam_kg;
+                (
+                    p.centroid_m(position_m),
+                    share * velocity,
+                    share * acceleration,
+                )
+            }
+        }
     }
 
-    /// `x' = A(l1(t)) x + B u` at time `t_s` (seed 000, eq. (11)).
+    /// `A + E` at `t_s`: the fixed `A`, or `A(l1(t))` plus the moving-load terms.
+    fn state_matrix(&self, t_s: f64) -> SMatrix<f64, 6, 6> {
+        match self.options.load_trajectory {
+            None => self.a_fixed,
+            Some(_) => {
+                // Rebuilt on the stack at each stage: ~80 flops, no allocation.
+                let (l1_m, l1_rate, l1_accel) = self.centroid(t_s);
+                let (a, _b) = linear_matrices(&self.params, l1_m);
+                a + moving_load_matrix(&self.params, l1_m, l1_rate, l1_accel)
+            }
+        }
+    }
+
+    /// The forces of the plant effects on Y1 and Y2 beyond `k_t i` \[N\] and the extra
+    /// back-EMF of the thrust ripple \[V\] (all 0 without effects).
+    fn effect_terms(&self, state: &SVector<f64, N_STATES>) -> ([f64; 2], [f64; 2]) {
+        let p = &self.params;
+        let effects = &p.effects;
+        let force_constants = [p.force_constant1_n_per_a, p.force_constant2_n_per_a];
+        let back_emfs = [p.back_emf1_v_s_per_m, p.back_emf2_v_s_per_m];
+        let mut forces_n = [0.0; 2];
+        let mut emf_v = [0.0; 2];
+        for drive_idx in 0..2 {
+            let position_m = state[drive_idx];
+            let speed_m_per_s = state[2 + drive_idx];
+            let current_a = state[4 + drive_idx];
+            let ripple = effects.ripple_factor(drive_idx, position_m).0 - 1.0;
+            forces_n[drive_idx] = force_constants[drive_idx] * ripple * current_a
+                + effects.cogging_n(drive_idx, position_m)
+                + effects.friction_n(drive_idx, speed_m_per_s);
+            emf_v[drive_idx] = back_emfs[drive_idx] * ripple * speed_m_per_s;
+        }
+        (forces_n, emf_v)
+    }
+
+    /// `x' = (A(l1(t)) + E(t)) x + B u` at time `t_s` (seed 000, eq. (11)), plus the plant
+    /// effects.
     fn derivative_u(
         &self,
         t_s: f64,
         state: &SVector<f64, N_STATES>,
         u_v: &Vector2<f64>,
     ) -> SVector<f64, N_STATES> {
-        match self.options.load_trajectory {
-            None => self.a_fixed * state + self.b * u_v,
-            Some(trajectory) => {
-                // Rebuilt on the stack at each stage: ~40 flops, no allocation.
-                let (a, b) = linear_matrices(&self.params, trajectory.position_m(t_s));
-                a * state + b * u_v
-            }
+        let mut x_dot = self.state_matrix(t_s) * state + self.b * u_v;
+        if !self.params.effects.is_none() {
+            let (forces_n, emf_v) = self.effect_terms(state);
+            let w = self.params.inverse_mass_matrix(self.centroid(t_s).0);
+            let accel = w * Vector2::new(forces_n[0], forces_n[1]);
+            x_dot[2] += accel[0];
+            x_dot[3] += accel[1];
+            x_dot[4] -= emf_v[0] / self.params.inductance1_h;
+            x_dot[5] -= emf_v[1] / self.params.inductance2_h;
         }
+        x_dot
     }
 }
 
@@ -419,31 +589,55 @@ impl ContinuousModel<N_STATES> for Gantry6Physics {
         self.derivative_u(t_s, state, &u_v)
     }
 
-    /// The model is linear: the Jacobian is `A(l1(t))`.
+    /// `A(l1(t)) + E(t)`, plus the derivatives of the plant effects.
     fn jacobian(
         &self,
         t_s: f64,
-        _state: &SVector<f64, N_STATES>,
+        state: &SVector<f64, N_STATES>,
         _voltages: &DriveVoltages,
     ) -> Option<SMatrix<f64, N_STATES, N_STATES>> {
-        Some(linear_matrices(&self.params, self.load_position_m(t_s)).0)
+        let mut jacobian = self.state_matrix(t_s);
+        let p = &self.params;
+        let effects = &p.effects;
+        if effects.is_none() {
+            return Some(jacobian);
+        }
+        let w = p.inverse_mass_matrix(self.centroid(t_s).0);
+        let force_constants = [p.force_constant1_n_per_a, p.force_constant2_n_per_a];
+        let back_emfs = [p.back_emf1_v_s_per_m, p.back_emf2_v_s_per_m];
+        let inductances = [p.inductance1_h, p.inductance2_h];
+        for drive_idx in 0..2 {
+            let position_m = state[drive_idx];
+            let speed_m_per_s = state[2 + drive_idx];
+            let current_a = state[4 + drive_idx];
+            let (factor, slope) = effects.ripple_factor(drive_idx, position_m);
+            // d (extra force of drive d) / d (y_d, y_d', i_d).
+            let d_position = force_constants[drive_idx] * slope * current_a
+                + effects.cogging_slope_n_per_m(drive_idx, position_m);
+            let d_speed = effects.friction_slope_n_s_per_m(drive_idx, speed_m_per_s);
+            let d_current = force_constants[drive_idx] * (factor - 1.0);
+            for row_idx in 0..2 {
+                let gain = w[(row_idx, drive_idx)];
+                jacobian[(2 + row_idx, drive_idx)] += gain * d_position;
+                jacobian[(2 + row_idx, 2 + drive_idx)] += gain * d_speed;
+                jacobian[(2 + row_idx, 4 + drive_idx)] += gain * d_current;
+            }
+            let inductance = inductances[drive_idx];
+            jacobian[(4 + drive_idx, drive_idx)] -=
+                back_emfs[drive_idx] * slope * speed_m_per_s / inductance;
+            jacobian[(4 + drive_idx, 2 + drive_idx)] -=
+                back_emfs[drive_idx] * (factor - 1.0) / inductance;
+        }
+        Some(jacobian)
     }
 
-    /// `1/2 y'^T W^-1 y' + 1/2 K_alpha (y2 - y1)^2 / L^2 + 1/2 sum L_a i^2`, with `W` the
-    /// inverse mass matrix at the motors (see [`Gantry6Params`]). Conserved without damping,
-    /// resistance and inputs when `k_e = k_t` for both motors.
+    /// `1/2 y'^T W^-1 y' + 1/2 K_alpha (y2 - y1)^2 / L^2 + 1/2 sum c_i L_a i^2` plus the
+    /// cogging potentials, with `W` the inverse mass matrix at the motors (see
+    /// [`Gantry6Params`]) and `c_i = k_t / k_e` the electrical power factor. Conserved
+    /// without damping, resistance and inputs (for a fixed load).
     fn stored_energy_j(&self, t_s: f64, state: &SVector<f64, N_STATES>) -> f64 {
         let p = &self.params;
-        let l1_m = self.load_position_m(t_s);
-        let l2_m = p.beam_length_m - l1_m;
-        let inertia = p.inertia_kg_m2(l1_m);
-        let mass = p.mass_crossbeam_kg;
-        let w = Matrix2::new(
-            1.0 / mass + l1_m * l1_m / inertia,
-            1.0 / mass - l1_m * l2_m / inertia,
-            1.0 / mass - l1_m * l2_m / inertia,
-            1.0 / mass + l2_m * l2_m / inertia,
-        );
+        let w = p.inverse_mass_matrix(self.centroid(t_s).0);
         let velocity = Vector2::new(state[2], state[3]);
         let kinetic_j = match w.try_inverse() {
             Some(mass_matrix) => 0.5 * velocity.dot(&(mass_matrix * velocity)),
@@ -451,12 +645,39 @@ impl ContinuousModel<N_STATES> for Gantry6Physics {
         };
         let twist = (state[1] - state[0]) / p.beam_length_m;
         let spring_j = 0.5 * p.joint_stiffness_n_m_per_rad * twist * twist;
-        let magnetic_j =
-            0.5 * (p.inductance1_h * state[4] * state[4] + p.inductance2_h * state[5] * state[5]);
-        kinetic_j + spring_j + magnetic_j
+        let [c1, c2] = p.electrical_power_factors();
+        let magnetic_j = 0.5
+            * (c1 * p.inductance1_h * state[4] * state[4]
+                + c2 * p.inductance2_h * state[5] * state[5]);
+        let cogging_j =
+            p.effects.cogging_energy_j(0, state[0]) + p.effects.cogging_energy_j(1, state[1]);
+        kinetic_j + spring_j + magnetic_j + cogging_j
+    }
+
+    /// In: `sum c_i u_i i_i` (`c_i = k_t / k_e`, see [`Gantry6Params`]); dissipated: copper
+    /// `sum c_i R_i i_i^2`, rail damping `sum b_i y_i'^2` and Coulomb friction.
+    fn power_flow(
+        &self,
+        _t_s: f64,
+        state: &SVector<f64, N_STATES>,
+        voltages: &DriveVoltages,
+    ) -> PowerFlow {
+        let p = &self.params;
+        let factors = p.electrical_power_factors();
+        let resistances = [p.resistance1_ohm, p.resistance2_ohm];
+        let dampings = [p.damping1_n_s_per_m, p.damping2_n_s_per_m];
+        let mut flow = PowerFlow::default();
+        for drive_idx in 0..2 {
+            let current_a = state[4 + drive_idx];
+            let speed_m_per_s = state[2 + drive_idx];
+            flow.input_w += factors[drive_idx] * voltages.uq_v[drive_idx] * current_a;
+            flow.dissipated_w += factors[drive_idx] * resistances[drive_idx] * current_a * current_a
+                + dampings[drive_idx] * speed_m_per_s * speed_m_per_s
+                - p.effects.friction_n(drive_idx, speed_m_per_s) * speed_m_per_s;
+        }
+        flow
     }
 }
-
 impl PlantModel<N_STATES> for Gantry6Physics {
     const INFO: PlantInfo = PlantInfo {
         model: "gantry6",
@@ -605,14 +826,14 @@ mod tests {
         }
         let options = Gantry6Options {
             load_trajectory: Some(LoadTrajectory::Sinusoidal {
-                from_m: 0.2,
-                to_m: 0.9,
+                load_from_m: 0.2,
+                load_to_m: 0.9,
                 period_s: 1.0,
             }),
             ..Gantry6Options::default()
         };
         let err = Gantry6::new(Gantry6Params::table1(), options).unwrap_err();
-        assert!(err.to_string().contains("load_trajectory.to_m"), "{err}");
+        assert!(err.to_string().contains("load_trajectory.load_to_m"), "{err}");
     }
 
     #[test]
@@ -667,8 +888,8 @@ mod tests {
     #[test]
     fn triangle_trajectory_reflects_at_its_bounds() {
         let trajectory = LoadTrajectory::ConstantVelocity {
-            from_m: 0.6,
-            to_m: 0.2,
+            load_from_m: 0.6,
+            load_to_m: 0.2,
             speed_m_per_s: 0.1,
         };
         let expect = [
@@ -687,8 +908,8 @@ mod tests {
             );
         }
         let sine = LoadTrajectory::Sinusoidal {
-            from_m: 0.2,
-            to_m: 0.6,
+            load_from_m: 0.2,
+            load_to_m: 0.6,
             period_s: 2.0,
         };
         assert!((sine.position_m(0.0) - 0.2).abs() < 1e-12);
@@ -698,14 +919,15 @@ mod tests {
 
     #[test]
     fn a_standing_trajectory_reproduces_the_fixed_load_bit_for_bit() {
+        // The load standing 0.3 m from Y1's rail puts the centroid at centroid_m(0.3).
         let fixed = Gantry6Options {
-            l1_m: 0.3,
+            l1_m: Gantry6Params::table1().centroid_m(0.3),
             ..Gantry6Options::default()
         };
         let standing = Gantry6Options {
             load_trajectory: Some(LoadTrajectory::ConstantVelocity {
-                from_m: 0.3,
-                to_m: 0.3,
+                load_from_m: 0.3,
+                load_to_m: 0.3,
                 speed_m_per_s: 1.0,
             }),
             ..fixed
@@ -725,8 +947,8 @@ mod tests {
         // The load sweeps from the Y1 side to the Y2 side: the leading side must swap.
         let options = Gantry6Options {
             load_trajectory: Some(LoadTrajectory::ConstantVelocity {
-                from_m: 0.1,
-                to_m: 0.7,
+                load_from_m: 0.1,
+                load_to_m: 0.7,
                 speed_m_per_s: 0.6,
             }),
             ..Gantry6Options::default()
@@ -767,6 +989,64 @@ mod tests {
     }
 
     #[test]
+    fn the_centroid_stays_within_what_the_masses_allow() {
+        // 15 kg beam, 10 kg load: l1 = (15 * 0.4 + 10 s) / 25 lies in [0.24, 0.56] m.
+        let params = Gantry6Params::table1();
+        assert!((params.centroid_m(0.0) - 0.24).abs() < 1e-12);
+        assert!((params.centroid_m(0.8) - 0.56).abs() < 1e-12);
+        assert!((params.centroid_m(0.4) - 0.4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_moving_load_conserves_centroid_momentum_and_obeys_the_angular_momentum_law() {
+        // No external force (no damping, no currents): M y_C'' = 0 with the moving centroid
+        // y_C = y1 + l1 alpha, and d/dt (J alpha') = -K_alpha alpha.
+        let mut params = Gantry6Params::table1();
+        params.damping1_n_s_per_m = 0.0;
+        params.damping2_n_s_per_m = 0.0;
+        let trajectory = LoadTrajectory::Sinusoidal {
+            load_from_m: 0.1,
+            load_to_m: 0.7,
+            period_s: 0.9,
+        };
+        let options = Gantry6Options {
+            load_trajectory: Some(trajectory),
+            ..Gantry6Options::default()
+        };
+        let plant = Gantry6::new(params.clone(), options).unwrap();
+        let length_m = params.beam_length_m;
+        let share = params.mass_load_kg / params.mass_crossbeam_kg;
+        for (t_s, y2_m, v1, v2) in [
+            (0.1, 1e-3, 0.3, -0.2),
+            (0.37, -4e-4, -1.0, 0.5),
+            (0.61, 2e-3, 0.05, 0.9),
+        ] {
+            let state = SVector::<f64, 6>::from_column_slice(&[0.0, y2_m, v1, v2, 0.0, 0.0]);
+            let x_dot = plant.derivative(t_s, &state, &DriveVoltages::default());
+            let (s_m, s_rate, s_accel) = trajectory.kinematics(t_s);
+            let (l1, l1_rate, l1_accel) = (
+                params.centroid_m(s_m),
+                share * s_rate,
+                share * s_accel,
+            );
+            let alpha = y2_m / length_m;
+            let alpha_rate = (v2 - v1) / length_m;
+            let alpha_accel = (x_dot[3] - x_dot[2]) / length_m;
+            let centroid_accel =
+                x_dot[2] + l1 * alpha_accel + 2.0 * l1_rate * alpha_rate + l1_accel * alpha;
+            assert!(centroid_accel.abs() < 1e-9, "t = {t_s}: y_C'' = {centroid_accel}");
+            let inertia = params.inertia_kg_m2(l1);
+            let inertia_rate = params.mass_crossbeam_kg * (2.0 * l1 - length_m) * l1_rate;
+            let torque = inertia * alpha_accel + inertia_rate * alpha_rate;
+            let expected = -params.joint_stiffness_n_m_per_rad * alpha;
+            assert!(
+                (torque - expected).abs() < 1e-9 * expected.abs().max(1.0),
+                "t = {t_s}: {torque} vs {expected}"
+            );
+        }
+    }
+
+    #[test]
     fn shipped_params_file_equals_table1() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("params/gantry6.toml");
         assert_eq!(
@@ -801,3 +1081,4 @@ mod tests {
         );
     }
 }
+

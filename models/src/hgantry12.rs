@@ -30,18 +30,25 @@ use std::path::Path;
 use nalgebra::{Matrix3, SVector, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::effects::PlantEffects;
 use crate::gantry6::check_load_position;
 use crate::params::{self, Checker, ParamSet, ParamsError};
 use crate::simulated::{check_substeps, padded, PlantModel, Simulated};
-use crate::{ContinuousModel, DriveVoltages, ModelError, PlantInfo, MAX_DRIVES, MAX_ENCODERS};
+use crate::{
+    ContinuousModel, DriveVoltages, ModelError, PlantInfo, PowerFlow, MAX_DRIVES, MAX_ENCODERS,
+};
 
 /// Number of states.
 pub const N_STATES: usize = 12;
 /// Number of drives (two rail motors and the head motor).
 pub const N_DRIVES: usize = 3;
 
-/// Thrust constant of seed 000, Table 1, that the default motors reproduce [N/A].
-pub const TABLE1_FORCE_CONSTANT_N_PER_A: f64 = 61.0;
+/// Thrust constant of seed 000, Table 1, that the default motors reproduce, per A rms
+/// [N/A_rms] (the datasheet convention; see [`Hgantry12Params::table1`]).
+pub const TABLE1_FORCE_CONSTANT_N_PER_A_RMS: f64 = 61.0;
+/// Back-EMF constant of seed 000, Table 1, line-to-line peak [V/(m/s)]; the default motors
+/// come within 0.5 % of it.
+pub const TABLE1_BACK_EMF_V_S_PER_M: f64 = 49.6;
 /// Default pole pitch `tau` \[m\]; with it the flux linkage follows from the force constant.
 pub const DEFAULT_POLE_PITCH_M: f64 = 0.025;
 
@@ -51,7 +58,12 @@ pub const DEFAULT_POLE_PITCH_M: f64 = 0.025;
 /// 25 kg moving mass is split into a 10 kg head (`M_l`), a 9 kg beam and two 3 kg movers;
 /// `L = 0.8 m`; joint stiffness `K_alpha`; rail damping `b1 = b2 = 5 N·s/m` (also used for
 /// the head's guide); `R = 8.4 Ohm`, `L_d = L_q = 5.07 mH`; pole pitch 25 mm and the flux
-/// linkage chosen so that `1.5 (pi / tau) lambda = 61 N/A`.
+/// linkage `lambda = 0.2288 Wb` chosen so that the force per A rms is Table 1's
+/// `k_t = 61 N/A`: with the amplitude-invariant dq currents (`i_q` is the phase current's
+/// peak), `F = 1.5 (pi / tau) lambda i_q = 1.5 sqrt(2) (pi / tau) lambda I_rms`. The same
+/// `lambda` gives a line-to-line peak back-EMF `sqrt(3) (pi / tau) lambda = 49.8 V/(m/s)`,
+/// Table 1's `k_e = 49.6` within 0.5 %: the two datasheet constants are consistent
+/// (`k_t / k_e = sqrt(1.5)`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Hgantry12Params {
@@ -89,12 +101,16 @@ pub struct Hgantry12Params {
     pub flux_linkage_wb: [f64; 3],
     /// Pole pitch `tau` per motor \[m\].
     pub pole_pitch_m: [f64; 3],
+    /// Effects the seeds do not model, per drive (X1, X2, head); none by default.
+    pub effects: PlantEffects,
 }
 
 impl Hgantry12Params {
     /// Seed 000, Table 1 mapped onto the H-gantry (see the type's documentation).
     pub fn table1() -> Self {
-        let flux_linkage_wb = TABLE1_FORCE_CONSTANT_N_PER_A / (1.5 * PI / DEFAULT_POLE_PITCH_M);
+        // F = 1.5 (pi/tau) lambda i_q with i_q = sqrt(2) I_rms: 61 N per A rms.
+        let flux_linkage_wb = TABLE1_FORCE_CONSTANT_N_PER_A_RMS
+            / (1.5 * std::f64::consts::SQRT_2 * PI / DEFAULT_POLE_PITCH_M);
         Self {
             mass_beam_kg: 9.0,
             mass_mover1_kg: 3.0,
@@ -113,6 +129,7 @@ impl Hgantry12Params {
             inductance_q_h: [5.07e-3; 3],
             flux_linkage_wb: [flux_linkage_wb; 3],
             pole_pitch_m: [DEFAULT_POLE_PITCH_M; 3],
+            effects: PlantEffects::default(),
         }
     }
 
@@ -121,13 +138,29 @@ impl Hgantry12Params {
         params::load_toml_file(path)
     }
 
-    /// Thrust constant of motor `drive_idx` with `i_d = 0`, `1.5 (pi / tau) lambda` [N/A];
-    /// 0 for an index out of range.
+    /// Thrust constant of motor `drive_idx` with `i_d = 0` per A of the dq current `i_q`
+    /// (the phase current's peak), `1.5 (pi / tau) lambda` [N/A]; 0 for an index out of
+    /// range. 43.1 N/A for the defaults, which is 61 N per A rms.
     pub fn force_constant_n_per_a(&self, drive_idx: usize) -> f64 {
         if drive_idx >= N_DRIVES {
             return 0.0;
         }
         1.5 * PI / self.pole_pitch_m[drive_idx] * self.flux_linkage_wb[drive_idx]
+    }
+
+    /// Thrust constant per A rms of the phase current, `sqrt(2)` times
+    /// [`Self::force_constant_n_per_a`] (the datasheet's `k_t`) [N/A_rms].
+    pub fn force_constant_n_per_a_rms(&self, drive_idx: usize) -> f64 {
+        std::f64::consts::SQRT_2 * self.force_constant_n_per_a(drive_idx)
+    }
+
+    /// Line-to-line peak back-EMF constant, `sqrt(3) (pi / tau) lambda` (the datasheet's
+    /// `k_e`) [V/(m/s)]; 0 for an index out of range.
+    pub fn back_emf_line_to_line_v_s_per_m(&self, drive_idx: usize) -> f64 {
+        if drive_idx >= N_DRIVES {
+            return 0.0;
+        }
+        3.0_f64.sqrt() * PI / self.pole_pitch_m[drive_idx] * self.flux_linkage_wb[drive_idx]
     }
 
     /// Rotational inertia that does not depend on `Y`: `J_b + J_h + (m_1 + m_2) L^2 / 4`.
@@ -188,7 +221,7 @@ impl ParamSet for Hgantry12Params {
                 self.pole_pitch_m[drive_idx],
             )?;
         }
-        Ok(())
+        self.effects.validate(file, N_DRIVES)
     }
 }
 
@@ -429,8 +462,16 @@ impl Hgantry12Physics {
         x_dot[1] = qdot[1];
         x_dot[2] = qdot[2];
 
+        let positions_m = [
+            x[0] + 0.5 * p.beam_length_m * sin_theta,
+            x[0] - 0.5 * p.beam_length_m * sin_theta,
+            y_m,
+        ];
         let mut thrusts_n = [0.0; 3];
         for drive_idx in 0..N_DRIVES {
+            // Thrust ripple scales the flux linkage seen by thrust and back-EMF alike.
+            let flux_linkage_wb = p.flux_linkage_wb[drive_idx]
+                * p.effects.ripple_factor(drive_idx, positions_m[drive_idx]).0;
             let current_d_a = x[6 + 2 * drive_idx];
             let current_q_a = x[7 + 2 * drive_idx];
             let inductance_d_h = p.inductance_d_h[drive_idx];
@@ -444,12 +485,14 @@ impl Hgantry12Physics {
                 / inductance_d_h;
             x_dot[7 + 2 * drive_idx] = (u_v[2 * drive_idx + 1]
                 - resistance_ohm * current_q_a
-                - omega_rad_s * (inductance_d_h * current_d_a + p.flux_linkage_wb[drive_idx]))
+                - omega_rad_s * (inductance_d_h * current_d_a + flux_linkage_wb))
                 / inductance_q_h;
             thrusts_n[drive_idx] = 1.5
                 * self.electrical_rad_per_m[drive_idx]
-                * (p.flux_linkage_wb[drive_idx] * current_q_a
-                    + (inductance_d_h - inductance_q_h) * current_d_a * current_q_a);
+                * (flux_linkage_wb * current_q_a
+                    + (inductance_d_h - inductance_q_h) * current_d_a * current_q_a)
+                + p.effects.cogging_n(drive_idx, positions_m[drive_idx])
+                + p.effects.friction_n(drive_idx, speeds_m_per_s[drive_idx]);
         }
 
         // Generalised forces: seed 002, eq. (7) with cos Theta kept on the moment arm.
@@ -518,7 +561,50 @@ impl ContinuousModel<N_STATES> for Hgantry12Physics {
                 * (p.inductance_d_h[drive_idx] * current_d_a * current_d_a
                     + p.inductance_q_h[drive_idx] * current_q_a * current_q_a);
         }
-        kinetic_j + spring_j + magnetic_j
+        let positions_m = self.mover_positions_m(state);
+        let cogging_j: f64 = (0..N_DRIVES)
+            .map(|drive_idx| p.effects.cogging_energy_j(drive_idx, positions_m[drive_idx]))
+            .sum();
+        kinetic_j + spring_j + magnetic_j + cogging_j
+    }
+
+    /// In: `1.5 sum (u_d i_d + u_q i_q)` (amplitude-invariant dq); dissipated: copper
+    /// `1.5 sum R (i_d^2 + i_q^2)`, the Rayleigh damping `q'^T D q'` and Coulomb friction.
+    fn power_flow(
+        &self,
+        _t_s: f64,
+        state: &SVector<f64, N_STATES>,
+        voltages: &DriveVoltages,
+    ) -> PowerFlow {
+        let p = &self.params;
+        let q = Vector3::new(state[0], state[1], state[2]);
+        let qdot = Vector3::new(state[3], state[4], state[5]);
+        let lever_m = 0.5 * p.beam_length_m * state[1].cos();
+        let speeds_m_per_s = [qdot[0] + lever_m * qdot[1], qdot[0] - lever_m * qdot[1], qdot[2]];
+        let mut flow = PowerFlow {
+            input_w: 0.0,
+            dissipated_w: qdot.dot(&(damping_matrix(p, &q) * qdot)),
+        };
+        for drive_idx in 0..N_DRIVES {
+            let current_d_a = state[6 + 2 * drive_idx];
+            let current_q_a = state[7 + 2 * drive_idx];
+            flow.input_w += 1.5
+                * (voltages.ud_v[drive_idx] * current_d_a + voltages.uq_v[drive_idx] * current_q_a);
+            flow.dissipated_w += 1.5
+                * p.resistance_ohm[drive_idx]
+                * (current_d_a * current_d_a + current_q_a * current_q_a)
+                - p.effects.friction_n(drive_idx, speeds_m_per_s[drive_idx])
+                    * speeds_m_per_s[drive_idx];
+        }
+        flow
+    }
+}
+
+impl Hgantry12Physics {
+    /// Mover positions along their travel: `X1`, `X2` on the rails and `Y` on the beam \[m\].
+    fn mover_positions_m(&self, state: &SVector<f64, N_STATES>) -> [f64; 3] {
+        let half_span_m = 0.5 * self.params.beam_length_m * state[1].sin();
+        [state[0] + half_span_m, state[0] - half_span_m, state[2]]
     }
 }
 
@@ -535,8 +621,7 @@ impl PlantModel<N_STATES> for Hgantry12Physics {
 
     /// `X1 = X + (L/2) sin Theta`, `X2 = X - (L/2) sin Theta` and `Y`.
     fn encoder_positions_m(&self, state: &SVector<f64, N_STATES>) -> [f64; MAX_ENCODERS] {
-        let half_span_m = 0.5 * self.params.beam_length_m * state[1].sin();
-        padded(&[state[0] + half_span_m, state[0] - half_span_m, state[2]])
+        padded(&self.mover_positions_m(state))
     }
 
     fn motor_currents_a(
@@ -579,12 +664,19 @@ mod tests {
     }
 
     #[test]
-    fn default_motors_have_the_table1_force_constant() {
+    fn default_motors_have_both_table1_datasheet_constants() {
+        // k_t = 61 N/A rms exactly, k_e = 49.6 V/(m/s) line-to-line peak within 0.5 %: one
+        // flux linkage reproduces both (seed 000's two constants are consistent).
         for drive_idx in 0..3 {
-            let constant = params().force_constant_n_per_a(drive_idx);
-            assert!((constant - 61.0).abs() < 1e-9, "{constant}");
-            assert!((thrust_n(&params(), drive_idx, 0.0, 2.0) - 122.0).abs() < 1e-9);
+            let per_rms = params().force_constant_n_per_a_rms(drive_idx);
+            assert!((per_rms - 61.0).abs() < 1e-9, "{per_rms}");
+            let back_emf = params().back_emf_line_to_line_v_s_per_m(drive_idx);
+            assert!((back_emf / 49.6 - 1.0).abs() < 5e-3, "{back_emf}");
+            // 2 A rms is a dq current of 2 sqrt(2) A.
+            let thrust = thrust_n(&params(), drive_idx, 0.0, 2.0 * std::f64::consts::SQRT_2);
+            assert!((thrust - 122.0).abs() < 1e-9, "{thrust}");
         }
+        assert!((params().flux_linkage_wb[0] - 0.2288).abs() < 1e-4);
         assert_eq!(thrust_n(&params(), 3, 0.0, 2.0), 0.0);
     }
 
@@ -704,8 +796,10 @@ mod tests {
     }
 
     #[test]
-    fn steady_state_thrust_equals_61_n_per_a_times_iq() {
-        // At constant speed each mover's thrust balances its rail friction: c_g v = 61 i_q.
+    fn steady_state_thrust_equals_the_force_constant_times_iq() {
+        // At constant speed each mover's thrust balances its rail friction: c_g v = k i_q,
+        // with k = 61 / sqrt(2) N per dq ampere.
+        let k = params().force_constant_n_per_a(0);
         let mut plant = Hgantry12::new(params(), Hgantry12Options::default()).unwrap();
         for _ in 0..30_000 {
             plant.advance(&uq(20.0, 20.0, 0.0), 1e-4);
@@ -715,11 +809,11 @@ mod tests {
         assert!(speed_m_per_s > 0.1, "v = {speed_m_per_s}");
         let friction_n = 5.0 * speed_m_per_s;
         assert!(
-            (friction_n - 61.0 * x[7]).abs() < 1e-6 * friction_n,
+            (friction_n - k * x[7]).abs() < 1e-6 * friction_n,
             "{friction_n} vs {}",
-            61.0 * x[7]
+            k * x[7]
         );
-        assert!((friction_n - 61.0 * x[9]).abs() < 1e-6 * friction_n);
+        assert!((friction_n - k * x[9]).abs() < 1e-6 * friction_n);
         // The q-axis balance u_q = R i_q + w (L_d i_d + lambda) holds at steady state.
         let omega = PI / 0.025 * speed_m_per_s;
         let expected_uq = 8.4 * x[7] + omega * (5.07e-3 * x[6] + params().flux_linkage_wb[0]);
@@ -727,13 +821,13 @@ mod tests {
 
         // The head motor alone: its thrust balances the head guide's friction.
         let mut plant = Hgantry12::new(params(), Hgantry12Options::default()).unwrap();
-        for _ in 0..10_000 {
+        for _ in 0..30_000 {
             plant.advance(&uq(0.0, 0.0, 2.0), 1e-4);
         }
         let x = *plant.state_vector();
         let head_friction_n = 5.0 * x[5];
         assert!(x[5] > 0.01, "head speed {}", x[5]);
-        assert!((head_friction_n - 61.0 * x[11]).abs() < 1e-6 * head_friction_n);
+        assert!((head_friction_n - k * x[11]).abs() < 1e-6 * head_friction_n);
     }
 
     #[test]

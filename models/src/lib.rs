@@ -6,6 +6,7 @@
 //! nominal model) use it, so a controller's design model and the simulated plant are written once.
 #![deny(missing_docs)]
 
+pub mod effects;
 pub mod gantry6;
 pub mod hgantry12;
 pub mod params;
@@ -14,6 +15,8 @@ pub mod simulated;
 pub mod stage3;
 
 use nalgebra::{SMatrix, SVector};
+
+pub use effects::PlantEffects;
 
 /// Most motors (drives) a plant may have; sized for the 3-motor H-gantry and the 3-motor stage.
 pub const MAX_DRIVES: usize = 4;
@@ -101,6 +104,23 @@ pub trait ContinuousModel<const N: usize> {
     /// Energy stored in the state \[J\]: kinetic, spring and magnetic. Without damping,
     /// resistance and inputs it is constant along a trajectory.
     fn stored_energy_j(&self, t_s: f64, state: &SVector<f64, N>) -> f64;
+
+    /// Power entering through the inputs and power dissipated at `(t_s, state)` with
+    /// `voltages` applied now \[W\]. Along any trajectory of a model whose parameters do not
+    /// change with time, `d/dt stored_energy_j = input_w - dissipated_w` (the power-balance
+    /// check of the conformance suite).
+    fn power_flow(&self, t_s: f64, state: &SVector<f64, N>, voltages: &DriveVoltages)
+        -> PowerFlow;
+}
+
+/// The two sides of a model's power balance at one instant (see
+/// [`ContinuousModel::power_flow`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PowerFlow {
+    /// Power the inputs deliver (electrical, or mechanical for force inputs) \[W\].
+    pub input_w: f64,
+    /// Power turned into heat: copper losses, viscous and Coulomb friction \[W\].
+    pub dissipated_w: f64,
 }
 
 /// Why a model could not be built or run.
@@ -295,8 +315,8 @@ mod tests {
         assert!(build("hgantry12", &opts).is_ok());
         let opts = BuildOptions {
             load_trajectory: Some(gantry6::LoadTrajectory::Sinusoidal {
-                from_m: 0.2,
-                to_m: 0.6,
+                load_from_m: 0.2,
+                load_to_m: 0.6,
                 period_s: 1.0,
             }),
             ..BuildOptions::default()

@@ -200,6 +200,15 @@ impl<M: PlantModel<N>, const N: usize> ContinuousModel<N> for Simulated<M, N> {
     fn stored_energy_j(&self, t_s: f64, state: &SVector<f64, N>) -> f64 {
         self.model.stored_energy_j(t_s, state)
     }
+
+    fn power_flow(
+        &self,
+        t_s: f64,
+        state: &SVector<f64, N>,
+        voltages: &DriveVoltages,
+    ) -> crate::PowerFlow {
+        self.model.power_flow(t_s, state, voltages)
+    }
 }
 
 #[cfg(test)]

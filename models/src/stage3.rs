@@ -29,7 +29,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::params::{self, Checker, ParamSet, ParamsError};
 use crate::simulated::{check_substeps, padded, PlantModel, Simulated};
-use crate::{ContinuousModel, DriveVoltages, ModelError, PlantInfo, MAX_DRIVES, MAX_ENCODERS};
+use crate::{
+    ContinuousModel, DriveVoltages, ModelError, PlantInfo, PowerFlow, MAX_DRIVES, MAX_ENCODERS,
+};
 
 /// Number of states.
 pub const N_STATES: usize = 9;
@@ -458,6 +460,28 @@ impl ContinuousModel<N_STATES> for Stage3Physics {
         0.5 * (p.mass_kg * com_speed * com_speed
             + p.inertia_x_kg_m2 * state[4] * state[4]
             + p.inertia_y_kg_m2 * state[5] * state[5])
+    }
+
+    /// In: the motor forces times their points' speeds, `sum f_i y_v,i'`; nothing is
+    /// dissipated (the seed's stage has no friction or damping).
+    fn power_flow(
+        &self,
+        _t_s: f64,
+        state: &SVector<f64, N_STATES>,
+        _voltages: &DriveVoltages,
+    ) -> PowerFlow {
+        let p = &self.params;
+        let target = Vector3::new(state[0], state[1], state[2]);
+        let rates = Vector3::new(state[3], state[4], state[5]);
+        let displacements_m = motor_displacements_m(p, &target);
+        let speeds_m_per_s = motor_displacements_m(p, &rates);
+        let mut flow = PowerFlow::default();
+        for motor_idx in 0..N_DRIVES {
+            let force_n =
+                force_constant(p, motor_idx, displacements_m[motor_idx]).0 * state[6 + motor_idx];
+            flow.input_w += force_n * speeds_m_per_s[motor_idx];
+        }
+        flow
     }
 }
 

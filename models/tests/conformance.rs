@@ -3,8 +3,10 @@
 //!
 //! Checks: finite state over a long random input sequence, analytic Jacobian against finite
 //! differences, energy conservation without damping, resistance and inputs, energy decay with
-//! damping, mirror symmetry, bit-for-bit determinism, and no allocation in `advance`
-//! (counted by a thread-local counting global allocator).
+//! damping, the power balance with inputs (power in = losses + d/dt stored energy, at points
+//! and integrated along a driven trajectory, with and without the plant effects), mirror
+//! symmetry, bit-for-bit determinism, and no allocation in `advance` (counted by a
+//! thread-local counting global allocator).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -12,7 +14,7 @@ use std::cell::Cell;
 use models::gantry6::{Gantry6, Gantry6Options, Gantry6Params};
 use models::hgantry12::{Hgantry12, Hgantry12Options, Hgantry12Params};
 use models::stage3::{Stage3, Stage3Options, Stage3Params};
-use models::{ContinuousModel, DriveVoltages, Plant, MAX_DRIVES};
+use models::{ContinuousModel, DriveVoltages, Plant, PlantEffects, MAX_DRIVES};
 use nalgebra::{SMatrix, SVector};
 
 // ---------------------------------------------------------------------------------------
@@ -108,6 +110,11 @@ struct Case<P, const N: usize> {
     mirror_voltages: fn(&DriveVoltages) -> DriveVoltages,
     /// Points (state, input) where the Jacobian is checked; each model picks its range.
     jacobian_points: Vec<(SVector<f64, N>, DriveVoltages)>,
+    /// The model with every plant effect it supports switched on (friction, cogging,
+    /// ripple); the nominal model again for a model without effects.
+    with_effects: P,
+    /// Points (state, input) where the power balance is checked.
+    power_points: Vec<(SVector<f64, N>, DriveVoltages)>,
 }
 
 fn state_of<P: Plant, const N: usize>(plant: &P) -> SVector<f64, N> {
@@ -150,7 +157,14 @@ fn check_finite_over_long_random_inputs<P: Plant + Clone, const N: usize>(case: 
 fn check_jacobian_against_finite_differences<P: Plant + ContinuousModel<N>, const N: usize>(
     case: &Case<P, N>,
 ) {
-    let model = &case.nominal;
+    check_jacobian_of(&case.nominal, case);
+    check_jacobian_of(&case.with_effects, case);
+}
+
+fn check_jacobian_of<P: Plant + ContinuousModel<N>, const N: usize>(
+    model: &P,
+    case: &Case<P, N>,
+) {
     let mut n_checked = 0;
     for (state, voltages) in &case.jacobian_points {
         let Some(analytic) = model.jacobian(0.0, state, voltages) else {
@@ -182,6 +196,95 @@ fn check_jacobian_against_finite_differences<P: Plant + ContinuousModel<N>, cons
         .is_some_and(|(state, voltages)| model.jacobian(0.0, state, voltages).is_some());
     if provides {
         assert_eq!(n_checked, case.jacobian_points.len());
+    }
+}
+
+/// `d/dt stored energy` along the model's own motion, by a central difference.
+fn energy_rate_w<P: ContinuousModel<N>, const N: usize>(
+    model: &P,
+    state: &SVector<f64, N>,
+    voltages: &DriveVoltages,
+) -> f64 {
+    let x_dot = model.derivative(0.0, state, voltages);
+    let step_s = 1e-7;
+    (model.stored_energy_j(0.0, &(state + x_dot * step_s))
+        - model.stored_energy_j(0.0, &(state - x_dot * step_s)))
+        / (2.0 * step_s)
+}
+
+/// One RK4 step of the state and, alongside, of the net work `int (in - dissipated) dt`:
+/// RK4 on the system augmented by `W' = P_in - P_diss`.
+fn rk4_step_with_work<P: ContinuousModel<N>, const N: usize>(
+    model: &P,
+    state: &SVector<f64, N>,
+    voltages: &DriveVoltages,
+    dt_s: f64,
+) -> (SVector<f64, N>, f64) {
+    let rates = |x: &SVector<f64, N>| {
+        let flow = model.power_flow(0.0, x, voltages);
+        (
+            model.derivative(0.0, x, voltages),
+            flow.input_w - flow.dissipated_w,
+        )
+    };
+    let (k1, w1) = rates(state);
+    let (k2, w2) = rates(&(state + k1 * (0.5 * dt_s)));
+    let (k3, w3) = rates(&(state + k2 * (0.5 * dt_s)));
+    let (k4, w4) = rates(&(state + k3 * dt_s));
+    (
+        state + (k1 + (k2 + k3) * 2.0 + k4) * (dt_s / 6.0),
+        (w1 + 2.0 * (w2 + w3) + w4) * (dt_s / 6.0),
+    )
+}
+
+fn check_power_balance_with_inputs<P: Plant + ContinuousModel<N> + Clone, const N: usize>(
+    case: &Case<P, N>,
+) {
+    for model in [&case.nominal, &case.with_effects] {
+        // At points: d/dt E = P_in - P_diss, with inputs that do work.
+        let mut n_with_input_power = 0;
+        for (state, voltages) in &case.power_points {
+            let flow = model.power_flow(0.0, state, voltages);
+            let rate_w = energy_rate_w(model, state, voltages);
+            let balance_w = flow.input_w - flow.dissipated_w;
+            let scale_w = flow.input_w.abs() + flow.dissipated_w.abs() + rate_w.abs() + 1e-9;
+            assert!(
+                (rate_w - balance_w).abs() < 1e-6 * scale_w,
+                "{}: dE/dt = {rate_w} W, in - dissipated = {} - {} W at {state:?}",
+                model.info().model,
+                flow.input_w,
+                flow.dissipated_w
+            );
+            if flow.input_w.abs() > 1e-3 * scale_w {
+                n_with_input_power += 1;
+            }
+        }
+        assert!(
+            n_with_input_power > case.power_points.len() / 2,
+            "the inputs must do work at most points"
+        );
+        // Integrated over a driven trajectory: E(T) - E(0) = int (P_in - P_diss) dt.
+        let mut rng = XorShift64::new(21);
+        let n_drives = model.info().n_drives;
+        let mut state = case.power_points[0].0;
+        let energy_start_j = model.stored_energy_j(0.0, &state);
+        let mut work_j = 0.0;
+        let mut voltages = random_voltages(&mut rng, n_drives, case.amplitude_v);
+        for step_idx in 0..4000 {
+            if step_idx % 200 == 0 {
+                voltages = random_voltages(&mut rng, n_drives, case.amplitude_v);
+            }
+            let (next, work) = rk4_step_with_work(model, &state, &voltages, case.dt_s / 8.0);
+            state = next;
+            work_j += work;
+        }
+        let change_j = model.stored_energy_j(0.0, &state) - energy_start_j;
+        let scale_j = change_j.abs() + work_j.abs() + energy_start_j.abs() + 1e-9;
+        assert!(
+            (change_j - work_j).abs() < 1e-7 * scale_j,
+            "{}: energy change {change_j} J, net work {work_j} J",
+            model.info().model
+        );
     }
 }
 
@@ -394,6 +497,11 @@ macro_rules! conformance_suite {
             }
 
             #[test]
+            fn power_in_equals_losses_plus_rate_of_stored_energy_with_inputs() {
+                check_power_balance_with_inputs(&case());
+            }
+
+            #[test]
             fn mirrored_configuration_gives_the_mirrored_run() {
                 check_mirror_symmetry(&case());
             }
@@ -428,18 +536,25 @@ fn gantry6(params: Gantry6Params, l1_m: f64, substeps: u32) -> Gantry6 {
     Gantry6::new(params, options).unwrap()
 }
 
-/// Lossless motors with `k_e = k_t`, for which the seed-000 model has a true energy.
-fn gantry6_power_consistent(lossless: bool) -> Gantry6Params {
+/// Table 1 without damping and resistance: with the electrical power `(k_t/k_e) u i` of the
+/// datasheet constants, the seed-000 model conserves its energy.
+fn gantry6_lossless() -> Gantry6Params {
     let mut params = Gantry6Params::table1();
-    params.back_emf1_v_s_per_m = params.force_constant1_n_per_a;
-    params.back_emf2_v_s_per_m = params.force_constant2_n_per_a;
-    if lossless {
-        params.damping1_n_s_per_m = 0.0;
-        params.damping2_n_s_per_m = 0.0;
-        params.resistance1_ohm = 0.0;
-        params.resistance2_ohm = 0.0;
-    }
+    params.damping1_n_s_per_m = 0.0;
+    params.damping2_n_s_per_m = 0.0;
+    params.resistance1_ohm = 0.0;
+    params.resistance2_ohm = 0.0;
     params
+}
+
+/// Every plant effect on, different per drive, so that a mix-up of drives shows.
+fn effects(n_drives: usize) -> PlantEffects {
+    PlantEffects {
+        coulomb_friction_n: [5.0, 3.0, 2.0][..n_drives].to_vec(),
+        cogging_force_n: [2.0, 1.0, 0.5][..n_drives].to_vec(),
+        thrust_ripple: [0.05, 0.03, 0.02][..n_drives].to_vec(),
+        ..PlantEffects::default()
+    }
 }
 
 fn gantry6_case() -> Case<Gantry6, 6> {
@@ -451,13 +566,23 @@ fn gantry6_case() -> Case<Gantry6, 6> {
             (state, random_voltages(&mut rng, 2, 50.0))
         })
         .collect();
+    let mut with_effects = Gantry6Params::table1();
+    with_effects.effects = effects(2);
+    let power_points = (0..8)
+        .map(|_| {
+            let mut state = SVector::<f64, 6>::from_fn(|_, _| rng.symmetric_unit());
+            state[0] *= 1e-2;
+            state[1] *= 1e-2;
+            (state, random_voltages(&mut rng, 2, 50.0))
+        })
+        .collect();
     Case {
         nominal: gantry6(Gantry6Params::table1(), 0.2, 4),
         amplitude_v: 50.0,
         dt_s: 1e-4,
-        conservative: (gantry6(gantry6_power_consistent(true), 0.3, 4), initial),
+        conservative: (gantry6(gantry6_lossless(), 0.3, 4), initial),
         energy_rel_tol: 1e-6,
-        dissipative: Some((gantry6(gantry6_power_consistent(false), 0.3, 4), initial)),
+        dissipative: Some((gantry6(Gantry6Params::table1(), 0.3, 4), initial)),
         symmetric: gantry6(Gantry6Params::table1(), 0.4, 4),
         mirror_state: |x| {
             SVector::<f64, 6>::from_column_slice(&[x[1], x[0], x[3], x[2], x[5], x[4]])
@@ -469,6 +594,8 @@ fn gantry6_case() -> Case<Gantry6, 6> {
             mirrored
         },
         jacobian_points,
+        with_effects: gantry6(with_effects, 0.2, 4),
+        power_points,
     }
 }
 
@@ -514,6 +641,18 @@ fn hgantry12_case() -> Case<Hgantry12, 12> {
     let initial = SVector::<f64, 12>::from_column_slice(&[
         0.05, 0.3, 0.1, 0.2, 5.0, -0.3, 0.4, 1.5, -0.3, -1.0, 0.2, 0.8,
     ]);
+    let mut rng = XorShift64::new(17);
+    let power_points = (0..8)
+        .map(|_| {
+            let mut state = initial;
+            for value in state.iter_mut() {
+                *value *= 1.0 + 0.5 * rng.symmetric_unit();
+            }
+            (state, random_voltages(&mut rng, 3, 50.0))
+        })
+        .collect();
+    let mut with_effects = hgantry12_unbalanced(false);
+    with_effects.effects = effects(3);
     Case {
         nominal: hgantry12(Hgantry12Params::table1(), Some(0.25), 4),
         amplitude_v: 50.0,
@@ -541,6 +680,8 @@ fn hgantry12_case() -> Case<Hgantry12, 12> {
         },
         // No analytic Jacobian yet: the check verifies that none is claimed.
         jacobian_points: vec![(initial, DriveVoltages::default())],
+        with_effects: hgantry12(with_effects, Some(0.25), 4),
+        power_points,
     }
 }
 
@@ -565,7 +706,7 @@ fn stage3_case() -> Case<Stage3, 9> {
         1e-4, 2e-4, -1e-4, 1e-3, -2e-3, 3e-3, 0.0, 0.0, 0.0,
     ]);
     let mut rng = XorShift64::new(13);
-    let jacobian_points = (0..5)
+    let jacobian_points: Vec<(SVector<f64, 9>, DriveVoltages)> = (0..5)
         .map(|_| {
             // Displacements well inside the +-2 mm polynomial range (and off its edge).
             let mut state = SVector::<f64, 9>::zeros();
@@ -578,6 +719,7 @@ fn stage3_case() -> Case<Stage3, 9> {
             (state, random_voltages(&mut rng, 3, 1.0))
         })
         .collect();
+    let power_points: Vec<_> = jacobian_points.clone();
     Case {
         nominal: stage3(Stage3Params::table1(), 4),
         amplitude_v: 1.0,
@@ -598,6 +740,9 @@ fn stage3_case() -> Case<Stage3, 9> {
             mirrored
         },
         jacobian_points,
+        // The stage has no plant effects (voice coils without guides).
+        with_effects: stage3(Stage3Params::table1(), 4),
+        power_points,
     }
 }
 

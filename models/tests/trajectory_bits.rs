@@ -130,7 +130,7 @@ fn assert_pinned(what: &str, actual: u64, expected: u64) {
 fn every_built_model_reproduces_its_pinned_trajectory_bit_for_bit() {
     let pinned: [(&str, u32, f64, u64); 3] = [
         ("gantry6", 4, 50.0, 0xc264_f5dc_55f5_7511),
-        ("hgantry12", 4, 50.0, 0xb058_567a_f000_9cfb),
+        ("hgantry12", 4, 50.0, 0x0a48_cf9c_a27a_865c),
         ("stage3", 4, 1.0, 0x20fd_8904_7b33_4985),
     ];
     assert_eq!(pinned.map(|(name, ..)| name), MODEL_NAMES);
@@ -152,20 +152,20 @@ fn every_built_model_reproduces_its_pinned_trajectory_bit_for_bit() {
 fn gantry6_with_a_moving_load_reproduces_its_pinned_trajectory_bit_for_bit() {
     let trajectories = [
         LoadTrajectory::Sinusoidal {
-            from_m: 0.2,
-            to_m: 0.6,
+            load_from_m: 0.2,
+            load_to_m: 0.6,
             period_s: 0.1,
         },
         LoadTrajectory::ConstantVelocity {
-            from_m: 0.7,
-            to_m: 0.15,
+            load_from_m: 0.7,
+            load_to_m: 0.15,
             speed_m_per_s: 2.0,
         },
     ];
     // (trajectory, continuous-time view) per load trajectory.
     let pinned = [
-        (0x705e_833b_069a_12d6, 0x4e7a_bf79_f4e8_aabe),
-        (0x4cf0_2dd7_f897_fc9e, 0x61d7_8e43_f956_c21a),
+        (0x659c_4b83_101d_0108, 0xdbd5_865b_3e9e_856e),
+        (0x9fb1_0fa9_5f4c_ceee, 0xf43b_1e31_be46_5a78),
     ];
     for (trajectory, (expected, expected_continuous)) in trajectories.into_iter().zip(pinned) {
         let options = Gantry6Options {
@@ -199,12 +199,12 @@ fn hgantry12_off_centre_reproduces_its_pinned_trajectory_bit_for_bit() {
     assert_pinned(
         "hgantry12",
         trajectory_hash(&mut plant, 2000, 50.0),
-        0x828b_a2b1_707a_57a1,
+        0x0263_989b_252c_f49b,
     );
     assert_pinned(
         "hgantry12 continuous",
         continuous_hash(&plant, 0.5),
-        0xe9d8_e3bf_a2c2_4794,
+        0xe08b_e535_3d93_4605,
     );
 }
 

@@ -217,7 +217,8 @@ pub struct CycleLimits {
     pub period_ns: u64,
     /// Drives of the plant.
     pub n_drives: usize,
-    /// Drive bus voltage: each voltage is clipped to +-this [V].
+    /// DC bus voltage `V_dc` of the drives: each drive's dq voltage is limited to
+    /// `|u_dq| <= V_dc / sqrt(3)` ([`crate::io::saturate`]) [V].
     pub bus_voltage_v: f64,
 }
 
@@ -231,8 +232,8 @@ pub struct Integrated {
 }
 
 /// Advances `plant` by one cycle, piecewise: the interval before each arrival with the
-/// voltages in effect (`applied`, updated as arrivals take effect), saturated at the bus
-/// voltage, then the rest of the period with the last ones. Arrivals are sorted by their
+/// voltages in effect (`applied`, updated as arrivals take effect), limited to the
+/// inverter's voltage circle, then the rest of the period with the last ones. Arrivals are sorted by their
 /// offset first; an arrival at or after the period end takes effect in the next cycle
 /// (clamped to the end of this one).
 pub fn integrate_cycle(
@@ -422,7 +423,7 @@ mod tests {
     }
 
     #[test]
-    fn voltages_beyond_the_bus_voltage_are_clipped_and_reported() {
+    fn voltages_beyond_the_inverters_circle_are_limited_and_reported() {
         let limits = CycleLimits {
             period_ns: 100_000,
             n_drives: 2,
@@ -435,7 +436,9 @@ mod tests {
         cycle.offer(&command(0, 1, 0b11, 450.0), 0b11, 2, 0, 1, &mut telemetry);
         let done = cycle.integrate(p.as_mut(), &mut applied, &limits);
         assert!(done.clipped);
-        assert_eq!(done.voltages.uq_v[..2], [300.0, 300.0]);
+        // V_dc = 300 V allows |u_dq| <= 300 / sqrt(3) = 173.2 V.
+        let limit_v = 300.0 / 3.0_f64.sqrt();
+        assert!(done.voltages.uq_v[..2].iter().all(|u| (u - limit_v).abs() < 1e-9));
         // What is applied stays the command; only the plant sees the clipped value.
         assert_eq!(applied.uq_v[0], 450.0);
     }

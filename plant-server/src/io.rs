@@ -1,5 +1,12 @@
 //! Sensor and actuator models between the plant and the wire: encoder quantization,
-//! current-measurement noise, measurement delay, and voltage saturation at the bus voltage.
+//! current-measurement noise, measurement delay, and the inverter's voltage limit.
+//!
+//! The voltage limit is that of a three-phase inverter with space-vector modulation on a DC
+//! bus `V_dc` (`plant.bus_voltage_v`): the phase voltage's peak, which is the magnitude of
+//! the amplitude-invariant dq vector, cannot exceed `V_dc / sqrt(3)`. A command outside the
+//! circle `|u_dq| <= V_dc / sqrt(3)` is scaled back onto it, keeping its direction (the
+//! d/q ratio), as a drive's current controller does; clipping each axis on its own would
+//! let `|u_dq|` reach `sqrt(2)` times the limit and turn the vector.
 
 use models::{DriveVoltages, Plant, MAX_DRIVES, MAX_ENCODERS};
 use rand::SeedableRng;
@@ -106,20 +113,32 @@ impl Sensors {
     }
 }
 
-/// Clips every voltage of the first `n_drives` drives to +-`bus_voltage_v`; returns whether
-/// anything was clipped.
+/// Largest dq voltage magnitude an inverter on the DC bus `bus_voltage_v` can apply,
+/// `V_dc / sqrt(3)` \[V\].
+pub fn dq_voltage_limit_v(bus_voltage_v: f64) -> f64 {
+    bus_voltage_v / 3.0_f64.sqrt()
+}
+
+/// Limits the dq voltage vector of each of the first `n_drives` drives to
+/// `|u_dq| <= V_dc / sqrt(3)` (`bus_voltage_v` is `V_dc`), scaling a vector outside the
+/// circle back onto it with its direction kept; returns whether anything was limited.
+///
+/// For the DC-model motors of gantry6 (only `u_q`) and the force commands of stage3 the
+/// same bound applies to `|u_q|`.
 pub fn saturate(voltages: &mut DriveVoltages, n_drives: usize, bus_voltage_v: f64) -> bool {
-    let mut clipped = false;
-    for v in voltages.ud_v[..n_drives]
-        .iter_mut()
-        .chain(voltages.uq_v[..n_drives].iter_mut())
-    {
-        if v.abs() > bus_voltage_v {
-            *v = v.clamp(-bus_voltage_v, bus_voltage_v);
-            clipped = true;
+    let limit_v = dq_voltage_limit_v(bus_voltage_v);
+    let mut limited = false;
+    for drive_idx in 0..n_drives.min(MAX_DRIVES) {
+        let (ud_v, uq_v) = (voltages.ud_v[drive_idx], voltages.uq_v[drive_idx]);
+        let magnitude_v = ud_v.hypot(uq_v);
+        if magnitude_v > limit_v {
+            let scale = limit_v / magnitude_v;
+            voltages.ud_v[drive_idx] = ud_v * scale;
+            voltages.uq_v[drive_idx] = uq_v * scale;
+            limited = true;
         }
     }
-    clipped
+    limited
 }
 
 #[cfg(test)]
@@ -199,13 +218,26 @@ mod tests {
     }
 
     #[test]
-    fn saturation_clips_and_reports() {
+    fn a_dq_vector_outside_the_voltage_circle_is_scaled_onto_it_keeping_its_direction() {
+        // V_dc = 300 V: |u_dq| <= 173.2 V.
+        let limit_v = 300.0 / 3.0_f64.sqrt();
         let mut v = DriveVoltages::default();
-        v.uq_v[0] = 400.0;
-        v.ud_v[1] = -10.0;
+        v.ud_v[0] = 120.0;
+        v.uq_v[0] = 160.0; // |u| = 200 V: outside
+        v.ud_v[1] = -100.0;
+        v.uq_v[1] = 100.0; // |u| = 141 V: each axis far below the limit, inside
+        v.uq_v[2] = 1000.0; // drive 2 does not exist on a 2-drive plant
         assert!(saturate(&mut v, 2, 300.0));
-        assert_eq!(v.uq_v[0], 300.0);
-        assert_eq!(v.ud_v[1], -10.0);
-        assert!(!saturate(&mut v, 2, 300.0));
+        assert!((v.ud_v[0].hypot(v.uq_v[0]) - limit_v).abs() < 1e-9);
+        assert!((v.uq_v[0] / v.ud_v[0] - 160.0 / 120.0).abs() < 1e-12);
+        assert_eq!((v.ud_v[1], v.uq_v[1]), (-100.0, 100.0));
+        assert_eq!(v.uq_v[2], 1000.0);
+        // Each axis below the limit but the vector outside: clipping per axis would miss it.
+        let mut both = DriveVoltages::default();
+        both.ud_v[0] = 150.0;
+        both.uq_v[0] = 150.0;
+        assert!(saturate(&mut both, 1, 300.0));
+        assert!((both.ud_v[0] - limit_v / 2.0_f64.sqrt()).abs() < 1e-9);
+        assert!(!saturate(&mut both, 1, 300.0));
     }
 }

@@ -229,7 +229,8 @@ pub struct PlantConfig {
     /// Measurement delay in whole cycles (0: the sample shows the state at its tick).
     #[serde(default)]
     pub measurement_delay_cycles: u32,
-    /// Drive bus voltage: commands are clipped to +-this [V].
+    /// DC bus voltage `V_dc` of the drives' inverters [V]: each drive's dq voltage is limited
+    /// to the circle `|u_dq| <= V_dc / sqrt(3)` (space-vector modulation), 173 V for 300 V.
     #[serde(default = "default_bus_voltage_v")]
     pub bus_voltage_v: f64,
     /// Model-specific extras (e.g. a load trajectory), validated by the model.
