@@ -42,20 +42,29 @@ pub trait PlantModel<const N: usize>: ContinuousModel<N> + Send {
     /// default does nothing; a model with a delay line records the command here.
     fn record_command(&mut self, _commanded: &DriveVoltages, _start_s: f64) {}
 
-    /// The inputs that reach the model during the RK4 substep starting at `step_start_s`,
-    /// held over that substep and passed to [`ContinuousModel::derivative`]. The default is
-    /// the commanded voltages themselves (no delay).
-    fn inputs_during_substep(
-        &self,
-        commanded: &DriveVoltages,
-        _step_start_s: f64,
-    ) -> DriveVoltages {
+    /// The inputs that reach the model at time `time_s` (inside an interval where they do not
+    /// change), passed to [`ContinuousModel::derivative`]. The default is the commanded
+    /// voltages themselves (no delay).
+    fn inputs_at(&self, commanded: &DriveVoltages, _time_s: f64) -> DriveVoltages {
         *commanded
+    }
+
+    /// The first time strictly inside `(after_s, before_s)` at which the inputs that reach
+    /// the model change (a delayed command arriving at a motor), or `None`. [`Simulated`]
+    /// splits its integration there, so a delay is applied exactly, not rounded to the
+    /// substep grid. The default (no delay line) never splits.
+    fn next_input_change_s(&self, _after_s: f64, _before_s: f64) -> Option<f64> {
+        None
     }
 }
 
 /// A [`PlantModel`] run as a [`Plant`]: the model's derivative integrated with a fixed
 /// number of RK4 substeps per [`Plant::advance`], the inputs held over each substep.
+///
+/// For a model whose inputs change inside an interval (a transport delay), the interval is
+/// split at every change ([`PlantModel::next_input_change_s`]) and each piece integrated
+/// with its share of the substeps (at least one), the inputs constant over it: the delayed
+/// command takes effect at exactly its time.
 #[derive(Debug, Clone)]
 pub struct Simulated<M, const N: usize> {
     model: M,
@@ -148,16 +157,40 @@ impl<M: PlantModel<N>, const N: usize> Plant for Simulated<M, N> {
         }
         let commanded = sanitized(voltages);
         let start_s = self.time_s;
+        let end_s = start_s + dt_s;
         self.model.record_command(&commanded, start_s);
         let model = &self.model;
-        self.state = rk4_substeps_with_inputs(
-            &self.state,
-            start_s,
-            dt_s,
-            self.substeps,
-            |step_start_s| model.inputs_during_substep(&commanded, step_start_s),
-            |t_s, x, inputs| model.derivative(t_s, x, inputs),
-        );
+        let mut piece_start_s = start_s;
+        loop {
+            let piece_end_s = model
+                .next_input_change_s(piece_start_s, end_s)
+                .unwrap_or(end_s);
+            let unsplit = piece_end_s == end_s && piece_start_s == start_s;
+            // A piece gets the substeps its length is worth, at least one; without a split
+            // the interval is integrated exactly as given (`dt_s`, `substeps`).
+            let (piece_s, n_substeps) = if unsplit {
+                (dt_s, self.substeps)
+            } else {
+                let piece_s = piece_end_s - piece_start_s;
+                let share = (f64::from(self.substeps) * piece_s / dt_s).ceil() as u32;
+                (piece_s, share.max(1))
+            };
+            // The inputs are constant over the piece; read them at its middle, away from
+            // the switching times at its ends.
+            let held = model.inputs_at(&commanded, piece_start_s + 0.5 * piece_s);
+            self.state = rk4_substeps_with_inputs(
+                &self.state,
+                piece_start_s,
+                piece_s,
+                n_substeps,
+                |_| held,
+                |t_s, x, inputs| model.derivative(t_s, x, inputs),
+            );
+            if piece_end_s >= end_s {
+                break;
+            }
+            piece_start_s = piece_end_s;
+        }
         self.time_s += dt_s;
     }
 

@@ -13,8 +13,9 @@
 //! the target point and `P` from the Table 1 geometry ([`rigid_body_gains`]).
 //!
 //! State: `(z, theta_x, theta_y, z', theta_x', theta_y', c_1, c_2, c_3)`. The delay is a line of
-//! time-stamped commands, read at the start of each RK4 substep, so the effective delay is
-//! `beta_i` rounded up to the substep grid (exact when `beta_i` is a multiple of the step).
+//! time-stamped commands; the integration is split at every time a delayed command reaches
+//! a motor (`t_k + beta_i`), so each motor sees its command exactly `beta_i` after it was
+//! applied, whatever the substep grid and however the plant-server splits its cycle.
 //!
 //! ```
 //! use models::stage3::nominal_decoupling_matrix;
@@ -294,12 +295,12 @@ impl DelayLine {
     }
 
     /// Command of motor `motor_idx` in force at time `time_s`: the newest one applied at or
-    /// before it (1 ns tolerance for rounding in the time stamps); 0 before the first.
+    /// before it; 0 before the first. (Callers ask at the middle of an interval without a
+    /// change, so no tolerance is needed.)
     fn command_at(&self, motor_idx: usize, time_s: f64) -> f64 {
-        const TOLERANCE_S: f64 = 1e-9;
         for back_idx in 1..=self.n_stored {
             let idx = (self.next_idx + DELAY_LINE_CAPACITY - back_idx) % DELAY_LINE_CAPACITY;
-            if self.start_times_s[idx] <= time_s + TOLERANCE_S {
+            if self.start_times_s[idx] <= time_s {
                 return self.commands[idx][motor_idx];
             }
         }
@@ -309,6 +310,32 @@ impl DelayLine {
         } else {
             0.0
         }
+    }
+
+    /// The earliest `t_k + delay_i` strictly inside `(after_s, before_s)` over the stored
+    /// commands `k` and motors `i`. Changes closer than 1 ps to either end are ignored: they
+    /// are the ends themselves, up to rounding.
+    fn next_switch_s(&self, delays_s: &[f64; 3], after_s: f64, before_s: f64) -> Option<f64> {
+        const TOLERANCE_S: f64 = 1e-12;
+        let longest_s = delays_s.iter().copied().fold(0.0, f64::max);
+        let mut next: Option<f64> = None;
+        for back_idx in 1..=self.n_stored {
+            let idx = (self.next_idx + DELAY_LINE_CAPACITY - back_idx) % DELAY_LINE_CAPACITY;
+            let start_s = self.start_times_s[idx];
+            if start_s + longest_s <= after_s {
+                break; // older commands reached every motor before `after_s`
+            }
+            for delay_s in delays_s {
+                let switch_s = start_s + delay_s;
+                if switch_s > after_s + TOLERANCE_S
+                    && switch_s < before_s - TOLERANCE_S
+                    && next.is_none_or(|n| switch_s < n)
+                {
+                    next = Some(switch_s);
+                }
+            }
+        }
+        next
     }
 }
 
@@ -514,20 +541,22 @@ impl PlantModel<N_STATES> for Stage3Physics {
         self.history.push(start_s, [c1, c2, c3]);
     }
 
-    /// seed 003, eq. (10): a true delay, sampled at the substep start; each motor gets the
-    /// command applied `beta_i` before it.
-    fn inputs_during_substep(
-        &self,
-        _commanded: &DriveVoltages,
-        step_start_s: f64,
-    ) -> DriveVoltages {
+    /// seed 003, eq. (10): a true delay; each motor gets the command applied `beta_i`
+    /// before `time_s`.
+    fn inputs_at(&self, _commanded: &DriveVoltages, time_s: f64) -> DriveVoltages {
         let mut delayed = DriveVoltages::default();
         for (motor_idx, slot) in delayed.uq_v.iter_mut().take(N_DRIVES).enumerate() {
             *slot = self
                 .history
-                .command_at(motor_idx, step_start_s - self.params.delay_s[motor_idx]);
+                .command_at(motor_idx, time_s - self.params.delay_s[motor_idx]);
         }
         delayed
+    }
+
+    /// The next time a delayed command reaches a motor.
+    fn next_input_change_s(&self, after_s: f64, before_s: f64) -> Option<f64> {
+        self.history
+            .next_switch_s(&self.params.delay_s, after_s, before_s)
     }
 }
 
@@ -607,6 +636,50 @@ mod tests {
         let edge = force_constant(&p, 0, 0.002).0;
         assert_eq!(force_constant(&p, 0, 0.01), (edge, 0.0));
         assert_eq!(force_constant(&p, 5, 0.0), (0.0, 0.0));
+    }
+
+    #[test]
+    fn a_step_command_appears_at_each_motor_exactly_its_delay_later() {
+        // 5 kHz cycles split as the plant-server splits them at a 20 us command arrival; the
+        // step is applied at t_c = 0.2 ms + 20 us, off every substep grid. Motor i's lagged
+        // command must be exactly 0 until t_c + beta_i and then follow
+        // 1 - exp(-(t - t_c - beta_i) / alpha_i).
+        let params = Stage3Params::table1();
+        let mut stage = Stage3::new(params.clone(), Stage3Options { substeps: 4 }).unwrap();
+        let (period_s, arrival_s) = (2e-4, 2e-5);
+        let step_at_s = period_s + arrival_s;
+        let mut previous = commands(0.0, 0.0, 0.0);
+        for cycle in 0..12 {
+            let command = if cycle >= 1 {
+                commands(1.0, 1.0, 1.0)
+            } else {
+                commands(0.0, 0.0, 0.0)
+            };
+            stage.advance(&previous, arrival_s);
+            // Probe the interval after the arrival in 10 us pieces, as an observer would.
+            let mut remaining_s = period_s - arrival_s;
+            while remaining_s > 1e-12 {
+                let piece_s = remaining_s.min(1e-5);
+                stage.advance(&command, piece_s);
+                remaining_s -= piece_s;
+                let time_s = stage.time_s();
+                for motor_idx in 0..3 {
+                    let onset_s = step_at_s + params.delay_s[motor_idx];
+                    let lagged = stage.state_vector()[6 + motor_idx];
+                    let alpha_s = params.lag_time_constant_s[motor_idx];
+                    if time_s <= onset_s + 1e-12 {
+                        assert_eq!(lagged, 0.0, "motor {motor_idx} moved at {time_s} s");
+                    } else {
+                        let expected = 1.0 - (-(time_s - onset_s) / alpha_s).exp();
+                        assert!(
+                            (lagged - expected).abs() < 1e-9,
+                            "motor {motor_idx} at {time_s} s: {lagged} vs {expected}"
+                        );
+                    }
+                }
+            }
+            previous = command;
+        }
     }
 
     #[test]

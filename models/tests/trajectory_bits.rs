@@ -217,7 +217,7 @@ fn stage3_with_delays_off_the_substep_grid_reproduces_its_pinned_trajectory_bit_
     assert_pinned(
         "stage3",
         trajectory_hash(&mut plant, 2000, 1.0),
-        0x9b64_805c_05a4_d0bb,
+        0xfc7f_fcc1_f09a_b0c4,
     );
     assert_pinned(
         "stage3 continuous",
