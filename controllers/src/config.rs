@@ -7,11 +7,12 @@
 //! on it. (It depends on [`crate::gslqr_design`], design code, for
 //! [`LawConfigError::Design`].)
 
-use std::fmt::Display;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use models::gantry6::{Gantry6Options, Gantry6Params};
+use models::params::ParamSet;
 use serde::de::DeserializeOwned;
+use serde::Serialize;
 
 use crate::gslqr_design::DesignError;
 
@@ -31,9 +32,14 @@ pub struct LawContext {
     /// The plant's load position `l1` [m], if the scenario sets one; the default design
     /// position of the gantry laws.
     pub load_position_m: Option<f64>,
-    /// The plant's parameter file; the gantry laws design from it when the model is
-    /// `gantry6` (the nominal model equals the simulated one), else from Table 1.
+    /// The nominal model's parameter file: the scenario's `[nominal] params_file`, or the
+    /// plant's own file when the scenario has no `[nominal]` section (then the nominal model
+    /// equals the simulated one); the seed's parameters when `None`. The gantry laws read it
+    /// only when the model is `gantry6`, else they design from Table 1.
     pub params_file: Option<PathBuf>,
+    /// Factors on fields of the nominal parameters (`[nominal] scale`), applied after
+    /// loading `params_file`.
+    pub param_scale: toml::Table,
     /// Drives this controller owns.
     pub drives: Vec<usize>,
 }
@@ -47,6 +53,7 @@ impl LawContext {
             model: "gantry6".to_string(),
             load_position_m: Some(l1_m),
             params_file: None,
+            param_scale: toml::Table::new(),
             drives: vec![0, 1],
         }
     }
@@ -85,8 +92,8 @@ pub enum LawConfigError {
         /// Why (model, drives).
         reason: String,
     },
-    /// The plant's parameter file could not be read for the design model.
-    #[error("plant.params_file {path}: {message}")]
+    /// The nominal parameter file could not be read, or its `[nominal] scale` not applied.
+    #[error("{path}: {message}")]
     ParamsFile {
         /// File.
         path: String,
@@ -149,20 +156,29 @@ pub(crate) fn require_drives(
     }
 }
 
-/// The design model's parameters: read from the plant's parameter file with `load` when
-/// the scenario names one, else `default()`.
-pub(crate) fn design_params<T, E: Display>(
+/// The design model's parameters: the nominal parameter file when the context names one,
+/// else the seed's (`P::default()`), with the `[nominal] scale` factors applied.
+pub(crate) fn design_params<P: ParamSet + Serialize + Default>(
     ctx: &LawContext,
-    load: impl FnOnce(&Path) -> Result<T, E>,
-    default: impl FnOnce() -> T,
-) -> Result<T, LawConfigError> {
-    match &ctx.params_file {
-        Some(path) => load(path).map_err(|e| LawConfigError::ParamsFile {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        }),
-        None => Ok(default()),
+) -> Result<P, LawConfigError> {
+    let loaded = match &ctx.params_file {
+        Some(path) => {
+            models::params::load_toml_file(path).map_err(|e| LawConfigError::ParamsFile {
+                path: format!("nominal parameters {}", path.display()),
+                message: e.to_string(),
+            })?
+        }
+        None => P::default(),
+    };
+    if ctx.param_scale.is_empty() {
+        return Ok(loaded);
     }
+    models::params::scaled(&loaded, &ctx.param_scale, "nominal.scale").map_err(|e| {
+        LawConfigError::ParamsFile {
+            path: "nominal.scale".to_string(),
+            message: e.to_string(),
+        }
+    })
 }
 
 /// Nominal model and design load position of the gantry laws.
@@ -189,7 +205,7 @@ pub(crate) fn gantry_design(
     require_drives(ctx, law, &[0, 1], "both gantry drives")?;
     // Only the seed-000 model's file has the seed-000 parameters; the H-gantry's differ.
     let params = if ctx.model == "gantry6" {
-        design_params(ctx, Gantry6Params::from_toml_file, Gantry6Params::table1)?
+        design_params::<Gantry6Params>(ctx)?
     } else {
         Gantry6Params::table1()
     };

@@ -490,7 +490,7 @@ fn loop_design(
 fn stage_for(law: &'static str, ctx: &LawContext) -> Result<Stage3Params, LawConfigError> {
     require_model(ctx, law, &["stage3"], "the 3-DoF stage `stage3`")?;
     require_drives(ctx, law, &[0, 1, 2], "all three motors")?;
-    design_params(ctx, Stage3Params::from_toml_file, Stage3Params::table1)
+    design_params::<Stage3Params>(ctx)
 }
 
 /// The static decoupling matrix of `decoupled-k0` and `decoupled-k1`.

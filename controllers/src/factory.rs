@@ -26,8 +26,10 @@ type BuildFn = fn(&toml::Table, &LawContext) -> Result<Box<dyn ControlLaw>, LawC
 const LAWS: &[(&str, BuildFn)] = &[
     ("gslqr", gslqr::build),
     ("gslqr-ff", gslqr_ff::build),
+    ("gslqr-ff-physical", gslqr_ff::build_physical),
     ("pid", pid::build),
     ("thrust-allocation", thrust_allocation::build),
+    ("thrust-allocation-pid", thrust_allocation::build_pid),
     ("decoupled-k0", decoupling::build_k0),
     ("decoupled-k1", decoupling::build_k1),
     ("decoupled-k2", decoupling::build_k2),
@@ -135,7 +137,8 @@ mod tests {
         assert!(err("pid", "kp_v_per_m = -1.0", &c).starts_with("controller.kp_v_per_m:"));
         assert!(err("pid", "kq = 1.0", &c).contains("kq"));
         assert!(err("thrust-allocation", "l1_m = 0.9", &c).starts_with("controller.l1_m:"));
-        assert!(err("lqr", "", &c).contains("gslqr, gslqr-ff, pid, thrust-allocation"));
+        assert!(err("lqr", "", &c)
+            .contains("gslqr, gslqr-ff, gslqr-ff-physical, pid, thrust-allocation"));
     }
 
     #[test]
@@ -189,7 +192,12 @@ mod tests {
         let mut missing_file = hgantry.clone();
         missing_file.params_file = Some("/nonexistent/hgantry12.toml".into());
         assert!(err("flatness", "", &missing_file)
-            .starts_with("plant.params_file /nonexistent/hgantry12.toml: "));
+            .starts_with("nominal parameters /nonexistent/hgantry12.toml: "));
+        let mut bad_scale = hgantry.clone();
+        bad_scale.param_scale = toml::from_str("mass_beem_kg = 1.2").unwrap();
+        let message = err("flatness", "", &bad_scale);
+        assert!(message.starts_with("nominal.scale: "), "{message}");
+        assert!(message.contains("mass_beem_kg"), "{message}");
     }
 
     #[test]

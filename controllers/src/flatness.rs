@@ -33,6 +33,13 @@
 //!   (`X = (X1 + X2)/2`, `Theta = asin((X1 - X2)/L)`, `Y` from the head encoder), and the
 //!   measured `i_d`, `i_q`.
 //!
+//! Integral action (`integral = true`, not in seed 002): loop 1 becomes
+//! `v_1 = q'_r - K_1 e - K_I int e`, `e = q - q_r`, with `K_I = K_1^2 / 4` per axis, which
+//! makes the position error `e'' + K_1 e' + K_I e = 0` critically damped (a double pole at
+//! `K_1 / 2`) while a constant force (friction, a wrong mass under constant acceleration)
+//! no longer leaves a steady error. The feed-forward of loop 2 gets the matching
+//! `-K_I e`. No anti-windup (the integral is of a small tracking error).
+//!
 //! Gains (defaults, rad/s): `K_1 = diag(60, 60, 60)`, `K_2 = diag(300, 300, 300)`,
 //! `K_3 = 2000` on every current. Each loop is five to seven times faster than the one it
 //! feeds, so the cascade behaves like three first-order lags; `K_3 T = 0.2` at 10 kHz keeps
@@ -67,6 +74,8 @@ pub struct FlatnessGains {
     pub current_limit_a: f64,
     /// Clamp on the output voltages \[V\].
     pub voltage_limit_v: f64,
+    /// Integral action in loop 1 with `K_I = K_1^2 / 4` (see the module docs).
+    pub integral: bool,
 }
 
 impl Default for FlatnessGains {
@@ -78,6 +87,7 @@ impl Default for FlatnessGains {
             observer_bandwidth_hz: 300.0,
             current_limit_a: 20.0,
             voltage_limit_v: 300.0,
+            integral: false,
         }
     }
 }
@@ -104,6 +114,8 @@ pub struct Flatness {
     gains: FlatnessGains,
     observers: [KinematicObserver; 3],
     internals: FlatnessInternals,
+    /// Integral of the position error `q - q_r` (integral option) [m s, rad s].
+    error_integral: Vector3<f64>,
 }
 
 impl Flatness {
@@ -114,6 +126,7 @@ impl Flatness {
             gains,
             observers: [KinematicObserver::new(gains.observer_bandwidth_hz); 3],
             internals: FlatnessInternals::default(),
+            error_integral: Vector3::zeros(),
         }
     }
 
@@ -182,10 +195,17 @@ impl ControlLaw for Flatness {
         let k1 = Vector3::from(g.k1_per_s);
         let k2 = Vector3::from(g.k2_per_s);
 
-        // Loop 1, seed 002 eq. (65): v_1 = q'_r - K_1 (q - q_r).
-        let velocity_setpoint = q_dot_ref - k1.component_mul(&(q - q_ref));
+        // Loop 1, seed 002 eq. (65): v_1 = q'_r - K_1 (q - q_r) (- K_I int (q - q_r)).
+        let error = q - q_ref;
+        let mut velocity_setpoint = q_dot_ref - k1.component_mul(&error);
         // Its derivative along the motion, the feed-forward of eq. (66).
-        let velocity_setpoint_dot = q_ddot_ref - k1.component_mul(&(q_dot - q_dot_ref));
+        let mut velocity_setpoint_dot = q_ddot_ref - k1.component_mul(&(q_dot - q_dot_ref));
+        if g.integral {
+            let k_integral = k1.component_mul(&k1) * 0.25;
+            self.error_integral += error * input.period_s;
+            velocity_setpoint -= k_integral.component_mul(&self.error_integral);
+            velocity_setpoint_dot -= k_integral.component_mul(&error);
+        }
         // Loop 2, eq. (66): acceleration asked of the mechanics, then the inverse dynamics.
         let acceleration = velocity_setpoint_dot - k2.component_mul(&(q_dot - velocity_setpoint));
         let generalised_force = mass_matrix(p, &q) * acceleration
@@ -246,6 +266,7 @@ impl ControlLaw for Flatness {
             obs.reset();
         }
         self.internals = FlatnessInternals::default();
+        self.error_integral = Vector3::zeros();
     }
 }
 
@@ -265,6 +286,8 @@ pub struct FlatnessParams {
     pub current_limit_a: f64,
     /// Clamp on the output voltages \[V\].
     pub voltage_limit_v: f64,
+    /// Integral action in loop 1 (`K_I = K_1^2 / 4`); off by default.
+    pub integral: bool,
 }
 
 impl Default for FlatnessParams {
@@ -277,6 +300,7 @@ impl Default for FlatnessParams {
             observer_bandwidth_hz: None,
             current_limit_a: g.current_limit_a,
             voltage_limit_v: g.voltage_limit_v,
+            integral: g.integral,
         }
     }
 }
@@ -327,11 +351,7 @@ pub(crate) fn build(
             format!("must be in (0, {max_hz}] Hz (got {hz})"),
         )
     })?;
-    let design = design_params(
-        ctx,
-        Hgantry12Params::from_toml_file,
-        Hgantry12Params::table1,
-    )?;
+    let design = design_params::<Hgantry12Params>(ctx)?;
     Ok(Box::new(Flatness::new(
         design,
         FlatnessGains {
@@ -341,6 +361,7 @@ pub(crate) fn build(
             observer_bandwidth_hz,
             current_limit_a: p.current_limit_a,
             voltage_limit_v: p.voltage_limit_v,
+            integral: p.integral,
         },
     )))
 }

@@ -28,8 +28,9 @@ use crate::estimator::KinematicObserver;
 use crate::law::{clamp_voltage, ControlInput, ControlLaw, ControlOutput};
 // The design, re-exported: `controllers::gslqr::design_gslqr` and the rest stay valid.
 pub use crate::gslqr_design::{
-    design_gslqr, design_gslqr_report, parse_q_diag, ComplexPair, DesignError, GslqrDesign,
-    GslqrDesignRequest, ERROR_STATE_NAMES, LENGTH_TOLERANCE_M, SEED_Q_DIAG, SEED_R,
+    design_gslqr, design_gslqr_integral, design_gslqr_report, parse_q_diag, ComplexPair,
+    DesignError, GslqrDesign, GslqrDesignRequest, DOCUMENTED_INTEGRAL_WEIGHT, ERROR_STATE_NAMES,
+    LENGTH_TOLERANCE_M, SEED_Q_DIAG, SEED_R,
 };
 
 /// Runtime options of the GSLQR law that are not part of the design.
@@ -108,12 +109,14 @@ pub(crate) fn feedback(k: &SMatrix<f64, 2, 6>, eps: &[f64; 6]) -> [f64; 2] {
     u
 }
 
-/// The GSLQR law (seed 000, eq. (30)) on drives 0 and 1.
+/// The GSLQR law (seed 000, eq. (30)) on drives 0 and 1, optionally with integral action.
 #[derive(Debug, Clone)]
 pub struct Gslqr {
     k: SMatrix<f64, 2, 6>,
     state: GantryErrorState,
     voltage_limit_v: f64,
+    /// Gain on the integrated position errors (integral option), and their integrals [m s].
+    integral: Option<(SMatrix<f64, 2, 2>, [f64; 2])>,
 }
 
 impl Gslqr {
@@ -123,6 +126,20 @@ impl Gslqr {
             k,
             state: GantryErrorState::new(options.observer_bandwidth_hz),
             voltage_limit_v: options.voltage_limit_v.abs(),
+            integral: None,
+        }
+    }
+
+    /// The law with integral action, `u = -K eps - K_i z`, `z' = (eps1, eps2)`, gains from
+    /// [`design_gslqr_integral`].
+    pub fn with_integral(
+        k: SMatrix<f64, 2, 6>,
+        k_integral: SMatrix<f64, 2, 2>,
+        options: GslqrOptions,
+    ) -> Self {
+        Self {
+            integral: Some((k_integral, [0.0; 2])),
+            ..Self::new(k, options)
         }
     }
 
@@ -142,13 +159,24 @@ impl ControlLaw for Gslqr {
         let Some(eps) = self.state.update(input) else {
             return;
         };
-        let u = feedback(&self.k, &eps);
+        let mut u = feedback(&self.k, &eps);
+        if let Some((k_integral, z)) = &mut self.integral {
+            for (z_i, e) in z.iter_mut().zip(&eps[..2]) {
+                *z_i += e * input.period_s;
+            }
+            for (drive_idx, u_v) in u.iter_mut().enumerate() {
+                *u_v -= k_integral[(drive_idx, 0)] * z[0] + k_integral[(drive_idx, 1)] * z[1];
+            }
+        }
         output.uq_v[0] = clamp_voltage(u[0], self.voltage_limit_v);
         output.uq_v[1] = clamp_voltage(u[1], self.voltage_limit_v);
     }
 
     fn reset(&mut self) {
         self.state.reset();
+        if let Some((_, z)) = &mut self.integral {
+            *z = [0.0; 2];
+        }
     }
 }
 
@@ -181,6 +209,11 @@ pub struct GslqrParams {
     /// Output clamp [V]; none by default (the plant clips to its bus voltage).
     #[serde(default)]
     pub voltage_limit_v: Option<f64>,
+    /// Integral action (not in seed 000): the weight `q_int` on the integrated position
+    /// errors in the augmented LQR ([`design_gslqr_integral`]); off by default.
+    /// [`DOCUMENTED_INTEGRAL_WEIGHT`] (4898) is the documented choice.
+    #[serde(default)]
+    pub integral_weight: Option<f64>,
 }
 
 /// GSLQR parameters checked against the plant, ready for the design; `gslqr-ff` shares it.
@@ -189,8 +222,8 @@ pub(crate) struct LqrSetup {
     pub(crate) design: GantryDesign,
     /// Runtime options of the law.
     pub(crate) options: GslqrOptions,
-    q_diag: [f64; 6],
-    r: f64,
+    pub(crate) q_diag: [f64; 6],
+    pub(crate) r: f64,
 }
 
 impl LqrSetup {
@@ -253,8 +286,22 @@ pub(crate) fn build(
     params: &toml::Table,
     ctx: &LawContext,
 ) -> Result<Box<dyn ControlLaw>, LawConfigError> {
-    let setup = parse::<GslqrParams>(params)?.validate(ctx, "gslqr")?;
-    Ok(Box::new(Gslqr::new(setup.gain()?, setup.options)))
+    let p = parse::<GslqrParams>(params)?;
+    let setup = p.validate(ctx, "gslqr")?;
+    match p.integral_weight {
+        None => Ok(Box::new(Gslqr::new(setup.gain()?, setup.options))),
+        Some(q_int) => {
+            let q_int = check_positive("integral_weight", q_int)?;
+            let (k, k_integral) = design_gslqr_integral(
+                &setup.design.params,
+                setup.design.l1_m,
+                setup.q_diag,
+                setup.r,
+                q_int,
+            )?;
+            Ok(Box::new(Gslqr::with_integral(k, k_integral, setup.options)))
+        }
+    }
 }
 
 #[cfg(test)]

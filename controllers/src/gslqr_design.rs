@@ -246,6 +246,52 @@ pub fn design_gslqr(
     solve(params, l1_m, q_diag, r).map(|(k, _, _)| k)
 }
 
+/// Documented integral weight of the GSLQR integral option (`integral_weight`): the seed's
+/// position weight 500 times the square of the seed design's slowest closed-loop pole,
+/// 3.13 rad/s at `l1 = 0.2 m` (`hil design gslqr`), so that the integral of the error is
+/// weighted like the error itself on the time scale the loop already settles on.
+pub const DOCUMENTED_INTEGRAL_WEIGHT: f64 = 500.0 * 3.13 * 3.13;
+
+/// GSLQR with integral action: the LQR of the augmented system `(eps, z)`, `z' = (eps1,
+/// eps2)`, with `Q = diag(q_diag, q_int, q_int)` and `R = r I2`; returns the gain on `eps`
+/// and the gain on `z` (`u = -K eps - K_i z`). Not in seed 000: an option for plants that
+/// differ from the nominal model (a constant force such as friction leaves the plain GSLQR
+/// with a steady error).
+pub fn design_gslqr_integral(
+    params: &Gantry6Params,
+    l1_m: f64,
+    q_diag: [f64; 6],
+    r: f64,
+    q_int: f64,
+) -> Result<(SMatrix<f64, 2, 6>, SMatrix<f64, 2, 2>), DesignError> {
+    validate(params, l1_m, &q_diag, r)?;
+    if !(q_int.is_finite() && q_int > 0.0) {
+        return Err(DesignError::InvalidStateWeight {
+            index: 6,
+            value: q_int,
+        });
+    }
+    let (a6, b6) = linear_matrices(params, l1_m);
+    let mut a = SMatrix::<f64, 8, 8>::zeros();
+    a.fixed_view_mut::<6, 6>(0, 0).copy_from(&a6);
+    a[(6, 0)] = 1.0;
+    a[(7, 1)] = 1.0;
+    let mut b = SMatrix::<f64, 8, 2>::zeros();
+    b.fixed_view_mut::<6, 2>(0, 0).copy_from(&b6);
+    let mut q = SMatrix::<f64, 8, 8>::zeros();
+    for (idx, weight) in q_diag.iter().enumerate() {
+        q[(idx, idx)] = *weight;
+    }
+    q[(6, 6)] = q_int;
+    q[(7, 7)] = q_int;
+    let r_mat = SMatrix::<f64, 2, 2>::identity() * r;
+    let (_p, k) = crate::care::solve_care_fixed(&a, &b, &q, &r_mat)?;
+    Ok((
+        k.fixed_view::<2, 6>(0, 0).into_owned(),
+        k.fixed_view::<2, 2>(0, 6).into_owned(),
+    ))
+}
+
 /// Full design with diagnostics for `hil design gslqr`; checks `l1 + l2 = L` when `l2` is
 /// given (see [`GslqrDesignRequest::l2_m`]).
 pub fn design_gslqr_report(

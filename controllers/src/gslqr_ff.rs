@@ -15,16 +15,34 @@
 //! coupling forces, scaled by the FF gain (0.13 in the seed, "by experience"), to the GSLQR
 //! output (seed 000, Figure 9): `u = -K eps + u_ff`.
 //!
-//! Force to voltage: the motor model (7)-(8) gives `u = R i + k_e y' + L_a i'` with
-//! `i = f / k_t`. The feed-forward is an *increment* of force on top of the thrust the
-//! GSLQR already commands, so we convert it with the resistive term only,
-//! `u_ff = R f_ff / k_t`. Adding `k_e y'` here would compensate the whole back-EMF a second
-//! time (GSLQR already has `y'` and `i` in its state and accounts for it), and `L_a i'`
-//! is negligible below the coil corner `R / L_a = 1657 rad/s`.
+//! Two laws, one per reading of the force-to-voltage step:
 //!
-//! Accelerations `y''` come from a second pair of [`KinematicObserver`]s with their own
-//! (lower) bandwidth, because the acceleration estimate amplifies encoder quantisation by
-//! the square of the bandwidth. Positions in `f_bc` are the raw encoder positions.
+//! * `gslqr-ff` (the paper's form): Figure 9 adds `FF gain x f_bc` to the voltage command
+//!   as drawn, the gain 0.13 multiplying the coupling force in newtons and the product
+//!   added in volts, `u_ff = 0.13 [V/N] f_bc`. This is what the paper runs.
+//! * `gslqr-ff-physical`: the force increment converted to volts through the motor model
+//!   (7)-(8), `u = R i + k_e y' + L_a i'` with `i = f / k_t`. The feed-forward is an
+//!   increment of force on top of the thrust the GSLQR already commands, so only the
+//!   resistive term applies, `u_ff = gain R f_bc / k_t` (`R/k_t = 0.138 V/N`: about seven
+//!   times weaker than the paper's form with the same gain). Adding `k_e y'` would
+//!   compensate the back-EMF a second time (GSLQR has `y'` and `i` in its state), and
+//!   `L_a i'` is negligible below the coil corner `R / L_a = 1657 rad/s`.
+//!
+//! The accelerations `y''` in `f_bc` (`ff_acceleration`):
+//!
+//! * `"model"` (default): the nominal model's prediction, rows 3-4 of `A x` with the
+//!   estimated state `(y1, y2, v1, v2, i1, i2)` (velocities from the GSLQR observers,
+//!   measured currents). Then `f_bc_i = k_t i_i - (M/2) y_i'' - b_i y_i'` needs no second
+//!   derivative of the encoder, has no estimation lag, and its noise is that of the current
+//!   sensors.
+//! * `"observer"`: a second pair of [`KinematicObserver`]s with their own lower bandwidth
+//!   (`ff_observer_bandwidth_hz`, 100 Hz), because the acceleration estimate amplifies
+//!   encoder quantisation by the square of the bandwidth. Its lag (a 100 Hz observer
+//!   behind a step's acceleration) costs much of the decoupling: on the step (34) near Y1
+//!   the max |y1 - y2| is about twice that of `"model"` (`hil reproduce seed000` measures
+//!   both, with the voltage noise of each).
+//!
+//! Positions in `f_bc` are the raw encoder positions.
 
 use models::gantry6::Gantry6Params;
 use nalgebra::SMatrix;
@@ -35,8 +53,27 @@ use crate::estimator::KinematicObserver;
 use crate::gslqr::{default_q, default_r, feedback, GantryErrorState, GslqrOptions, GslqrParams};
 use crate::law::{clamp_voltage, ControlInput, ControlLaw, ControlOutput};
 
-/// Seed 000's FF gain for the decoupling forces.
+/// Seed 000's FF gain for the decoupling forces (in the paper's form, volts per newton).
 pub const SEED_FF_GAIN: f64 = 0.13;
+
+/// How the coupling force becomes a voltage (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FfConversion {
+    /// `u_ff = gain f_bc`, the gain in V/N: seed 000's Figure 9 as drawn (`gslqr-ff`).
+    Paper,
+    /// `u_ff = gain (R / k_t) f_bc`: through the motor's resistance (`gslqr-ff-physical`).
+    Physical,
+}
+
+/// Where the accelerations in the coupling forces come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FfAcceleration {
+    /// Acceleration observers on the encoders.
+    Observer,
+    /// The nominal model's prediction from the estimated state.
+    Model,
+}
 /// Default bandwidth of the acceleration observers [Hz].
 pub const DEFAULT_FF_OBSERVER_BANDWIDTH_HZ: f64 = 100.0;
 
@@ -51,6 +88,8 @@ pub struct CouplingModel {
     pub offset_mass_kg: f64,
     /// `R_a / k_t` per motor [V/N].
     pub volts_per_newton: [f64; 2],
+    /// Rows 3-4 of the nominal `A(l1)`: the model's accelerations from the state.
+    pub acceleration_rows: SMatrix<f64, 2, 6>,
 }
 
 impl CouplingModel {
@@ -69,7 +108,22 @@ impl CouplingModel {
                 params.resistance1_ohm / params.force_constant1_n_per_a,
                 params.resistance2_ohm / params.force_constant2_n_per_a,
             ],
+            acceleration_rows: models::gantry6::linear_matrices(params, l1_m)
+                .0
+                .fixed_rows::<2>(2)
+                .into_owned(),
         }
+    }
+
+    /// The model's accelerations `(y1'', y2'')` for the state `x` (seed 000, eq. (11)).
+    pub fn model_acceleration_m_s2(&self, x: &[f64; 6]) -> [f64; 2] {
+        let mut acc = [0.0; 2];
+        for (row, a) in acc.iter_mut().enumerate() {
+            *a = (0..6)
+                .map(|col| self.acceleration_rows[(row, col)] * x[col])
+                .sum();
+        }
+        acc
     }
 
     /// `(f_bc1, f_bc2)` [N] (seed 000, Eq_coupled).
@@ -83,6 +137,19 @@ impl CouplingModel {
     }
 }
 
+/// How the feed-forward of [`GslqrFf`] is formed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FfOptions {
+    /// Gain on the decoupling forces (V/N in the paper's form, dimensionless physically).
+    pub gain: f64,
+    /// Force-to-voltage conversion.
+    pub conversion: FfConversion,
+    /// Source of the accelerations.
+    pub acceleration: FfAcceleration,
+    /// Bandwidth of the acceleration observers \[Hz\] (with `FfAcceleration::Observer`).
+    pub observer_bandwidth_hz: f64,
+}
+
 /// GSLQR with virtual-centroid force feed-forward (seed 000, Figure 9).
 #[derive(Debug, Clone)]
 pub struct GslqrFf {
@@ -90,43 +157,56 @@ pub struct GslqrFf {
     state: GantryErrorState,
     acceleration_observers: [KinematicObserver; 2],
     coupling: CouplingModel,
-    ff_gain: f64,
+    ff: FfOptions,
     voltage_limit_v: f64,
+    last_feedforward_v: [f64; 2],
 }
 
 impl GslqrFf {
-    /// A law with GSLQR gain `k`, the coupling model of the design load position, the FF
-    /// gain and the bandwidth of the acceleration observers.
+    /// A law with GSLQR gain `k`, the coupling model of the design load position and the
+    /// feed-forward options.
     pub fn new(
         k: SMatrix<f64, 2, 6>,
         options: GslqrOptions,
         coupling: CouplingModel,
-        ff_gain: f64,
-        ff_observer_bandwidth_hz: f64,
+        ff: FfOptions,
     ) -> Self {
         Self {
             k,
             state: GantryErrorState::new(options.observer_bandwidth_hz),
-            acceleration_observers: [KinematicObserver::new(ff_observer_bandwidth_hz); 2],
+            acceleration_observers: [KinematicObserver::new(ff.observer_bandwidth_hz); 2],
             coupling,
-            ff_gain,
+            ff,
             voltage_limit_v: options.voltage_limit_v.abs(),
+            last_feedforward_v: [0.0; 2],
         }
     }
 
     /// The feed-forward voltages for measured positions and accelerations.
     pub fn feedforward_v(&self, y_m: [f64; 2], acc_m_s2: [f64; 2]) -> [f64; 2] {
         let f_bc = self.coupling.coupling_forces_n(y_m, acc_m_s2);
+        let volts_per_newton = match self.ff.conversion {
+            FfConversion::Paper => [1.0, 1.0],
+            FfConversion::Physical => self.coupling.volts_per_newton,
+        };
         [
-            self.ff_gain * self.coupling.volts_per_newton[0] * f_bc[0],
-            self.ff_gain * self.coupling.volts_per_newton[1] * f_bc[1],
+            self.ff.gain * volts_per_newton[0] * f_bc[0],
+            self.ff.gain * volts_per_newton[1] * f_bc[1],
         ]
+    }
+
+    /// The feed-forward part of the last output \[V\] (for measuring its noise).
+    pub fn last_feedforward_v(&self) -> [f64; 2] {
+        self.last_feedforward_v
     }
 }
 
 impl ControlLaw for GslqrFf {
     fn name(&self) -> &'static str {
-        "gslqr-ff"
+        match self.ff.conversion {
+            FfConversion::Paper => "gslqr-ff",
+            FfConversion::Physical => "gslqr-ff-physical",
+        }
     }
 
     fn step(&mut self, input: &ControlInput<'_>, output: &mut ControlOutput) {
@@ -138,12 +218,19 @@ impl ControlLaw for GslqrFf {
         for (obs, y) in self.acceleration_observers.iter_mut().zip(y_m) {
             obs.update(y, input.period_s);
         }
-        let acc_m_s2 = [
-            self.acceleration_observers[0].acceleration_m_s2(),
-            self.acceleration_observers[1].acceleration_m_s2(),
-        ];
+        let acc_m_s2 = match self.ff.acceleration {
+            FfAcceleration::Observer => [
+                self.acceleration_observers[0].acceleration_m_s2(),
+                self.acceleration_observers[1].acceleration_m_s2(),
+            ],
+            // eps carries the estimated velocities and the measured currents.
+            FfAcceleration::Model => self
+                .coupling
+                .model_acceleration_m_s2(&[y_m[0], y_m[1], eps[2], eps[3], eps[4], eps[5]]),
+        };
         let u_fb = feedback(&self.k, &eps); // seed 000, eq. (30)
         let u_ff = self.feedforward_v(y_m, acc_m_s2);
+        self.last_feedforward_v = u_ff;
         output.uq_v[0] = clamp_voltage(u_fb[0] + u_ff[0], self.voltage_limit_v);
         output.uq_v[1] = clamp_voltage(u_fb[1] + u_ff[1], self.voltage_limit_v);
     }
@@ -153,6 +240,7 @@ impl ControlLaw for GslqrFf {
         for obs in &mut self.acceleration_observers {
             obs.reset();
         }
+        self.last_feedforward_v = [0.0; 2];
     }
 }
 
@@ -189,6 +277,13 @@ pub struct GslqrFfParams {
     /// Bandwidth of the acceleration observers [Hz]; 100 Hz (at most 0.2/T) by default.
     #[serde(default)]
     pub ff_observer_bandwidth_hz: Option<f64>,
+    /// Source of the accelerations in `f_bc`: `"model"` (default) or `"observer"`.
+    #[serde(default = "default_ff_acceleration")]
+    pub ff_acceleration: FfAcceleration,
+}
+
+fn default_ff_acceleration() -> FfAcceleration {
+    FfAcceleration::Model
 }
 
 impl GslqrFfParams {
@@ -200,17 +295,35 @@ impl GslqrFfParams {
             l1_m: self.l1_m,
             observer_bandwidth_hz: self.observer_bandwidth_hz,
             voltage_limit_v: self.voltage_limit_v,
+            integral_weight: None,
         }
     }
 }
 
-/// Builds `gslqr-ff` (an entry of [`crate::factory::build_law`]'s table).
+/// Builds `gslqr-ff`, the paper's form (an entry of [`crate::factory::build_law`]'s table).
 pub(crate) fn build(
     params: &toml::Table,
     ctx: &LawContext,
 ) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    build_with(params, ctx, "gslqr-ff", FfConversion::Paper)
+}
+
+/// Builds `gslqr-ff-physical`, the `R / k_t` conversion.
+pub(crate) fn build_physical(
+    params: &toml::Table,
+    ctx: &LawContext,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
+    build_with(params, ctx, "gslqr-ff-physical", FfConversion::Physical)
+}
+
+fn build_with(
+    params: &toml::Table,
+    ctx: &LawContext,
+    law: &'static str,
+    conversion: FfConversion,
+) -> Result<Box<dyn ControlLaw>, LawConfigError> {
     let p: GslqrFfParams = parse(params)?;
-    let setup = p.lqr().validate(ctx, "gslqr-ff")?;
+    let setup = p.lqr().validate(ctx, law)?;
     if !p.ff_gain.is_finite() {
         return Err(invalid(
             "ff_gain",
@@ -228,8 +341,12 @@ pub(crate) fn build(
         setup.gain()?,
         setup.options,
         coupling,
-        p.ff_gain,
-        ff_observer_bandwidth_hz,
+        FfOptions {
+            gain: p.ff_gain,
+            conversion,
+            acceleration: p.ff_acceleration,
+            observer_bandwidth_hz: ff_observer_bandwidth_hz,
+        },
     )))
 }
 
@@ -270,19 +387,48 @@ mod tests {
     }
 
     #[test]
-    fn feedforward_is_gain_times_resistive_voltage_of_the_coupling_force() {
+    fn feedforward_is_the_gain_times_the_coupling_force_in_volts_or_through_r_over_kt() {
         let params = Gantry6Params::table1();
         let coupling = CouplingModel::new(&params, 0.2);
-        let law = GslqrFf::new(
+        let options = |conversion| FfOptions {
+            gain: 0.5,
+            conversion,
+            acceleration: FfAcceleration::Observer,
+            observer_bandwidth_hz: 100.0,
+        };
+        // Spring term only: K_a / L^2 * 1e-4 m = 8.2 N.
+        let force_n = 52_520.0 / 0.64 * 1e-4;
+        let paper = GslqrFf::new(
             SMatrix::zeros(),
             GslqrOptions::default(),
             coupling,
-            0.5,
-            100.0,
+            options(FfConversion::Paper),
         );
-        let u = law.feedforward_v([1e-4, 0.0], [0.0, 0.0]);
-        // Spring term only: K_a / L^2 * 1e-4 m, times R / k_t, times the gain.
-        let expected = 0.5 * 8.4 / 61.0 * 52_520.0 / 0.64 * 1e-4;
+        let u = paper.feedforward_v([1e-4, 0.0], [0.0, 0.0]);
+        // The paper's form: the gain times newtons, added in volts.
+        assert!((u[0] - 0.5 * force_n).abs() < 1e-12 && (u[1] + 0.5 * force_n).abs() < 1e-12);
+        assert_eq!(paper.name(), "gslqr-ff");
+        let physical = GslqrFf::new(
+            SMatrix::zeros(),
+            GslqrOptions::default(),
+            coupling,
+            options(FfConversion::Physical),
+        );
+        let u = physical.feedforward_v([1e-4, 0.0], [0.0, 0.0]);
+        let expected = 0.5 * 8.4 / 61.0 * force_n;
         assert!((u[0] - expected).abs() < 1e-12 && (u[1] + expected).abs() < 1e-12);
+        assert_eq!(physical.name(), "gslqr-ff-physical");
+    }
+
+    #[test]
+    fn model_acceleration_gives_the_coupling_force_of_the_linear_model() {
+        // With the model's accelerations, f_bc = k_t i - (M/2) y'' - b y' exactly.
+        let params = Gantry6Params::table1();
+        let coupling = CouplingModel::new(&params, 0.2);
+        let x = [1e-3, -2e-3, 0.3, -0.1, 1.5, -0.7];
+        let acc = coupling.model_acceleration_m_s2(&x);
+        let (a, _b) = linear_matrices(&params, 0.2);
+        let dx = a * SVector::<f64, 6>::from_column_slice(&x);
+        assert!((acc[0] - dx[2]).abs() < 1e-9 && (acc[1] - dx[3]).abs() < 1e-9);
     }
 }

@@ -11,7 +11,7 @@
 //! pid                   -  config, estimator, law
 //! gslqr                 -  config, estimator, gslqr_design, law
 //! gslqr_ff              -  config, estimator, gslqr, law
-//! thrust_allocation     -  config, estimator, law, pid
+//! thrust_allocation     -  config, estimator, gslqr, law, pid
 //! decoupling            -  config, law (decoupling::estimate: decoupling, law)
 //! flatness              -  config, estimator, law
 //! factory               -  config, law and the law modules above

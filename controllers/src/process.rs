@@ -74,12 +74,18 @@ pub fn build_for_scenario(
             index,
             n: scenario.controllers.len(),
         })?;
+    // The nominal model: `[nominal]` when the scenario has one, else the plant's own file.
+    let (params_file, param_scale) = match &scenario.nominal {
+        Some(nominal) => (nominal.params_file.clone(), nominal.scale.clone()),
+        None => (scenario.plant.params_file.clone(), toml::Table::new()),
+    };
     let context = crate::LawContext {
         period_s: period_ns(scenario.run.rate_hz) as f64 * 1e-9,
         encoder_resolution_m: scenario.plant.encoder_resolution_m,
         model: scenario.plant.model.clone(),
         load_position_m: scenario.plant.load_position_m,
-        params_file: scenario.plant.params_file.clone(),
+        params_file,
+        param_scale,
         drives: config.drives.clone(),
     };
     let law = crate::build_law(&config.law, &config.params, &context).map_err(|source| {

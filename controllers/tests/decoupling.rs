@@ -169,6 +169,7 @@ fn decoupled_laws_run_only_on_stage3_with_all_three_drives_and_k2_needs_its_esti
         model: "stage3".to_string(),
         load_position_m: None,
         params_file: None,
+        param_scale: toml::Table::new(),
         drives: vec![0, 1, 2],
     };
     assert!(build_law("decoupled-k0", &toml::Table::new(), &ctx).is_ok());

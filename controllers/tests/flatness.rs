@@ -26,6 +26,7 @@ fn run(reference_toml: &str, duration_s: f64) -> Outcome {
         model: "hgantry12".to_string(),
         load_position_m: None,
         params_file: None,
+        param_scale: toml::Table::new(),
         drives: vec![0, 1, 2],
     };
     let mut law = build_law("flatness", &toml::Table::new(), &ctx).unwrap();

@@ -129,14 +129,14 @@ fn every_law_converges_on_step34_for_both_seed_load_positions() {
             );
             sync_by_law.push((name, r.max_sync_error_m));
         }
-        // Seed 000's ranking (Tables 2-3): proposed < GSLQR < thrust allocation.
+        // Seed 000's ranking (Tables 2-3): proposed < thrust allocation < GSLQR.
         let sync = |law: &str| sync_by_law.iter().find(|(n, _)| *n == law).unwrap().1;
         assert!(
-            sync("gslqr-ff") < sync("gslqr"),
+            sync("gslqr-ff") < sync("thrust-allocation"),
             "l1={l1_m}: {sync_by_law:?}"
         );
         assert!(
-            sync("gslqr") < sync("thrust-allocation"),
+            sync("thrust-allocation") < sync("gslqr"),
             "l1={l1_m}: {sync_by_law:?}"
         );
     }

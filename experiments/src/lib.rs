@@ -3,6 +3,8 @@
 //! the paper reports, computed from our runs, never typed in.
 #![deny(missing_docs)]
 
+pub mod in_process;
+pub mod perturb;
 pub mod seed000;
 pub mod seed002;
 pub mod seed003;

@@ -5,6 +5,8 @@ use launch::{run_scenario, RunOptions};
 use runtime::scenario::Scenario;
 use serde::Serialize;
 
+use crate::perturb::{scratch_dir, Perturbation};
+
 /// One seed 002 setpoint: a jerk-limited move of the beam (`x1 = x2`) and of the head.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Seed002Setpoint {
@@ -57,6 +59,21 @@ pub struct Seed002Row {
     pub in_process_peak_voltage_v: [[f64; 2]; 3],
 }
 
+/// A process run of the robustness table: a law option on the nominal or mismatched plant.
+#[derive(Debug, Clone, Serialize)]
+pub struct Seed002Robustness {
+    /// Setpoint name.
+    pub setpoint: &'static str,
+    /// `nominal` or `mismatch`.
+    pub plant: &'static str,
+    /// `flatness` or `flatness + integral`.
+    pub law: &'static str,
+    /// Max tracking error of `x1`, `x2`, `y` [mm].
+    pub max_tracking_error_mm: [f64; 3],
+    /// Max |x1 - x2| [mm].
+    pub max_sync_error_mm: f64,
+}
+
 /// The seed 002 table.
 #[derive(Debug, Clone, Serialize)]
 pub struct Seed002Table {
@@ -66,6 +83,27 @@ pub struct Seed002Table {
     pub state_names: Vec<&'static str>,
     /// Per setpoint.
     pub rows: Vec<Seed002Row>,
+    /// The plant that is not the law's model, with and without integral action.
+    pub robustness: Vec<Seed002Robustness>,
+    /// What the mismatch is.
+    pub mismatch: String,
+}
+
+fn seed002_scenario(
+    rate_hz: f64,
+    duration_s: f64,
+    reference: &str,
+    law_params: &str,
+) -> anyhow::Result<Scenario> {
+    let text = format!(
+        "[run]\nmode = \"lockstep\"\nrate_hz = {rate_hz:?}\nduration_s = {duration_s:?}\n\
+         seed = 1\nvirtual_latency_us = 20.0\n\n\
+         [plant]\nmodel = \"hgantry12\"\nsubsteps = 4\nencoder_resolution_m = 1e-7\n\
+         current_noise_a = 0.002\n\n[reference]\n{reference}\n\
+         [[controller]]\nid = 1\nlaw = \"flatness\"\ndrives = [0, 1, 2]\n{law_params}\n"
+    );
+    let scenario = Scenario::parse(&text, "seed002 experiment")?;
+    Ok(scenario)
 }
 
 fn seed002_reference(setpoint: &Seed002Setpoint) -> String {
@@ -164,14 +202,7 @@ pub fn seed002(rate_hz: f64) -> anyhow::Result<Seed002Table> {
     let mut rows = Vec::new();
     for setpoint in SEED002_SETPOINTS {
         let reference = seed002_reference(&setpoint);
-        let text = format!(
-            "[run]\nmode = \"lockstep\"\nrate_hz = {rate_hz:?}\nduration_s = {duration_s:?}\n\
-             seed = 1\nvirtual_latency_us = 20.0\n\n\
-             [plant]\nmodel = \"hgantry12\"\nsubsteps = 4\nencoder_resolution_m = 1e-7\n\
-             current_noise_a = 0.002\n\n[reference]\n{reference}\n\
-             [[controller]]\nid = 1\nlaw = \"flatness\"\ndrives = [0, 1, 2]\n"
-        );
-        let scenario = Scenario::parse(&text, "seed002 experiment")?;
+        let scenario = seed002_scenario(rate_hz, duration_s, &reference, "")?;
         scenario
             .validate("seed002 experiment")
             .context("seed002 experiment scenario")?;
@@ -190,8 +221,39 @@ pub fn seed002(rate_hz: f64) -> anyhow::Result<Seed002Table> {
             in_process_peak_voltage_v: peak_voltage,
         });
     }
+    let dir = scratch_dir("seed002");
+    let mut robustness = Vec::new();
+    for setpoint in SEED002_SETPOINTS {
+        let reference = seed002_reference(&setpoint);
+        for (plant_name, perturbation) in [
+            ("nominal", Perturbation::NONE),
+            ("mismatch", Perturbation::MISMATCH),
+        ] {
+            for (law, law_params) in [("flatness", ""), ("flatness + integral", "integral = true")]
+            {
+                let mut scenario = seed002_scenario(rate_hz, duration_s, &reference, law_params)?;
+                perturbation.apply(&mut scenario, &dir, "seed002")?;
+                let r = run_scenario(&scenario, &RunOptions::default())
+                    .with_context(|| {
+                        format!("seed002 run: {}, {plant_name}, {law}", setpoint.name)
+                    })?
+                    .report;
+                robustness.push(Seed002Robustness {
+                    setpoint: setpoint.name,
+                    plant: plant_name,
+                    law,
+                    max_tracking_error_mm: [0, 1, 2]
+                        .map(|axis| r.max_tracking_error_m[axis].unwrap_or(f64::NAN) * 1e3),
+                    max_sync_error_mm: r.max_sync_error_mm.unwrap_or(f64::NAN),
+                });
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
     let plant = models::build("hgantry12", &models::BuildOptions::default())?;
     Ok(Seed002Table {
+        robustness,
+        mismatch: Perturbation::MISMATCH.describe(),
         experiment: "seed 002: flatness-based control in successive loops on hgantry12, \
                      jerk-limited moves (0.5 m/s, 5 m/s^2, 100 m/s^3), 10 kHz lockstep",
         state_names: plant.info().state_names.to_vec(),
@@ -203,6 +265,11 @@ impl Seed002Table {
     /// Markdown tables.
     pub fn render_markdown(&self) -> String {
         let mut out = format!("{}\n\n", self.experiment);
+        out.push_str(
+            "Seed 002 prints no numbers for its simulations (Figures 3-18 are plots, with the \
+             states estimated by an H-infinity Kalman filter we do not implement), so these \
+             tables have no paper column; the setpoints are ours.\n\n",
+        );
         out.push_str("Process runs (plant-server report, encoder axes)\n\n");
         out.push_str(
             "| setpoint | max error x1 [mm] | x2 [mm] | y [mm] | max \\|x1 - x2\\| [mm] |\n",
@@ -236,6 +303,22 @@ impl Seed002Table {
                 ));
             }
             out.push('\n');
+        }
+        out.push_str(&format!(
+            "\nRobustness, process runs: the plant `nominal` (the law's model) or `mismatch` \
+             ({} on every mover), the law on the defaults of Table 1\n\n",
+            self.mismatch
+        ));
+        out.push_str(
+            "| setpoint | plant | law | max error x1 [mm] | x2 [mm] | y [mm] | max \\|x1 - x2\\| [mm] |\n",
+        );
+        out.push_str("| --- | --- | --- | --- | --- | --- | --- |\n");
+        for r in &self.robustness {
+            let e = r.max_tracking_error_mm;
+            out.push_str(&format!(
+                "| {} | {} | {} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
+                r.setpoint, r.plant, r.law, e[0], e[1], e[2], r.max_sync_error_mm
+            ));
         }
         out.push_str("\nPeak voltages, in-process [V] (u_d / u_q per drive X1, X2, head)\n\n");
         out.push_str("| setpoint | X1 | X2 | head |\n| --- | --- | --- | --- |\n");

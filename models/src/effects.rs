@@ -115,7 +115,10 @@ impl PlantEffects {
             self.coulomb_smoothing_m_per_s,
         )?;
         check.positive("effects.cogging_period_m", self.cogging_period_m)?;
-        check.positive("effects.thrust_ripple_period_m", self.thrust_ripple_period_m)
+        check.positive(
+            "effects.thrust_ripple_period_m",
+            self.thrust_ripple_period_m,
+        )
     }
 
     /// Coulomb friction force on drive `drive_idx`'s mover at speed `speed_m_per_s` \[N\].
@@ -210,9 +213,9 @@ mod tests {
         };
         for x in [0.001, 0.007, 0.019, -0.3] {
             let step = 1e-7;
-            let gradient =
-                (effects.cogging_energy_j(1, x + step) - effects.cogging_energy_j(1, x - step))
-                    / (2.0 * step);
+            let gradient = (effects.cogging_energy_j(1, x + step)
+                - effects.cogging_energy_j(1, x - step))
+                / (2.0 * step);
             assert!((effects.cogging_n(1, x) + gradient).abs() < 1e-6, "x = {x}");
         }
         assert_eq!(effects.cogging_n(0, 0.01), 0.0);

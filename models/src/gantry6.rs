@@ -342,12 +342,7 @@ impl LoadTrajectory {
                 load_from_m,
                 load_to_m,
                 period_s,
-            } => (
-                load_from_m,
-                load_to_m,
-                period_s,
-                "load_trajectory.period_s",
-            ),
+            } => (load_from_m, load_to_m, period_s, "load_trajectory.period_s"),
         };
         check_load_position("load_trajectory.load_from_m", from_m, beam_length_m)?;
         check_load_position("load_trajectory.load_to_m", to_m, beam_length_m)?;
@@ -671,9 +666,10 @@ impl ContinuousModel<N_STATES> for Gantry6Physics {
             let current_a = state[4 + drive_idx];
             let speed_m_per_s = state[2 + drive_idx];
             flow.input_w += factors[drive_idx] * voltages.uq_v[drive_idx] * current_a;
-            flow.dissipated_w += factors[drive_idx] * resistances[drive_idx] * current_a * current_a
-                + dampings[drive_idx] * speed_m_per_s * speed_m_per_s
-                - p.effects.friction_n(drive_idx, speed_m_per_s) * speed_m_per_s;
+            flow.dissipated_w +=
+                factors[drive_idx] * resistances[drive_idx] * current_a * current_a
+                    + dampings[drive_idx] * speed_m_per_s * speed_m_per_s
+                    - p.effects.friction_n(drive_idx, speed_m_per_s) * speed_m_per_s;
         }
         flow
     }
@@ -833,7 +829,10 @@ mod tests {
             ..Gantry6Options::default()
         };
         let err = Gantry6::new(Gantry6Params::table1(), options).unwrap_err();
-        assert!(err.to_string().contains("load_trajectory.load_to_m"), "{err}");
+        assert!(
+            err.to_string().contains("load_trajectory.load_to_m"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -1024,17 +1023,16 @@ mod tests {
             let state = SVector::<f64, 6>::from_column_slice(&[0.0, y2_m, v1, v2, 0.0, 0.0]);
             let x_dot = plant.derivative(t_s, &state, &DriveVoltages::default());
             let (s_m, s_rate, s_accel) = trajectory.kinematics(t_s);
-            let (l1, l1_rate, l1_accel) = (
-                params.centroid_m(s_m),
-                share * s_rate,
-                share * s_accel,
-            );
+            let (l1, l1_rate, l1_accel) = (params.centroid_m(s_m), share * s_rate, share * s_accel);
             let alpha = y2_m / length_m;
             let alpha_rate = (v2 - v1) / length_m;
             let alpha_accel = (x_dot[3] - x_dot[2]) / length_m;
             let centroid_accel =
                 x_dot[2] + l1 * alpha_accel + 2.0 * l1_rate * alpha_rate + l1_accel * alpha;
-            assert!(centroid_accel.abs() < 1e-9, "t = {t_s}: y_C'' = {centroid_accel}");
+            assert!(
+                centroid_accel.abs() < 1e-9,
+                "t = {t_s}: y_C'' = {centroid_accel}"
+            );
             let inertia = params.inertia_kg_m2(l1);
             let inertia_rate = params.mass_crossbeam_kg * (2.0 * l1 - length_m) * l1_rate;
             let torque = inertia * alpha_accel + inertia_rate * alpha_rate;
@@ -1081,4 +1079,3 @@ mod tests {
         );
     }
 }
-

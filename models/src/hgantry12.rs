@@ -563,7 +563,10 @@ impl ContinuousModel<N_STATES> for Hgantry12Physics {
         }
         let positions_m = self.mover_positions_m(state);
         let cogging_j: f64 = (0..N_DRIVES)
-            .map(|drive_idx| p.effects.cogging_energy_j(drive_idx, positions_m[drive_idx]))
+            .map(|drive_idx| {
+                p.effects
+                    .cogging_energy_j(drive_idx, positions_m[drive_idx])
+            })
             .sum();
         kinetic_j + spring_j + magnetic_j + cogging_j
     }
@@ -580,7 +583,11 @@ impl ContinuousModel<N_STATES> for Hgantry12Physics {
         let q = Vector3::new(state[0], state[1], state[2]);
         let qdot = Vector3::new(state[3], state[4], state[5]);
         let lever_m = 0.5 * p.beam_length_m * state[1].cos();
-        let speeds_m_per_s = [qdot[0] + lever_m * qdot[1], qdot[0] - lever_m * qdot[1], qdot[2]];
+        let speeds_m_per_s = [
+            qdot[0] + lever_m * qdot[1],
+            qdot[0] - lever_m * qdot[1],
+            qdot[2],
+        ];
         let mut flow = PowerFlow {
             input_w: 0.0,
             dissipated_w: qdot.dot(&(damping_matrix(p, &q) * qdot)),

@@ -109,8 +109,7 @@ pub trait ContinuousModel<const N: usize> {
     /// `voltages` applied now \[W\]. Along any trajectory of a model whose parameters do not
     /// change with time, `d/dt stored_energy_j = input_w - dissipated_w` (the power-balance
     /// check of the conformance suite).
-    fn power_flow(&self, t_s: f64, state: &SVector<f64, N>, voltages: &DriveVoltages)
-        -> PowerFlow;
+    fn power_flow(&self, t_s: f64, state: &SVector<f64, N>, voltages: &DriveVoltages) -> PowerFlow;
 }
 
 /// The two sides of a model's power balance at one instant (see

@@ -12,6 +12,7 @@
 use std::path::Path;
 
 use serde::de::DeserializeOwned;
+use serde::Serialize;
 
 /// Why a parameter file could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -116,6 +117,66 @@ fn describe_toml_error(text: &str, err: &toml::de::Error) -> String {
         }
         None => message,
     }
+}
+
+/// `params` with each field named in `factors` multiplied by its factor (every element of
+/// an array field), validated again; `origin` names the factors' source in errors (e.g.
+/// `nominal.scale`). Used for a controller's nominal model (`[nominal]` of a scenario) and
+/// for perturbed plants (`hil sweep`).
+///
+/// ```
+/// use models::gantry6::Gantry6Params;
+/// let factors: toml::Table = toml::from_str("mass_crossbeam_kg = 1.2").unwrap();
+/// let heavier = models::params::scaled(&Gantry6Params::table1(), &factors, "scale").unwrap();
+/// assert!((heavier.mass_crossbeam_kg - 30.0).abs() < 1e-12);
+/// ```
+pub fn scaled<P: ParamSet + Serialize>(
+    params: &P,
+    factors: &toml::Table,
+    origin: &str,
+) -> Result<P, ParamsError> {
+    let parse_error = |message: String| ParamsError::Parse {
+        file: origin.to_string(),
+        message,
+    };
+    let mut table = toml::Table::try_from(params)
+        .map_err(|e| parse_error(format!("cannot represent the parameters: {e}")))?;
+    for (field, factor) in factors {
+        let factor = factor
+            .as_float()
+            .or(factor.as_integer().map(|i| i as f64))
+            .ok_or_else(|| parse_error(format!("factor of {field} must be a number")))?;
+        if !table.contains_key(field) {
+            let known: Vec<&str> = table.keys().map(String::as_str).collect();
+            return Err(parse_error(format!(
+                "unknown field `{field}`; fields: {}",
+                known.join(", ")
+            )));
+        }
+        let value = table.get_mut(field).expect("checked above");
+        scale_value(value, factor).map_err(|()| {
+            parse_error(format!("field {field} is not a number or array of numbers"))
+        })?;
+    }
+    let scaled: P = toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| parse_error(e.message().to_string()))?;
+    scaled.validate(origin)?;
+    Ok(scaled)
+}
+
+fn scale_value(value: &mut toml::Value, factor: f64) -> Result<(), ()> {
+    match value {
+        toml::Value::Float(v) => *v *= factor,
+        toml::Value::Integer(v) => *value = toml::Value::Float(*v as f64 * factor),
+        toml::Value::Array(items) => {
+            for item in items {
+                scale_value(item, factor)?;
+            }
+        }
+        _ => return Err(()),
+    }
+    Ok(())
 }
 
 /// Field checks that produce [`ParamsError`]s naming the file; used by `validate` impls.

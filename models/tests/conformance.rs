@@ -161,10 +161,7 @@ fn check_jacobian_against_finite_differences<P: Plant + ContinuousModel<N>, cons
     check_jacobian_of(&case.with_effects, case);
 }
 
-fn check_jacobian_of<P: Plant + ContinuousModel<N>, const N: usize>(
-    model: &P,
-    case: &Case<P, N>,
-) {
+fn check_jacobian_of<P: Plant + ContinuousModel<N>, const N: usize>(model: &P, case: &Case<P, N>) {
     let mut n_checked = 0;
     for (state, voltages) in &case.jacobian_points {
         let Some(analytic) = model.jacobian(0.0, state, voltages) else {

@@ -438,7 +438,9 @@ mod tests {
         assert!(done.clipped);
         // V_dc = 300 V allows |u_dq| <= 300 / sqrt(3) = 173.2 V.
         let limit_v = 300.0 / 3.0_f64.sqrt();
-        assert!(done.voltages.uq_v[..2].iter().all(|u| (u - limit_v).abs() < 1e-9));
+        assert!(done.voltages.uq_v[..2]
+            .iter()
+            .all(|u| (u - limit_v).abs() < 1e-9));
         // What is applied stays the command; only the plant sees the clipped value.
         assert_eq!(applied.uq_v[0], 450.0);
     }

@@ -30,6 +30,34 @@ pub struct Scenario {
     /// Controller processes, at least one.
     #[serde(rename = "controller", default)]
     pub controllers: Vec<ControllerConfig>,
+    /// The controllers' nominal model, when it is not the plant's own parameter file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nominal: Option<NominalConfig>,
+}
+
+/// `[nominal]`: the model the control laws design from, separate from the simulated plant.
+///
+/// Without this section every law designs from the plant's own parameter file
+/// (`plant.params_file`): a perfect model. With it, the laws design from `params_file` (the
+/// seed's parameters when absent) with each field named in `scale` multiplied by its
+/// factor, while the plant keeps `plant.params_file` (whose `[effects]` table the laws do
+/// not model). Field names and their validation belong to the model (`models`), checked
+/// when the laws are built.
+///
+/// ```toml
+/// [nominal]
+/// scale = { mass_crossbeam_kg = 0.8 }   # the controller believes the beam 20 % lighter
+/// ```
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NominalConfig {
+    /// Parameter file of the nominal model; the seed's parameters if absent.
+    #[serde(default)]
+    pub params_file: Option<PathBuf>,
+    /// Factors on fields of the nominal parameters, `field = factor` (arrays are scaled
+    /// element by element).
+    #[serde(default)]
+    pub scale: toml::Table,
 }
 
 /// Run mode.
@@ -460,6 +488,18 @@ impl Scenario {
                 "is missing: a scenario needs at least one [[controller]]".to_string(),
             ));
         }
+        if let Some(nominal) = &self.nominal {
+            for (field, factor) in &nominal.scale {
+                let value = factor.as_float().or(factor.as_integer().map(|i| i as f64));
+                if !value.is_some_and(|v| v.is_finite() && v > 0.0) {
+                    return Err(invalid(
+                        &format!("nominal.scale.{field}"),
+                        format!("must be a finite factor > 0 (got {factor})"),
+                    ));
+                }
+            }
+        }
+
         let mut owned = 0u32;
         let mut ids = Vec::new();
         for (idx, c) in self.controllers.iter().enumerate() {
@@ -563,6 +603,22 @@ mod tests {
             assert!(err.starts_with("my.toml"), "{err}");
             assert!(err.contains(field), "{field} not in: {err}");
         }
+    }
+
+    #[test]
+    fn a_nominal_section_round_trips_and_its_factors_must_be_positive() {
+        let text =
+            format!("{DEFAULT_SCENARIO_TOML}\n[nominal]\nscale = {{ mass_crossbeam_kg = 1.2 }}\n");
+        let s = Scenario::parse(&text, "n.toml").unwrap();
+        let nominal = s.nominal.as_ref().unwrap();
+        assert_eq!(nominal.params_file, None);
+        assert_eq!(nominal.scale["mass_crossbeam_kg"].as_float(), Some(1.2));
+        assert_eq!(Scenario::parse(&s.to_toml(), "again").unwrap(), s);
+        assert_eq!(Scenario::default_scenario().nominal, None);
+        let bad =
+            format!("{DEFAULT_SCENARIO_TOML}\n[nominal]\nscale = {{ mass_crossbeam_kg = -1.0 }}\n");
+        let err = Scenario::parse(&bad, "n.toml").unwrap_err().to_string();
+        assert!(err.contains("nominal.scale.mass_crossbeam_kg"), "{err}");
     }
 
     #[test]

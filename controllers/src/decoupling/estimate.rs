@@ -31,11 +31,9 @@
 //!   describes the continuous motor (the zero-order hold's half-sample delay is the same for
 //!   every motor and does not couple the DoFs).
 //!
-//! What it estimates on the simulated stage: `stage3` applies each delay rounded up to its
-//! RK4 substep grid, so `tau1 ~ alpha + beta_eff` and `tau2 ~ alpha beta_eff` with the
-//! effective delay (at 5 kHz, 4 substeps and 20 us latency: +0, +35, +35 us for motors 1-3;
-//! `hil reproduce seed003` shows `tau1` within 2 % and `tau2` within 40 % of Table 2's
-//! `alpha + beta`, `alpha beta`, and `theta0` within 0.1 % of `K_1 / g_i(0)`).
+//! What it estimates on the simulated stage: `stage3` applies each delay exactly, so
+//! `tau1 ~ alpha + beta` and `tau2 ~ alpha beta` of Table 2; `hil reproduce seed003` prints
+//! the estimates next to Table 4 and the true values.
 
 use models::stage3::{motor_displacements_m, Stage3, Stage3Options, Stage3Params};
 use models::Plant;
@@ -453,6 +451,18 @@ pub fn run_excitation_experiment(
     nominal_force_constant: f64,
     config: &ExcitationConfig,
 ) -> Result<ExperimentData, models::ModelError> {
+    run_excitation_experiment_with(plant_params, plant_params, nominal_force_constant, config)
+}
+
+/// [`run_excitation_experiment`] with a controller whose nominal model (`law_params`: the
+/// loop design's desired plant and `K_0`'s lengths) differs from the simulated plant
+/// (`plant_params`).
+pub fn run_excitation_experiment_with(
+    plant_params: &Stage3Params,
+    law_params: &Stage3Params,
+    nominal_force_constant: f64,
+    config: &ExcitationConfig,
+) -> Result<ExperimentData, models::ModelError> {
     let period_s = 1.0 / config.rate_hz;
     let mut plant = Stage3::new(
         plant_params.clone(),
@@ -463,8 +473,8 @@ pub fn run_excitation_experiment(
     let mut law = DecoupledLaw::new_static(
         "decoupled-k0",
         &LoopDesign::default(),
-        plant_params,
-        plant_params.nominal_decoupling(),
+        law_params,
+        law_params.nominal_decoupling(),
         nominal_force_constant,
         period_s,
     );
