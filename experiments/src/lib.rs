@@ -8,6 +8,7 @@ pub mod perturb;
 pub mod seed000;
 pub mod seed002;
 pub mod seed003;
+pub mod sweep;
 
 pub use seed000::{seed000, Seed000Table};
 pub use seed002::{seed002, Seed002Table};

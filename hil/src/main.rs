@@ -27,6 +27,10 @@ enum Commands {
         #[command(subcommand)]
         seed: ReproduceCommand,
     },
+    /// Many lockstep runs of the seed laws on plants perturbed away from their nominal
+    /// model (grid or seeded random), one process pair per CPU; prints the worst and
+    /// percentile errors per law and the runs per second.
+    Sweep(SweepArgs),
     /// Benchmarks that print tables.
     Bench {
         #[command(subcommand)]
@@ -87,6 +91,49 @@ enum ReproduceCommand {
     },
 }
 
+#[derive(Debug, clap::Args)]
+struct SweepArgs {
+    /// Plant: gantry6 (seed 000's step (34), l1 = 0.2 m) or hgantry12 (seed 002's x move).
+    #[arg(long, default_value = "gantry6")]
+    plant: String,
+    /// Laws, comma-separated, each NAME or NAME+integral; default: the plant's seed laws.
+    #[arg(long, value_delimiter = ',')]
+    laws: Vec<String>,
+    /// Seeded random perturbations instead of the grid: this many draws.
+    #[arg(long)]
+    random: Option<usize>,
+    /// Seed of the random draws.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Grid values per range (ends included).
+    #[arg(long, default_value_t = 3)]
+    levels: usize,
+    /// Factor on the masses, LOW:HIGH or one value.
+    #[arg(long, default_value = "0.8:1.2")]
+    mass: String,
+    /// Factor on the force (and back-EMF) constants.
+    #[arg(long, default_value = "0.95:1.05")]
+    force_constant: String,
+    /// Factor on the coil resistances.
+    #[arg(long, default_value = "0.8:1.2")]
+    resistance: String,
+    /// Coulomb friction per mover [N].
+    #[arg(long, default_value = "0:5")]
+    friction_n: String,
+    /// Simulated length of each run [s].
+    #[arg(long, default_value_t = 3.0)]
+    duration_s: f64,
+    /// Cycle rate [Hz].
+    #[arg(long, default_value_t = 10_000.0)]
+    rate_hz: f64,
+    /// Concurrent process pairs; 0: one per CPU.
+    #[arg(long, default_value_t = 0)]
+    workers: usize,
+    /// Print JSON (`laws`: per-law summary; `runs`: every run; `runs_per_s`).
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
     /// ns per RK4 step of each plant model.
@@ -144,6 +191,7 @@ fn main() {
         Commands::Run(args) => run(args),
         Commands::Design { law } => exit_code("hil design", design(law)),
         Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
+        Commands::Sweep(args) => exit_code("hil sweep", sweep(args)),
         Commands::Bench { what } => exit_code("hil bench", bench(what)),
         Commands::PlantServer(args) => {
             exit_code("plant-server", plant_server::cli::main_with(args))
@@ -241,6 +289,31 @@ fn reproduce(seed: ReproduceCommand) -> anyhow::Result<i32> {
             })?;
         }
     }
+    Ok(EXIT_OK)
+}
+
+fn sweep(args: SweepArgs) -> anyhow::Result<i32> {
+    use experiments::sweep::{run_sweep, Range, Sampling, SweepConfig};
+    let config = SweepConfig {
+        model: args.plant,
+        laws: args.laws,
+        sampling: match args.random {
+            Some(n) => Sampling::Random { n, seed: args.seed },
+            None => Sampling::Grid {
+                levels: args.levels,
+            },
+        },
+        mass: Range::parse(&args.mass)?,
+        force_constant: Range::parse(&args.force_constant)?,
+        resistance: Range::parse(&args.resistance)?,
+        friction_n: Range::parse(&args.friction_n)?,
+        duration_s: args.duration_s,
+        rate_hz: args.rate_hz,
+        workers: args.workers,
+        progress: !args.json,
+    };
+    let summary = run_sweep(&config)?;
+    runtime::report::print_table(&summary, args.json, |s| s.render_markdown())?;
     Ok(EXIT_OK)
 }
 
