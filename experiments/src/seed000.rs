@@ -81,6 +81,46 @@ pub struct Seed000Table {
     pub reductions: Vec<Seed000Reduction>,
     /// The feed-forward's noise, near Y1.
     pub feedforward: Vec<Seed000FeedForward>,
+    /// Diagnostic: max |y1 - y2| [mm] of GSLQR + 0.13 f_bc on the linear model fed the true
+    /// state and the true accelerations, sampled at 100 kHz, per load (`near_y1`,
+    /// `near_y2`): what the law as printed gives without any estimator or sensor.
+    pub ideal_feedforward_sync_mm: Vec<(&'static str, f64)>,
+}
+
+/// GSLQR + `0.13 f_bc` (paper form) on seed 000's linear model with the true state and the
+/// true accelerations `y'' = rows 3-4 of (A x)`, at 100 kHz with 4 RK4 substeps, for the
+/// step (34); returns max |y1 - y2| \[m\]. Not a law a controller could run (it reads the
+/// plant): a diagnostic of how far the law as printed can go.
+fn ideal_feedforward_sync_m(l1_m: f64) -> anyhow::Result<f64> {
+    use controllers::reference::{ReferenceConfig, ReferencePoint};
+    use nalgebra::{SVector, Vector2};
+    let params = Gantry6Params::table1();
+    let (a, b) = models::gantry6::linear_matrices(&params, l1_m);
+    let k = design_gslqr(&params, l1_m, SEED_Q_DIAG, SEED_R)?;
+    let coupling = CouplingModel::new(&params, l1_m);
+    let table: toml::Table = toml::from_str("kind = \"step34\"")?;
+    let reference = ReferenceConfig::from_table(&table)?.build()?;
+    let period_s: f64 = 1e-5;
+    let mut x = SVector::<f64, 6>::zeros();
+    let mut point = ReferencePoint::default();
+    let mut max_sync_m = 0.0f64;
+    for step_idx in 0..(3.0 / period_s).round() as usize {
+        reference.evaluate(step_idx as f64 * period_s, &mut point);
+        let yd_m = point.position_m[0];
+        let eps = [x[0] - yd_m, x[1] - yd_m, x[2], x[3], x[4], x[5]];
+        let mut u = Vector2::<f64>::zeros();
+        for drive_idx in 0..2 {
+            u[drive_idx] = -(0..6).map(|j| k[(drive_idx, j)] * eps[j]).sum::<f64>();
+        }
+        // The inputs do not enter y'' (B acts on the currents only).
+        let x_dot = a * x;
+        let f_bc = coupling.coupling_forces_n([x[0], x[1]], [x_dot[2], x_dot[3]]);
+        u[0] += SEED_FF_GAIN * f_bc[0];
+        u[1] += SEED_FF_GAIN * f_bc[1];
+        x = models::rk4::rk4_substeps(&x, 0.0, period_s, 4, |_t, x| a * x + b * u);
+        max_sync_m = max_sync_m.max((x[0] - x[1]).abs());
+    }
+    Ok(max_sync_m)
 }
 
 /// Laws compared in seed 000, Tables 2 and 3 (Algo (1), (2), (3)), then our variants:
@@ -115,8 +155,9 @@ fn reason(law: &str) -> &'static str {
              voltage leaves no differential feedback, only K_alpha holds the beam"
         }
         "gslqr-ff" => {
-            "y'' in f_bc is the nominal model's prediction from estimated velocities and \
-             measured currents; the paper does not say how it obtains y''"
+            "not our estimate of y'': fed the true state and accelerations at 100 kHz the law \
+             gives the same (diagnostic below); the paper's setup is not published in more \
+             detail"
         }
         _ => "not in the paper",
     }
@@ -257,7 +298,12 @@ pub fn seed000(rate_hz: f64) -> anyhow::Result<Seed000Table> {
         feedforward_noise(rate_hz, FfAcceleration::Observer, "observer, 100 Hz")?,
         feedforward_noise(rate_hz, FfAcceleration::Model, "model")?,
     ];
+    let ideal_feedforward_sync_mm = vec![
+        ("near_y1", ideal_feedforward_sync_m(0.2)? * 1e3),
+        ("near_y2", ideal_feedforward_sync_m(0.5)? * 1e3),
+    ];
     Ok(Seed000Table {
+        ideal_feedforward_sync_mm,
         experiment: "seed 000: step command (34) on gantry6, 10 kHz lockstep, Table 1, \
                      Q = diag(500, 500, 1, 1, 0.1, 0.1), R = 0.02, FF gain 0.13; mismatch: the \
                      plant with mass x1.2, k_t x0.95, R x1.2 and 5 N Coulomb friction per rail, \
@@ -331,6 +377,17 @@ impl Seed000Table {
                 f.max_sync_error_mm
             ));
         }
+        out.push_str(
+            "\nDiagnostic: gslqr-ff as printed (eq. (30) + 0.13 V/N x f_bc) on the linear model fed \
+             the true state and true accelerations, 100 kHz, no sensors: max |y1 - y2| ",
+        );
+        let cells: Vec<String> = self
+            .ideal_feedforward_sync_mm
+            .iter()
+            .map(|(load, mm)| format!("{mm:.3} mm {load}"))
+            .collect();
+        out.push_str(&cells.join(", "));
+        out.push_str(" (paper: 0.22 and 0.11 mm)\n");
         out
     }
 }
