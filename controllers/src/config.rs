@@ -23,13 +23,13 @@ pub const GANTRY_MODELS: &[&str] = &["gantry6", "hgantry12"];
 /// What the controller process knows when it builds its law.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LawContext {
-    /// Controller period [s].
+    /// Controller period \[s\].
     pub period_s: f64,
-    /// Length of one encoder count [m].
+    /// Length of one encoder count \[m\].
     pub encoder_resolution_m: f64,
     /// Plant model name (`gantry6`, `hgantry12`, `stage3`).
     pub model: String,
-    /// The plant's load position `l1` [m], if the scenario sets one; the default design
+    /// The plant's load position `l1` \[m\], if the scenario sets one; the default design
     /// position of the gantry laws.
     pub load_position_m: Option<f64>,
     /// The nominal model's parameter file: the scenario's `[nominal] params_file`, or the
@@ -185,7 +185,7 @@ pub(crate) fn design_params<P: ParamSet + Serialize + Default>(
 pub(crate) struct GantryDesign {
     /// Seed 000's model parameters (the plant's file for `gantry6`, else Table 1).
     pub(crate) params: Gantry6Params,
-    /// Design load position `l1` [m].
+    /// Design load position `l1` \[m\].
     pub(crate) l1_m: f64,
 }
 

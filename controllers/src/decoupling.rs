@@ -136,13 +136,13 @@ impl Biquad {
 /// Gains of one DoF loop `C(s) = k_p (1 + w_i/s) (1 + s/w_z) / (1 + s/w_p)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AxisGains {
-    /// Proportional gain [N/m or N m/rad].
+    /// Proportional gain \[N/m or N m/rad\].
     pub kp: f64,
-    /// Integrator corner `w_i` [rad/s].
+    /// Integrator corner `w_i` \[rad/s\].
     pub integral_rad_s: f64,
-    /// Lead zero `w_z` [rad/s].
+    /// Lead zero `w_z` \[rad/s\].
     pub lead_zero_rad_s: f64,
-    /// Lead pole `w_p` [rad/s].
+    /// Lead pole `w_p` \[rad/s\].
     pub lead_pole_rad_s: f64,
 }
 
@@ -201,7 +201,7 @@ pub(crate) fn complex_div(a: (f64, f64), b: (f64, f64)) -> (f64, f64) {
 /// Estimated parameters of `K_2(s)` (seed 003, eq. (36)), per motor `i`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DynamicDecouplerParams {
-    /// `tau2_i`, estimate of `alpha_i beta_i` [s^2].
+    /// `tau2_i`, estimate of `alpha_i beta_i` \[s^2\].
     pub tau2_s2: [f64; 3],
     /// `tau1_i`, estimate of `alpha_i + beta_i` \[s\].
     pub tau1_s: [f64; 3],
@@ -408,7 +408,7 @@ pub struct DecoupledStaticParams {
     /// `w_c / w_i`; 6 by default.
     #[serde(default)]
     pub integral_ratio: Option<f64>,
-    /// Nominal force constant `alpha` [N per command unit]; 11.05 by default.
+    /// Nominal force constant `alpha` \[N per command unit\]; 11.05 by default.
     #[serde(default)]
     pub nominal_force_constant: Option<f64>,
 }
@@ -431,7 +431,7 @@ pub struct DecoupledK2Params {
     /// `w_c / w_i`; 6 by default.
     #[serde(default)]
     pub integral_ratio: Option<f64>,
-    /// `tau2_i` per motor [s^2].
+    /// `tau2_i` per motor \[s^2\].
     pub tau2: [f64; 3],
     /// `tau1_i` per motor \[s\].
     pub tau1: [f64; 3],
@@ -603,7 +603,7 @@ pub(crate) fn build_k2(
 mod tests {
     use super::*;
 
-    /// Phase margin \[deg\] and crossover [rad/s] of `C(s) d / s^2 * extra(s)`, found by bisection.
+    /// Phase margin \[deg\] and crossover \[rad/s\] of `C(s) d / s^2 * extra(s)`, found by bisection.
     fn phase_margin_deg(gains: &AxisGains, d: f64, extra: impl Fn(f64) -> (f64, f64)) -> f64 {
         let open = |w: f64| {
             let c = gains.response(w);

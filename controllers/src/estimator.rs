@@ -54,7 +54,7 @@ impl KinematicObserver {
         }
     }
 
-    /// Observer bandwidth [Hz].
+    /// Observer bandwidth \[Hz\].
     pub fn bandwidth_hz(&self) -> f64 {
         self.bandwidth_hz
     }
@@ -99,17 +99,17 @@ impl KinematicObserver {
         self.acceleration_m_s2 += 2.0 * gamma / (t * t) * residual;
     }
 
-    /// Filtered position [m].
+    /// Filtered position \[m\].
     pub fn position_m(&self) -> f64 {
         self.position_m
     }
 
-    /// Estimated velocity [m/s].
+    /// Estimated velocity \[m/s\].
     pub fn velocity_m_s(&self) -> f64 {
         self.velocity_m_s
     }
 
-    /// Estimated acceleration [m/s^2].
+    /// Estimated acceleration \[m/s^2\].
     pub fn acceleration_m_s2(&self) -> f64 {
         self.acceleration_m_s2
     }

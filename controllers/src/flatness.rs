@@ -62,11 +62,11 @@ use crate::law::{ControlInput, ControlLaw, ControlOutput};
 /// Gains and limits of [`Flatness`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FlatnessGains {
-    /// Diagonal of `K_1` for `(X, Theta, Y)` [1/s].
+    /// Diagonal of `K_1` for `(X, Theta, Y)` \[1/s\].
     pub k1_per_s: [f64; 3],
-    /// Diagonal of `K_2` for `(X', Theta', Y')` [1/s].
+    /// Diagonal of `K_2` for `(X', Theta', Y')` \[1/s\].
     pub k2_per_s: [f64; 3],
-    /// Diagonal of `K_3` for `(i_d1, i_q1, i_d2, i_q2, i_d3, i_q3)` [1/s].
+    /// Diagonal of `K_3` for `(i_d1, i_q1, i_d2, i_q2, i_d3, i_q3)` \[1/s\].
     pub k3_per_s: [f64; 6],
     /// Bandwidth of the encoder velocity observers \[Hz\].
     pub observer_bandwidth_hz: f64,
@@ -114,7 +114,7 @@ pub struct Flatness {
     gains: FlatnessGains,
     observers: [KinematicObserver; 3],
     internals: FlatnessInternals,
-    /// Integral of the position error `q - q_r` (integral option) [m s, rad s].
+    /// Integral of the position error `q - q_r` (integral option) \[m s, rad s\].
     error_integral: Vector3<f64>,
 }
 
@@ -274,11 +274,11 @@ impl ControlLaw for Flatness {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FlatnessParams {
-    /// Diagonal of `K_1` for `(X, Theta, Y)` [1/s].
+    /// Diagonal of `K_1` for `(X, Theta, Y)` \[1/s\].
     pub k1_per_s: [f64; 3],
-    /// Diagonal of `K_2` for `(X', Theta', Y')` [1/s].
+    /// Diagonal of `K_2` for `(X', Theta', Y')` \[1/s\].
     pub k2_per_s: [f64; 3],
-    /// Diagonal of `K_3` for `(i_d1, i_q1, i_d2, i_q2, i_d3, i_q3)` [1/s].
+    /// Diagonal of `K_3` for `(i_d1, i_q1, i_d2, i_q2, i_d3, i_q3)` \[1/s\].
     pub k3_per_s: [f64; 6],
     /// Velocity observer bandwidth \[Hz\]; 300 (at most 0.2/T) by default.
     pub observer_bandwidth_hz: Option<f64>,

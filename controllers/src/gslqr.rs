@@ -36,9 +36,9 @@ pub use crate::gslqr_design::{
 /// Runtime options of the GSLQR law that are not part of the design.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GslqrOptions {
-    /// Bandwidth of the velocity observers [Hz].
+    /// Bandwidth of the velocity observers \[Hz\].
     pub observer_bandwidth_hz: f64,
-    /// Symmetric clamp on each output voltage [V]; `f64::INFINITY` for none.
+    /// Symmetric clamp on each output voltage \[V\]; `f64::INFINITY` for none.
     pub voltage_limit_v: f64,
 }
 
@@ -51,7 +51,7 @@ impl Default for GslqrOptions {
     }
 }
 
-/// Default bandwidth of the encoder velocity observers [Hz].
+/// Default bandwidth of the encoder velocity observers \[Hz\].
 pub const DEFAULT_OBSERVER_BANDWIDTH_HZ: f64 = 300.0;
 
 /// The error state of seed 000 estimated from the measurements, and the observers.
@@ -115,7 +115,7 @@ pub struct Gslqr {
     k: SMatrix<f64, 2, 6>,
     state: GantryErrorState,
     voltage_limit_v: f64,
-    /// Gain on the integrated position errors (integral option), and their integrals [m s].
+    /// Gain on the integrated position errors (integral option), and their integrals \[m s\].
     integral: Option<(SMatrix<f64, 2, 2>, [f64; 2])>,
 }
 
@@ -200,13 +200,13 @@ pub struct GslqrParams {
     /// `R = r I2`; seed 000's 0.02 by default.
     #[serde(default = "default_r")]
     pub r: f64,
-    /// Design load position `l1` [m]; the plant's `load_position_m` by default.
+    /// Design load position `l1` \[m\]; the plant's `load_position_m` by default.
     #[serde(default)]
     pub l1_m: Option<f64>,
-    /// Velocity observer bandwidth [Hz]; 300 Hz (at most 0.2/T) by default.
+    /// Velocity observer bandwidth \[Hz\]; 300 Hz (at most 0.2/T) by default.
     #[serde(default)]
     pub observer_bandwidth_hz: Option<f64>,
-    /// Output clamp [V]; none by default (the plant clips to its bus voltage).
+    /// Output clamp \[V\]; none by default (the plant clips to its bus voltage).
     #[serde(default)]
     pub voltage_limit_v: Option<f64>,
     /// Integral action (not in seed 000): the weight `q_int` on the integrated position

@@ -28,7 +28,7 @@ use crate::care::{solve_care, CareError};
 pub const SEED_Q_DIAG: [f64; 6] = [500.0, 500.0, 1.0, 1.0, 0.1, 0.1];
 /// Seed 000's input weight for the step (34) experiments: `R = 0.02 I2`.
 pub const SEED_R: f64 = 0.02;
-/// Tolerance on `l1 + l2 = L` [m].
+/// Tolerance on `l1 + l2 = L` \[m\].
 pub const LENGTH_TOLERANCE_M: f64 = 1e-9;
 
 /// Why a GSLQR gain could not be designed.
@@ -37,9 +37,9 @@ pub enum DesignError {
     /// The centroid distance `l1` is not strictly inside the beam.
     #[error("l1 (--l1) = {l1_m} m must lie strictly between 0 and the crossbeam length L = {length_m} m")]
     CentroidOutsideBeam {
-        /// Given `l1` [m].
+        /// Given `l1` \[m\].
         l1_m: f64,
-        /// Crossbeam length `L` of the parameters [m].
+        /// Crossbeam length `L` of the parameters \[m\].
         length_m: f64,
     },
     /// `l1 + l2` differs from the crossbeam length of the model parameters.
@@ -48,15 +48,15 @@ pub enum DesignError {
          pass --l2 {expected_l2_m:.6} or omit --l2"
     )]
     LengthMismatch {
-        /// Given `l1` [m].
+        /// Given `l1` \[m\].
         l1_m: f64,
-        /// Given `l2` [m].
+        /// Given `l2` \[m\].
         l2_m: f64,
-        /// `l1 + l2` [m].
+        /// `l1 + l2` \[m\].
         sum_m: f64,
-        /// Crossbeam length `L` [m].
+        /// Crossbeam length `L` \[m\].
         length_m: f64,
-        /// `L - l1` [m].
+        /// `L - l1` \[m\].
         expected_l2_m: f64,
     },
     /// A state weight is negative or not finite.
@@ -95,9 +95,9 @@ pub enum DesignError {
 /// A GSLQR design request in the form the CLI takes it (`hil design gslqr`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct GslqrDesignRequest {
-    /// Distance from Y1 to the centroid, `l1` [m].
+    /// Distance from Y1 to the centroid, `l1` \[m\].
     pub l1_m: f64,
-    /// Distance from Y2 to the centroid, `l2` [m]. Optional: it is only checked against
+    /// Distance from Y2 to the centroid, `l2` \[m\]. Optional: it is only checked against
     /// `L - l1` (the crossbeam length stays the model's `beam_length_m`, because `J` in
     /// eq. (4) and `A` depend on it and silently changing it would change the plant).
     pub l2_m: Option<f64>,
@@ -117,11 +117,11 @@ pub struct GslqrDesign {
     pub law: &'static str,
     /// Model the design used (`gantry6`).
     pub model: &'static str,
-    /// `l1` [m].
+    /// `l1` \[m\].
     pub l1_m: f64,
-    /// `l2 = L - l1` [m].
+    /// `l2 = L - l1` \[m\].
     pub l2_m: f64,
-    /// Crossbeam length `L` [m].
+    /// Crossbeam length `L` \[m\].
     pub length_m: f64,
     /// Diagonal of `Q`.
     pub q_diag: [f64; 6],
@@ -129,9 +129,9 @@ pub struct GslqrDesign {
     pub r: f64,
     /// Order of the error state the gain multiplies.
     pub state: [&'static str; 6],
-    /// Gain `K` (2 x 6), row-major: `k[drive][state]`, `u = -K eps` [V per SI unit].
+    /// Gain `K` (2 x 6), row-major: `k[drive][state]`, `u = -K eps` \[V per SI unit\].
     pub k: [[f64; 6]; 2],
-    /// Eigenvalues of `A - B K` [1/s], sorted by real part (slowest first).
+    /// Eigenvalues of `A - B K` \[1/s\], sorted by real part (slowest first).
     pub closed_loop_poles: Vec<ComplexPair>,
     /// Normalised Riccati residual of the solution.
     pub care_relative_residual: f64,

@@ -74,19 +74,19 @@ pub enum FfAcceleration {
     /// The nominal model's prediction from the estimated state.
     Model,
 }
-/// Default bandwidth of the acceleration observers [Hz].
+/// Default bandwidth of the acceleration observers \[Hz\].
 pub const DEFAULT_FF_OBSERVER_BANDWIDTH_HZ: f64 = 100.0;
 
 /// Coefficients of Eq_coupled for one load position, and the motor constants.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CouplingModel {
-    /// `K_alpha / L^2` [N/m].
+    /// `K_alpha / L^2` \[N/m\].
     pub stiffness_n_per_m: f64,
-    /// `(J - M l1 l2) / L^2` [kg].
+    /// `(J - M l1 l2) / L^2` \[kg\].
     pub relative_mass_kg: f64,
-    /// `M (l1 - l2) / (2 L)` [kg].
+    /// `M (l1 - l2) / (2 L)` \[kg\].
     pub offset_mass_kg: f64,
-    /// `R_a / k_t` per motor [V/N].
+    /// `R_a / k_t` per motor \[V/N\].
     pub volts_per_newton: [f64; 2],
     /// Rows 3-4 of the nominal `A(l1)`: the model's accelerations from the state.
     pub acceleration_rows: SMatrix<f64, 2, 6>,
@@ -126,7 +126,7 @@ impl CouplingModel {
         acc
     }
 
-    /// `(f_bc1, f_bc2)` [N] (seed 000, Eq_coupled).
+    /// `(f_bc1, f_bc2)` \[N\] (seed 000, Eq_coupled).
     pub fn coupling_forces_n(&self, y_m: [f64; 2], acc_m_s2: [f64; 2]) -> [f64; 2] {
         let spring_n = self.stiffness_n_per_m * (y_m[0] - y_m[1]);
         let relative_n = self.relative_mass_kg * (acc_m_s2[0] - acc_m_s2[1]);
@@ -262,19 +262,19 @@ pub struct GslqrFfParams {
     /// `R = r I2`.
     #[serde(default = "default_r")]
     pub r: f64,
-    /// Design load position `l1` [m]; the plant's `load_position_m` by default.
+    /// Design load position `l1` \[m\]; the plant's `load_position_m` by default.
     #[serde(default)]
     pub l1_m: Option<f64>,
-    /// Velocity observer bandwidth [Hz]; 300 Hz (at most 0.2/T) by default.
+    /// Velocity observer bandwidth \[Hz\]; 300 Hz (at most 0.2/T) by default.
     #[serde(default)]
     pub observer_bandwidth_hz: Option<f64>,
-    /// Output clamp [V]; none by default.
+    /// Output clamp \[V\]; none by default.
     #[serde(default)]
     pub voltage_limit_v: Option<f64>,
     /// Gain on the decoupling forces `f_bc1`, `f_bc2`; seed 000's 0.13 by default.
     #[serde(default = "default_ff_gain")]
     pub ff_gain: f64,
-    /// Bandwidth of the acceleration observers [Hz]; 100 Hz (at most 0.2/T) by default.
+    /// Bandwidth of the acceleration observers \[Hz\]; 100 Hz (at most 0.2/T) by default.
     #[serde(default)]
     pub ff_observer_bandwidth_hz: Option<f64>,
     /// Source of the accelerations in `f_bc`: `"model"` (default) or `"observer"`.

@@ -16,28 +16,28 @@ pub const MAX_ENCODERS: usize = models::MAX_ENCODERS;
 /// [`crate::reference::Reference::evaluate`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ReferencePoint {
-    /// Desired position [m] (or [rad] for rotational channels).
+    /// Desired position \[m\] (or \[rad\] for rotational channels).
     pub position_m: [f64; MAX_ENCODERS],
-    /// Desired velocity [m/s].
+    /// Desired velocity \[m/s\].
     pub velocity_m_s: [f64; MAX_ENCODERS],
-    /// Desired acceleration [m/s^2].
+    /// Desired acceleration \[m/s^2\].
     pub acceleration_m_s2: [f64; MAX_ENCODERS],
 }
 
 /// What a real controller has at the start of a cycle.
 #[derive(Debug, Clone, Copy)]
 pub struct ControlInput<'a> {
-    /// Time of the sample [s] (the plant's sample time; the controller's clock in a real drive).
+    /// Time of the sample \[s\] (the plant's sample time; the controller's clock in a real drive).
     pub time_s: f64,
-    /// Controller period [s].
+    /// Controller period \[s\].
     pub period_s: f64,
     /// Encoder readings as integer counts, one per encoder channel.
     pub encoder_counts: &'a [i64],
-    /// Length of one encoder count [m].
+    /// Length of one encoder count \[m\].
     pub encoder_resolution_m: f64,
-    /// Measured d-axis currents per drive [A].
+    /// Measured d-axis currents per drive \[A\].
     pub current_d_a: &'a [f64],
-    /// Measured q-axis currents per drive [A] (the coil current for DC-model motors).
+    /// Measured q-axis currents per drive \[A\] (the coil current for DC-model motors).
     pub current_q_a: &'a [f64],
     /// Reference for each encoder channel at `time_s`.
     pub reference: &'a ReferencePoint,
@@ -53,9 +53,9 @@ impl ControlInput<'_> {
 /// What a law returns: voltages per drive, dq frame.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ControlOutput {
-    /// d-axis voltage per drive [V].
+    /// d-axis voltage per drive \[V\].
     pub ud_v: [f64; MAX_DRIVES],
-    /// q-axis voltage per drive [V] (terminal voltage for DC-model motors).
+    /// q-axis voltage per drive \[V\] (terminal voltage for DC-model motors).
     pub uq_v: [f64; MAX_DRIVES],
 }
 

@@ -16,15 +16,15 @@ use crate::law::{clamp_voltage, ControlInput, ControlLaw, ControlOutput, MAX_DRI
 /// Gains and limits of [`Pid`], the same for every drive.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PidGains {
-    /// Proportional gain [V/m].
+    /// Proportional gain \[V/m\].
     pub kp_v_per_m: f64,
-    /// Integral gain [V/(m s)].
+    /// Integral gain \[V/(m s)\].
     pub ki_v_per_m_s: f64,
-    /// Derivative gain on the measured velocity [V s/m].
+    /// Derivative gain on the measured velocity \[V s/m\].
     pub kd_v_s_per_m: f64,
-    /// Output clamp per drive [V] (positive).
+    /// Output clamp per drive \[V\] (positive).
     pub output_limit_v: f64,
-    /// Bandwidth of the velocity observer [Hz].
+    /// Bandwidth of the velocity observer \[Hz\].
     pub observer_bandwidth_hz: f64,
 }
 
@@ -122,15 +122,15 @@ impl ControlLaw for Pid {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PidGainParams {
-    /// Proportional gain [V/m].
+    /// Proportional gain \[V/m\].
     pub kp_v_per_m: f64,
-    /// Integral gain [V/(m s)].
+    /// Integral gain \[V/(m s)\].
     pub ki_v_per_m_s: f64,
-    /// Derivative gain on the measured velocity [V s/m].
+    /// Derivative gain on the measured velocity \[V s/m\].
     pub kd_v_s_per_m: f64,
-    /// Output clamp [V].
+    /// Output clamp \[V\].
     pub output_limit_v: f64,
-    /// Velocity observer bandwidth [Hz]; the law's default (at most 0.2/T) if unset.
+    /// Velocity observer bandwidth \[Hz\]; the law's default (at most 0.2/T) if unset.
     pub observer_bandwidth_hz: Option<f64>,
 }
 

@@ -47,7 +47,7 @@ pub enum ControllerError {
     PlantSilent {
         /// Instance.
         instance: String,
-        /// How long it waited [s].
+        /// How long it waited \[s\].
         timeout_s: f64,
     },
 }

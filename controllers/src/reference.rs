@@ -57,7 +57,7 @@ fn check_finite(field: &'static str, value: f64) -> Result<f64, ReferenceError> 
     }
 }
 
-/// Default hold position of [`ReferenceConfig::Ramp33`] [m]; see there.
+/// Default hold position of [`ReferenceConfig::Ramp33`] \[m\]; see there.
 pub const RAMP33_DEFAULT_HOLD_M: f64 = 1.9;
 
 /// A reference trajectory as written in a scenario TOML table.
@@ -72,7 +72,7 @@ pub enum ReferenceConfig {
     /// reproduce the printed equation.
     #[serde(rename = "ramp33")]
     Ramp33 {
-        /// Position held for `t >= 2 s` [m].
+        /// Position held for `t >= 2 s` \[m\].
         #[serde(default = "ramp33_default_hold")]
         hold_m: f64,
     },
@@ -82,28 +82,28 @@ pub enum ReferenceConfig {
     /// A step per channel: `amplitude[c]` for `start_s <= t < end_s`, 0 otherwise.
     #[serde(rename = "step")]
     Step {
-        /// Step height per channel [m or rad]; at most `MAX_ENCODERS` entries.
+        /// Step height per channel \[m or rad\]; at most `MAX_ENCODERS` entries.
         amplitude: Vec<f64>,
-        /// Time of the rising edge [s].
+        /// Time of the rising edge \[s\].
         #[serde(default)]
         start_s: f64,
-        /// Time of the falling edge [s]; absent: hold forever.
+        /// Time of the falling edge \[s\]; absent: hold forever.
         #[serde(default)]
         end_s: Option<f64>,
     },
     /// A jerk-limited point-to-point move from 0 to `distance[c]` on each channel.
     #[serde(rename = "jerk-limited")]
     JerkLimited {
-        /// Travel per channel [m or rad]; at most `MAX_ENCODERS` entries.
+        /// Travel per channel \[m or rad\]; at most `MAX_ENCODERS` entries.
         distance: Vec<f64>,
-        /// Start of the move [s].
+        /// Start of the move \[s\].
         #[serde(default)]
         start_s: f64,
-        /// Velocity limit of the longest channel [m/s].
+        /// Velocity limit of the longest channel \[m/s\].
         max_velocity_m_s: f64,
-        /// Acceleration limit of the longest channel [m/s^2].
+        /// Acceleration limit of the longest channel \[m/s^2\].
         max_acceleration_m_s2: f64,
-        /// Jerk limit of the longest channel [m/s^3].
+        /// Jerk limit of the longest channel \[m/s^3\].
         max_jerk_m_s3: f64,
     },
 }
@@ -231,7 +231,7 @@ fn channel_array(
 pub enum Reference {
     /// Seed 000, eq. (33) on channels 0 and 1, holding at `hold_m`.
     Ramp33 {
-        /// Position held for `t >= 2 s` [m].
+        /// Position held for `t >= 2 s` \[m\].
         hold_m: f64,
     },
     /// Seed 000, eq. (34) on channels 0 and 1.
@@ -240,16 +240,16 @@ pub enum Reference {
     Step {
         /// Height per channel.
         amplitude: [f64; MAX_ENCODERS],
-        /// Rising edge [s].
+        /// Rising edge \[s\].
         start_s: f64,
-        /// Falling edge [s] (infinite: none).
+        /// Falling edge \[s\] (infinite: none).
         end_s: f64,
     },
     /// Jerk-limited move; channel `c` follows `scale[c]` times the profile.
     JerkLimited {
         /// Profile of the longest channel.
         profile: JerkLimitedProfile,
-        /// Start of the move [s].
+        /// Start of the move \[s\].
         start_s: f64,
         /// Distance of each channel divided by the longest distance.
         scale: [f64; MAX_ENCODERS],
@@ -317,7 +317,7 @@ impl Reference {
         }
     }
 
-    /// Time after which the reference no longer changes [s] (infinite if it never settles).
+    /// Time after which the reference no longer changes \[s\] (infinite if it never settles).
     pub fn settle_time_s(&self) -> f64 {
         match *self {
             Reference::Ramp33 { .. } => 2.0,
@@ -419,7 +419,7 @@ impl JerkLimitedProfile {
         Self { jerk, t, state }
     }
 
-    /// Total duration [s].
+    /// Total duration \[s\].
     pub fn duration_s(&self) -> f64 {
         self.t[7]
     }

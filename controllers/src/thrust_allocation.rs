@@ -1,4 +1,4 @@
-//! Thrust-allocation baseline of seed 000 (its ref. [1], Li, Yao and Wang 2018), in two
+//! Thrust-allocation baseline of seed 000 (its ref. \[1\], Li, Yao and Wang 2018), in two
 //! readings.
 //!
 //! Seed 000 describes the baseline only by its allocation ratio
@@ -25,7 +25,7 @@
 //!    torque about the centroid (`f1 l1 = f2 l2`), so the common loop does not excite the
 //!    beam rotation.
 //!
-//! Departures: ref. [1] wraps the allocation in an adaptive robust controller with its own
+//! Departures: ref. \[1\] wraps the allocation in an adaptive robust controller with its own
 //! synchronisation loop; the seed compares only against the allocation, so we keep no
 //! rotation loop (the joint stiffness `K_alpha` alone keeps `y1 ~ y2`). The split is applied
 //! to voltages, as the seed writes it, not to forces: the back-EMF `k_e y'` is common to
@@ -44,13 +44,13 @@ use crate::pid::{pid_update, PidGainParams, PidGains};
 /// Geometry and motor constants the allocation needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AllocationGeometry {
-    /// Distance from Y1 to the centroid [m].
+    /// Distance from Y1 to the centroid \[m\].
     pub l1_m: f64,
-    /// Distance from Y2 to the centroid [m].
+    /// Distance from Y2 to the centroid \[m\].
     pub l2_m: f64,
-    /// Thrust constant of Y1 [N/A].
+    /// Thrust constant of Y1 \[N/A\].
     pub kt1_n_per_a: f64,
-    /// Thrust constant of Y2 [N/A].
+    /// Thrust constant of Y2 \[N/A\].
     pub kt2_n_per_a: f64,
 }
 
@@ -229,17 +229,17 @@ impl ControlLaw for ThrustAllocationPid {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ThrustAllocationParams {
-    /// Design load position `l1` [m]; the plant's `load_position_m` by default.
+    /// Design load position `l1` \[m\]; the plant's `load_position_m` by default.
     pub l1_m: Option<f64>,
-    /// Proportional gain [V/m].
+    /// Proportional gain \[V/m\].
     pub kp_v_per_m: f64,
-    /// Integral gain [V/(m s)].
+    /// Integral gain \[V/(m s)\].
     pub ki_v_per_m_s: f64,
-    /// Derivative gain [V s/m].
+    /// Derivative gain \[V s/m\].
     pub kd_v_s_per_m: f64,
-    /// Output clamp per drive [V].
+    /// Output clamp per drive \[V\].
     pub output_limit_v: f64,
-    /// Velocity observer bandwidth [Hz]; the law's default (at most 0.2/T) if unset.
+    /// Velocity observer bandwidth \[Hz\]; the law's default (at most 0.2/T) if unset.
     pub observer_bandwidth_hz: Option<f64>,
 }
 

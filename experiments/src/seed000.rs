@@ -19,7 +19,7 @@ use crate::perturb::{scratch_dir, Perturbation};
 pub struct Seed000Row {
     /// `near_y1` or `near_y2`.
     pub load: &'static str,
-    /// Distance of the load centroid from Y1 [m].
+    /// Distance of the load centroid from Y1 \[m\].
     pub l1_m: f64,
     /// `nominal` (the plant is Table 1) or `mismatch` ([`Perturbation::MISMATCH`]; the law
     /// still designs from Table 1).
@@ -28,15 +28,15 @@ pub struct Seed000Row {
     pub law: &'static str,
     /// The paper's Algo number (1, 2, 3) for the laws it compares; `None` for ours.
     pub paper_algo: Option<u8>,
-    /// The paper's max |y1 - y2| (Table 2 or 3) [mm].
+    /// The paper's max |y1 - y2| (Table 2 or 3) \[mm\].
     pub paper_max_sync_error_mm: Option<f64>,
-    /// Ours: max |y1 - y2| over the step experiment [mm].
+    /// Ours: max |y1 - y2| over the step experiment \[mm\].
     pub max_sync_error_mm: f64,
-    /// Ours minus the paper's [mm].
+    /// Ours minus the paper's \[mm\].
     pub difference_mm: Option<f64>,
     /// Why ours differs, when it differs by more than 10 %.
     pub reason: Option<&'static str>,
-    /// Max tracking error of Y1 and Y2 [mm].
+    /// Max tracking error of Y1 and Y2 \[mm\].
     pub max_tracking_error_mm: [f64; 2],
     /// Cycles in which the plant limited a voltage to its dq circle.
     pub saturated_cycles: u64,
@@ -66,7 +66,7 @@ pub struct Seed000FeedForward {
     pub standstill_rms_v: [f64; 2],
     /// Peak `|u_ff|` over the run \[V\].
     pub peak_v: [f64; 2],
-    /// Max |y1 - y2| of this in-process run [mm].
+    /// Max |y1 - y2| of this in-process run \[mm\].
     pub max_sync_error_mm: f64,
 }
 
@@ -81,7 +81,7 @@ pub struct Seed000Table {
     pub reductions: Vec<Seed000Reduction>,
     /// The feed-forward's noise, near Y1.
     pub feedforward: Vec<Seed000FeedForward>,
-    /// Diagnostic: max |y1 - y2| [mm] of GSLQR + 0.13 f_bc on the linear model fed the true
+    /// Diagnostic: max |y1 - y2| \[mm\] of GSLQR + 0.13 f_bc on the linear model fed the true
     /// state and the true accelerations, sampled at 100 kHz, per load (`near_y1`,
     /// `near_y2`): what the law as printed gives without any estimator or sensor.
     pub ideal_feedforward_sync_mm: Vec<(&'static str, f64)>,
@@ -137,7 +137,7 @@ pub const SEED000_LAWS: [(&str, &str, &str); 6] = [
 /// The laws run again on the mismatched plant.
 const MISMATCH_LAWS: [&str; 4] = ["gslqr", "gslqr + integral", "thrust-allocation", "gslqr-ff"];
 
-/// Tables 2 (near Y1) and 3 (near Y2): max |y1 - y2| [mm] of Algo (1), (2), (3).
+/// Tables 2 (near Y1) and 3 (near Y2): max |y1 - y2| \[mm\] of Algo (1), (2), (3).
 const PAPER_MAX_SYNC_MM: [(&str, f64, [f64; 3]); 2] = [
     ("near_y1", 0.2, [0.76, 0.54, 0.22]),
     ("near_y2", 0.5, [0.39, 0.26, 0.11]),

@@ -12,9 +12,9 @@ use crate::perturb::{scratch_dir, Perturbation};
 pub struct Seed002Setpoint {
     /// Name.
     pub name: &'static str,
-    /// Beam travel (both rail encoders) [m].
+    /// Beam travel (both rail encoders) \[m\].
     pub x_m: f64,
-    /// Head travel along the beam [m].
+    /// Head travel along the beam \[m\].
     pub y_m: f64,
 }
 
@@ -48,14 +48,14 @@ pub const SEED002_SETPOINTS: [Seed002Setpoint; 4] = [
 pub struct Seed002Row {
     /// The setpoint.
     pub setpoint: Seed002Setpoint,
-    /// From the process run's report: max tracking error of `x1`, `x2`, `y` [mm].
+    /// From the process run's report: max tracking error of `x1`, `x2`, `y` \[mm\].
     pub process_max_tracking_error_mm: [f64; 3],
-    /// From the process run's report: max |x1 - x2| [mm].
+    /// From the process run's report: max |x1 - x2| \[mm\].
     pub process_max_sync_error_mm: f64,
     /// In-process run (same law, plant and reference): max |x_k - x_k^d| of the 12 states
     /// in the order of `state_names`.
     pub in_process_max_state_error: [f64; 12],
-    /// In-process run: peak |u_d|, |u_q| per drive [V].
+    /// In-process run: peak |u_d|, |u_q| per drive \[V\].
     pub in_process_peak_voltage_v: [[f64; 2]; 3],
 }
 
@@ -68,9 +68,9 @@ pub struct Seed002Robustness {
     pub plant: &'static str,
     /// `flatness` or `flatness + integral`.
     pub law: &'static str,
-    /// Max tracking error of `x1`, `x2`, `y` [mm].
+    /// Max tracking error of `x1`, `x2`, `y` \[mm\].
     pub max_tracking_error_mm: [f64; 3],
-    /// Max |x1 - x2| [mm].
+    /// Max |x1 - x2| \[mm\].
     pub max_sync_error_mm: f64,
 }
 

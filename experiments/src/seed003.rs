@@ -70,11 +70,11 @@ pub const SEED003_METHODS: [(&str, &str); 3] = [
 pub struct Seed003CrossTalk {
     /// Excited DoF (`z`, `theta_x`, `theta_y`).
     pub excited: &'static str,
-    /// Max |e_z| [um].
+    /// Max |e_z| \[um\].
     pub e_z_um: Option<f64>,
-    /// Max |e_theta_x| [urad].
+    /// Max |e_theta_x| \[urad\].
     pub e_theta_x_urad: Option<f64>,
-    /// Max |e_theta_y| [urad].
+    /// Max |e_theta_y| \[urad\].
     pub e_theta_y_urad: Option<f64>,
     /// The paper's Table 5 values of the same three cells (um, urad, urad).
     pub paper: [Option<f64>; 3],
@@ -106,13 +106,13 @@ pub struct Seed003Method {
 pub struct Seed003Estimate {
     /// Motor (1-based, as in the seed).
     pub motor: usize,
-    /// Estimated `tau2` [s^2].
+    /// Estimated `tau2` \[s^2\].
     pub tau2: f64,
-    /// Estimated `tau1` [s].
+    /// Estimated `tau1` \[s\].
     pub tau1: f64,
-    /// True `alpha_i beta_i` [s^2].
+    /// True `alpha_i beta_i` \[s^2\].
     pub alpha_beta: f64,
-    /// True `alpha_i + beta_i` [s].
+    /// True `alpha_i + beta_i` \[s\].
     pub alpha_plus_beta: f64,
     /// Estimated `theta0_i1..3`.
     pub theta0: [f64; 3],

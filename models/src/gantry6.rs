@@ -60,19 +60,19 @@ pub struct Gantry6Params {
     pub mass_load_kg: f64,
     /// Length of the crossbeam between the two rails, `L` \[m\].
     pub beam_length_m: f64,
-    /// Viscous damping of the Y1 rail, `b1` [N·s/m].
+    /// Viscous damping of the Y1 rail, `b1` \[N·s/m\].
     pub damping1_n_s_per_m: f64,
-    /// Viscous damping of the Y2 rail, `b2` [N·s/m].
+    /// Viscous damping of the Y2 rail, `b2` \[N·s/m\].
     pub damping2_n_s_per_m: f64,
-    /// Joint stiffness against beam rotation, `K_alpha` [N·m/rad].
+    /// Joint stiffness against beam rotation, `K_alpha` \[N·m/rad\].
     pub joint_stiffness_n_m_per_rad: f64,
-    /// Thrust constant of the Y1 motor, `k_t1` [N/A].
+    /// Thrust constant of the Y1 motor, `k_t1` \[N/A\].
     pub force_constant1_n_per_a: f64,
-    /// Thrust constant of the Y2 motor, `k_t2` [N/A].
+    /// Thrust constant of the Y2 motor, `k_t2` \[N/A\].
     pub force_constant2_n_per_a: f64,
-    /// Back-EMF constant of the Y1 motor, `k_e1` [V·s/m].
+    /// Back-EMF constant of the Y1 motor, `k_e1` \[V·s/m\].
     pub back_emf1_v_s_per_m: f64,
-    /// Back-EMF constant of the Y2 motor, `k_e2` [V·s/m].
+    /// Back-EMF constant of the Y2 motor, `k_e2` \[V·s/m\].
     pub back_emf2_v_s_per_m: f64,
     /// Coil inductance of the Y1 motor, `L_a1` \[H\].
     pub inductance1_h: f64,
@@ -113,7 +113,7 @@ impl Gantry6Params {
         params::load_toml_file(path)
     }
 
-    /// Moment of inertia of the beam about its centroid for a given `l1`, `J` [kg·m²].
+    /// Moment of inertia of the beam about its centroid for a given `l1`, `J` \[kg·m²\].
     pub fn inertia_kg_m2(&self, l1_m: f64) -> f64 {
         let l2_m = self.beam_length_m - l1_m;
         // seed 000, eq. (4) (equal to eq. (3) with l2 = L - l1).
@@ -261,7 +261,7 @@ pub enum LoadTrajectory {
         load_from_m: f64,
         /// Second bound \[m\].
         load_to_m: f64,
-        /// Speed along the beam [m/s].
+        /// Speed along the beam \[m/s\].
         speed_m_per_s: f64,
     },
     /// `s(t) = from + (to - from) (1 - cos(2 pi t / T)) / 2`.
@@ -281,7 +281,7 @@ impl LoadTrajectory {
         self.kinematics(t_s).0
     }
 
-    /// Position \[m\], velocity [m/s] and acceleration [m/s²] of the load at `t_s`.
+    /// Position \[m\], velocity \[m/s\] and acceleration \[m/s²\] of the load at `t_s`.
     pub fn kinematics(&self, t_s: f64) -> (f64, f64, f64) {
         let t_s = t_s.max(0.0);
         match *self {
@@ -498,7 +498,7 @@ impl Gantry6 {
 }
 
 impl Gantry6Physics {
-    /// Centroid distance from Y1 at `t_s` \[m\], with its rate [m/s] and acceleration
+    /// Centroid distance from Y1 at `t_s` \[m\], with its rate \[m/s\] and acceleration
     /// [m/s²]: the fixed `l1`, or the centroid of the moving load.
     fn centroid(&self, t_s: f64) -> (f64, f64, f64) {
         match self.options.load_trajectory {

@@ -13,7 +13,7 @@
 //! `w = (pi / tau) v`, thrust `F = 1.5 (pi / tau) (lambda i_q + (L_d - L_q) i_d i_q)`.
 //!
 //! State (seed 002, eq. (33) order): `(X, Theta, Y, X', Theta', Y', i_d1, i_q1, i_d2, i_q2,
-//! i_d3, i_q3)`. Inputs (eq. (34)): drive `k` takes `ud_v[k]`, `uq_v[k]`; drives 0 and 1 are
+//! i_d3, i_q3)`. Inputs (eq. (34)): drive `k` takes `ud_v\[k\]`, `uq_v\[k\]`; drives 0 and 1 are
 //! the rail motors at `X1 = X + (L/2) sin Theta` and `X2 = X - (L/2) sin Theta`, drive 2
 //! moves the head along the beam. Encoders: `X1`, `X2`, `Y`.
 //!
@@ -44,9 +44,9 @@ pub const N_STATES: usize = 12;
 pub const N_DRIVES: usize = 3;
 
 /// Thrust constant of seed 000, Table 1, that the default motors reproduce, per A rms
-/// [N/A_rms] (the datasheet convention; see [`Hgantry12Params::table1`]).
+/// \[N/A_rms\] (the datasheet convention; see [`Hgantry12Params::table1`]).
 pub const TABLE1_FORCE_CONSTANT_N_PER_A_RMS: f64 = 61.0;
-/// Back-EMF constant of seed 000, Table 1, line-to-line peak [V/(m/s)]; the default motors
+/// Back-EMF constant of seed 000, Table 1, line-to-line peak \[V/(m/s)\]; the default motors
 /// come within 0.5 % of it.
 pub const TABLE1_BACK_EMF_V_S_PER_M: f64 = 49.6;
 /// Default pole pitch `tau` \[m\]; with it the flux linkage follows from the force constant.
@@ -81,15 +81,15 @@ pub struct Hgantry12Params {
     pub head_length_m: f64,
     /// Offset `d` of the head's centre of mass from the beam axis \[m\] (seed 002's sign).
     pub head_offset_m: f64,
-    /// Joint stiffness against beam rotation `k_b = k_b1 + k_b2` [N·m/rad].
+    /// Joint stiffness against beam rotation `k_b = k_b1 + k_b2` \[N·m/rad\].
     pub joint_stiffness_n_m_per_rad: f64,
-    /// Joint damping against beam rotation `c_b = c_b1 + c_b2` [N·m·s/rad].
+    /// Joint damping against beam rotation `c_b = c_b1 + c_b2` \[N·m·s/rad\].
     pub joint_damping_n_m_s_per_rad: f64,
-    /// Rail damping at mover 1, `c_g1` [N·s/m].
+    /// Rail damping at mover 1, `c_g1` \[N·s/m\].
     pub rail_damping1_n_s_per_m: f64,
-    /// Rail damping at mover 2, `c_g2` [N·s/m].
+    /// Rail damping at mover 2, `c_g2` \[N·s/m\].
     pub rail_damping2_n_s_per_m: f64,
-    /// Damping of the head's guide along the beam, `c_y` [N·s/m].
+    /// Damping of the head's guide along the beam, `c_y` \[N·s/m\].
     pub head_damping_n_s_per_m: f64,
     /// Phase resistance `R_s` per motor \[Ohm\].
     pub resistance_ohm: [f64; 3],
@@ -139,7 +139,7 @@ impl Hgantry12Params {
     }
 
     /// Thrust constant of motor `drive_idx` with `i_d = 0` per A of the dq current `i_q`
-    /// (the phase current's peak), `1.5 (pi / tau) lambda` [N/A]; 0 for an index out of
+    /// (the phase current's peak), `1.5 (pi / tau) lambda` \[N/A\]; 0 for an index out of
     /// range. 43.1 N/A for the defaults, which is 61 N per A rms.
     pub fn force_constant_n_per_a(&self, drive_idx: usize) -> f64 {
         if drive_idx >= N_DRIVES {
@@ -149,13 +149,13 @@ impl Hgantry12Params {
     }
 
     /// Thrust constant per A rms of the phase current, `sqrt(2)` times
-    /// [`Self::force_constant_n_per_a`] (the datasheet's `k_t`) [N/A_rms].
+    /// [`Self::force_constant_n_per_a`] (the datasheet's `k_t`) \[N/A_rms\].
     pub fn force_constant_n_per_a_rms(&self, drive_idx: usize) -> f64 {
         std::f64::consts::SQRT_2 * self.force_constant_n_per_a(drive_idx)
     }
 
     /// Line-to-line peak back-EMF constant, `sqrt(3) (pi / tau) lambda` (the datasheet's
-    /// `k_e`) [V/(m/s)]; 0 for an index out of range.
+    /// `k_e`) \[V/(m/s)\]; 0 for an index out of range.
     pub fn back_emf_line_to_line_v_s_per_m(&self, drive_idx: usize) -> f64 {
         if drive_idx >= N_DRIVES {
             return 0.0;
@@ -403,7 +403,7 @@ pub type Hgantry12 = Simulated<Hgantry12Physics, N_STATES>;
 #[derive(Debug, Clone)]
 pub struct Hgantry12Physics {
     params: Hgantry12Params,
-    /// `pi / tau` per motor [rad/m], precomputed.
+    /// `pi / tau` per motor \[rad/m\], precomputed.
     electrical_rad_per_m: [f64; 3],
 }
 

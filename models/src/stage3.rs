@@ -50,9 +50,9 @@ pub const DELAY_LINE_CAPACITY: usize = 1024;
 pub struct Stage3Params {
     /// Mover mass `m` \[kg\].
     pub mass_kg: f64,
-    /// Moment of inertia about x at the centre of mass `J_x` [kg·m²].
+    /// Moment of inertia about x at the centre of mass `J_x` \[kg·m²\].
     pub inertia_x_kg_m2: f64,
-    /// Moment of inertia about y at the centre of mass `J_y` [kg·m²].
+    /// Moment of inertia about y at the centre of mass `J_y` \[kg·m²\].
     pub inertia_y_kg_m2: f64,
     /// Centre of mass `(x_0, y_0)` relative to the target point \[m\] (Table 1).
     pub com_xy_m: [f64; 2],

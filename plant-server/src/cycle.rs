@@ -20,13 +20,13 @@ pub const MAX_ARRIVALS: usize = MAX_CONTROLLERS * 2;
 /// New voltages for some drives, taking effect `offset_ns` after the cycle's tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Arrival {
-    /// When the voltages take effect, from the start of the cycle [ns].
+    /// When the voltages take effect, from the start of the cycle \[ns\].
     pub offset_ns: u64,
     /// Bit i set: the arrival sets drive i.
     pub mask: u32,
-    /// d-axis voltages (drives in `mask`) [V].
+    /// d-axis voltages (drives in `mask`) \[V\].
     pub ud_v: [f64; MAX_DRIVES],
-    /// q-axis voltages (drives in `mask`) [V].
+    /// q-axis voltages (drives in `mask`) \[V\].
     pub uq_v: [f64; MAX_DRIVES],
 }
 
@@ -213,19 +213,19 @@ impl CycleCommands {
 /// What bounds a cycle's integration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CycleLimits {
-    /// Cycle length [ns].
+    /// Cycle length \[ns\].
     pub period_ns: u64,
     /// Drives of the plant.
     pub n_drives: usize,
     /// DC bus voltage `V_dc` of the drives: each drive's dq voltage is limited to
-    /// `|u_dq| <= V_dc / sqrt(3)` ([`crate::io::saturate`]) [V].
+    /// `|u_dq| <= V_dc / sqrt(3)` ([`crate::io::saturate`]) \[V\].
     pub bus_voltage_v: f64,
 }
 
 /// What the integration of a cycle applied.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Integrated {
-    /// The voltages in effect at the end of the cycle, after saturation [V].
+    /// The voltages in effect at the end of the cycle, after saturation \[V\].
     pub voltages: DriveVoltages,
     /// Whether any voltage of the cycle was clipped.
     pub clipped: bool,

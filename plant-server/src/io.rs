@@ -18,9 +18,9 @@ use runtime::scenario::PlantConfig;
 pub struct Measurement {
     /// Encoder counts.
     pub encoder_counts: [i64; MAX_ENCODERS],
-    /// Measured d-axis currents [A].
+    /// Measured d-axis currents \[A\].
     pub current_d_a: [f64; MAX_DRIVES],
-    /// Measured q-axis currents [A].
+    /// Measured q-axis currents \[A\].
     pub current_q_a: [f64; MAX_DRIVES],
 }
 

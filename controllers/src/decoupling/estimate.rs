@@ -55,7 +55,7 @@ pub struct ExperimentData {
     pub period_s: f64,
     /// Delay from a sample to its command reaching the motors \[s\].
     pub command_latency_s: f64,
-    /// Measured `(z, theta_x, theta_y)` at each sample [m, rad].
+    /// Measured `(z, theta_x, theta_y)` at each sample \[m, rad\].
     pub positions: Vec<[f64; 3]>,
     /// Motor commands `f_c` computed from each sample.
     pub commands: Vec<[f64; 3]>,
@@ -89,7 +89,7 @@ impl EstimatorConfig {
 pub struct MotorEstimate {
     /// `Omega^i` of eq. (32), as solved by eq. (34).
     pub omega: [f64; N_UNKNOWNS],
-    /// `tau2_i` of eq. (35) [s^2].
+    /// `tau2_i` of eq. (35) \[s^2\].
     pub tau2_s2: f64,
     /// `tau1_i` of eq. (35) \[s\].
     pub tau1_s: f64,
@@ -394,7 +394,7 @@ pub struct ExcitationConfig {
     pub rate_hz: f64,
     /// Length of the experiment \[s\]; seed 003 simulates 1 s (5000 samples).
     pub duration_s: f64,
-    /// Encoder resolution [m or rad per count].
+    /// Encoder resolution \[m or rad per count\].
     pub encoder_resolution_m: f64,
     /// Sample-to-command delay, as the plant-server's lockstep `virtual_latency_us` \[s\].
     pub command_latency_s: f64,
