@@ -3,9 +3,12 @@
 //! the paper reports, computed from our runs, never typed in.
 #![deny(missing_docs)]
 
+pub mod in_process;
+pub mod perturb;
 pub mod seed000;
 pub mod seed002;
 pub mod seed003;
+pub mod sweep;
 
 pub use seed000::{seed000, Seed000Table};
 pub use seed002::{seed002, Seed002Table};
