@@ -14,7 +14,7 @@
 
 use core::fmt;
 
-use crate::od::{object_name, Access, DataType, Entry, ObjectDictionary};
+use crate::od::{object_kind, object_name, Access, DataType, Entry, ObjectDictionary, ObjectKind};
 
 /// Everything before the object lists: file and device information, which do not depend
 /// on the dictionary.
@@ -105,17 +105,15 @@ impl ObjectDictionary {
     }
 }
 
-/// One object: a single VAR section when it has only sub-index 0, else a RECORD section
-/// followed by one section per sub-index.
+/// One object: a single VAR section, or a RECORD section followed by one section per
+/// sub-index (also when sub-index 0 is the only one: an empty PDO mapping).
 fn write_object(out: &mut impl fmt::Write, subs: &[Entry]) -> fmt::Result {
     let index = subs[0].index;
     let name = object_name(index).unwrap_or("Unnamed");
     writeln!(out, "[{index:04X}]")?;
-    if let [var] = subs {
-        if var.sub == 0 {
-            write_var(out, var, name)?;
-            return writeln!(out);
-        }
+    if let (Some(ObjectKind::Var), [var]) = (object_kind(index), subs) {
+        write_var(out, var, name)?;
+        return writeln!(out);
     }
     writeln!(out, "ParameterName={name}")?;
     writeln!(out, "ObjectType=0x9")?;

@@ -22,7 +22,7 @@ use crate::units::Scaling;
 
 mod table;
 
-pub(crate) use table::object_name;
+pub(crate) use table::{object_kind, object_name, ObjectKind};
 
 /// Object indices the drive code refers to.
 pub mod index {

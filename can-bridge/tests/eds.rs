@@ -26,23 +26,23 @@ fn checked_in_eds_matches_the_object_dictionary() {
 fn eds_describes_every_entry_with_type_access_and_default() {
     let od = ObjectDictionary::new(&DeviceParams::new(NodeId::new(5).unwrap()));
     let text = generated();
-    for entry in od.entries() {
-        let single = od
-            .entries()
-            .iter()
-            .filter(|e| e.index == entry.index)
-            .count()
-            == 1;
-        let section = if single && entry.sub == 0 {
-            format!("[{:04X}]", entry.index)
-        } else {
-            format!("[{:04X}sub{:X}]", entry.index, entry.sub)
-        };
+    let body_of = |section: &str| -> &str {
         let start = text
-            .find(&section)
+            .find(section)
             .unwrap_or_else(|| panic!("{section} missing"));
         let body = &text[start..];
-        let body = &body[..body[1..].find("\n[").map_or(body.len(), |end| end + 1)];
+        &body[..body[1..].find("\n[").map_or(body.len(), |end| end + 1)]
+    };
+    for entry in od.entries() {
+        // A record (ObjectType 0x9, also with sub-index 0 alone) has a section per sub-index.
+        let object = format!("[{:04X}]", entry.index);
+        let section = if body_of(&object).contains("ObjectType=0x9") {
+            format!("[{:04X}sub{:X}]", entry.index, entry.sub)
+        } else {
+            assert_eq!(entry.sub, 0, "{object} is a VAR with sub-indices");
+            object
+        };
+        let body = body_of(&section);
         assert!(
             body.contains(&format!("DataType=0x{:04X}", entry.data_type.eds_code())),
             "{section}"

@@ -17,54 +17,78 @@ use DataType::{I16, I32, I8, U16, U32, U8};
 use Limit::{Max, OneOf, Symmetric};
 use Reset::{Device, Fixed};
 
-/// Names of the objects (the entries' names are per sub-index), for the EDS.
-const OBJECT_NAMES: &[(u16, &str)] = &[
-    (0x1000, "Device type"),
-    (0x1001, "Error register"),
-    (0x1016, "Consumer heartbeat time"),
-    (0x1017, "Producer heartbeat time"),
-    (0x1018, "Identity object"),
-    (0x1400, "RPDO1 communication parameter"),
-    (0x1401, "RPDO2 communication parameter"),
-    (0x1402, "RPDO3 communication parameter"),
-    (0x1403, "RPDO4 communication parameter"),
-    (0x1600, "RPDO1 mapping parameter"),
-    (0x1601, "RPDO2 mapping parameter"),
-    (0x1602, "RPDO3 mapping parameter"),
-    (0x1603, "RPDO4 mapping parameter"),
-    (0x1800, "TPDO1 communication parameter"),
-    (0x1801, "TPDO2 communication parameter"),
-    (0x1802, "TPDO3 communication parameter"),
-    (0x1803, "TPDO4 communication parameter"),
-    (0x1A00, "TPDO1 mapping parameter"),
-    (0x1A01, "TPDO2 mapping parameter"),
-    (0x1A02, "TPDO3 mapping parameter"),
-    (0x1A03, "TPDO4 mapping parameter"),
-    (0x2000, "Direct voltage command"),
-    (0x2001, "Current actual dq"),
-    (0x2002, "Simulated fault"),
-    (0x2010, "Position encoder resolution"),
-    (0x603F, "Error code"),
-    (0x6040, "Controlword"),
-    (0x6041, "Statusword"),
-    (0x605A, "Quick stop option code"),
-    (0x6060, "Modes of operation"),
-    (0x6061, "Modes of operation display"),
-    (0x6064, "Position actual value"),
-    (0x606C, "Velocity actual value"),
-    (0x607A, "Target position"),
-    (0x6071, "Target torque"),
-    (0x6075, "Motor rated current"),
-    (0x6076, "Motor rated torque"),
-    (0x6502, "Supported drive modes"),
+/// How CiA 306 describes an object: one value, or a record of sub-indices whose sub-index 0
+/// counts them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum ObjectKind {
+    /// A single value at sub-index 0 (`ObjectType=0x7`).
+    Var,
+    /// A record (`ObjectType=0x9`): sub-index 0 holds the highest sub-index. The PDO
+    /// communication and mapping parameters are records even when sub-index 0 is all they
+    /// hold (TPDO4's mapping: nothing mapped), as CiA 301 defines them and as EDS readers
+    /// (e.g. python canopen's PDO code) index them.
+    Record,
+}
+
+use ObjectKind::{Record, Var};
+
+/// Names and kinds of the objects (the entries' names are per sub-index), for the EDS.
+#[rustfmt::skip] // a table: one object per row
+const OBJECTS: &[(u16, &str, ObjectKind)] = &[
+    (0x1000, "Device type", Var),
+    (0x1001, "Error register", Var),
+    (0x1016, "Consumer heartbeat time", Record),
+    (0x1017, "Producer heartbeat time", Var),
+    (0x1018, "Identity object", Record),
+    (0x1400, "RPDO1 communication parameter", Record),
+    (0x1401, "RPDO2 communication parameter", Record),
+    (0x1402, "RPDO3 communication parameter", Record),
+    (0x1403, "RPDO4 communication parameter", Record),
+    (0x1600, "RPDO1 mapping parameter", Record),
+    (0x1601, "RPDO2 mapping parameter", Record),
+    (0x1602, "RPDO3 mapping parameter", Record),
+    (0x1603, "RPDO4 mapping parameter", Record),
+    (0x1800, "TPDO1 communication parameter", Record),
+    (0x1801, "TPDO2 communication parameter", Record),
+    (0x1802, "TPDO3 communication parameter", Record),
+    (0x1803, "TPDO4 communication parameter", Record),
+    (0x1A00, "TPDO1 mapping parameter", Record),
+    (0x1A01, "TPDO2 mapping parameter", Record),
+    (0x1A02, "TPDO3 mapping parameter", Record),
+    (0x1A03, "TPDO4 mapping parameter", Record),
+    (0x2000, "Direct voltage command", Record),
+    (0x2001, "Current actual dq", Record),
+    (0x2002, "Simulated fault", Var),
+    (0x2010, "Position encoder resolution", Var),
+    (0x603F, "Error code", Var),
+    (0x6040, "Controlword", Var),
+    (0x6041, "Statusword", Var),
+    (0x605A, "Quick stop option code", Var),
+    (0x6060, "Modes of operation", Var),
+    (0x6061, "Modes of operation display", Var),
+    (0x6064, "Position actual value", Var),
+    (0x606C, "Velocity actual value", Var),
+    (0x607A, "Target position", Var),
+    (0x6071, "Target torque", Var),
+    (0x6075, "Motor rated current", Var),
+    (0x6076, "Motor rated torque", Var),
+    (0x6502, "Supported drive modes", Var),
 ];
 
 /// The name of object `index`, if it has one.
 pub(crate) fn object_name(index: u16) -> Option<&'static str> {
-    OBJECT_NAMES
+    OBJECTS
         .iter()
-        .find(|(object, _)| *object == index)
-        .map(|(_, name)| *name)
+        .find(|(object, ..)| *object == index)
+        .map(|(_, name, _)| *name)
+}
+
+/// The kind of object `index`, if it is one.
+pub(crate) fn object_kind(index: u16) -> Option<ObjectKind> {
+    OBJECTS
+        .iter()
+        .find(|(object, ..)| *object == index)
+        .map(|(.., kind)| *kind)
 }
 
 /// Where an entry's value after reset comes from.
