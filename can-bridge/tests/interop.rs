@@ -7,9 +7,12 @@ mod common;
 use std::collections::BTreeMap;
 
 use can_bridge::bus::{EndpointId, LoopbackBus};
+use can_bridge::diag::DropReason;
+use can_bridge::drive::VoltageCommand;
 use can_bridge::drive::{DriveConfig, DriveNode};
-use can_bridge::frame::{Message, NodeId, SdoRequest, SdoResponse};
-use common::node;
+use can_bridge::frame::{CanFrame, Message, NodeId, SdoRequest, SdoResponse};
+use can_bridge::role::drive_sim::{SyncGate, SyncStep};
+use common::{node, Rig};
 
 /// The sections of an EDS (CiA 306 INI syntax): name -> key -> value.
 fn sections(text: &str) -> BTreeMap<String, BTreeMap<String, String>> {
@@ -131,4 +134,169 @@ fn entry_bits(data_type: &str) -> u16 {
         "0x0007" => 32,
         other => panic!("unexpected PDO parameter type {other}"),
     }
+}
+
+/// A drive-sim's bus cycle over the in-memory bus, with the role's SYNC rule: the master
+/// is endpoint 0, the drive-sim (its gate and drives) endpoint 1.
+struct DriveSimSide {
+    gate: SyncGate,
+    /// Whether the plant's latest Sample is unanswered.
+    fresh: bool,
+}
+
+impl DriveSimSide {
+    /// Delivers what is on the bus: the drive-sim's frames to the master, the rest through
+    /// the gate (a SYNC that starts a cycle, or another frame) to the drives.
+    fn pump(&mut self, rig: &mut Rig) {
+        loop {
+            let mut delivered = Vec::new();
+            rig.bus
+                .deliver(rig.now_ns, |from, frame| delivered.push((from, *frame)));
+            if delivered.is_empty() {
+                return;
+            }
+            for (from, frame) in delivered {
+                if from == EndpointId(1) {
+                    let _ = rig.master.on_frame(&frame, rig.now_ns);
+                    continue;
+                }
+                match self
+                    .gate
+                    .on_frame(&frame, rig.now_ns, self.fresh, &rig.drives, true)
+                {
+                    SyncStep::Start | SyncStep::ToNodes => self.deliver_to_drives(rig, &frame),
+                    SyncStep::Held | SyncStep::Replaced => {}
+                }
+            }
+            let mut out = Vec::new();
+            rig.master.flush(&mut |frame| out.push(frame));
+            for frame in out {
+                rig.bus.send(EndpointId(0), frame, rig.now_ns);
+            }
+        }
+    }
+
+    fn deliver_to_drives(&mut self, rig: &mut Rig, frame: &CanFrame) {
+        let now = rig.now_ns;
+        let mut out = Vec::new();
+        for drive in &mut rig.drives {
+            let _ = drive.on_frame(frame, now);
+            drive.poll(now, &mut |f| out.push(f));
+        }
+        for f in out {
+            rig.bus.send(EndpointId(1), f, now);
+        }
+    }
+}
+
+/// A `cangen` flood stalled the closed loop: the drive-sim took any frame with COB-ID 0x080
+/// for a SYNC, so a malformed one (DLC 2) that came while the master's SYNC was held for the
+/// plant replaced it; the nodes then dropped it, sent no TPDOs, and the master waited for
+/// them until its lockstep timeout. A malformed frame on the SYNC COB-ID is counted by each
+/// drive and never replaces the held SYNC, which starts its cycle once the plant answers.
+#[test]
+fn a_malformed_sync_while_a_sync_is_held_does_not_take_its_cycle() {
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    rig.boot(50);
+    assert!(rig.master.all_enabled());
+    let before: Vec<_> = rig.drives.iter().map(|d| *d.counters()).collect();
+    let mut side = DriveSimSide {
+        gate: SyncGate::default(),
+        fresh: false,
+    };
+    rig.now_ns += rig.period_ns;
+    let now = rig.now_ns;
+    let mut out = Vec::new();
+    rig.master.begin_cycle(now, &mut |frame| out.push(frame));
+    for frame in out {
+        rig.bus.send(EndpointId(0), frame, now);
+    }
+    side.pump(&mut rig);
+    assert!(
+        side.gate.holding(),
+        "the plant has not answered: the SYNC waits"
+    );
+    // cangen: `-I 080 -L 2`, and a SYNC with counter 0.
+    for bad in [&[0x12u8, 0x34][..], &[0x00]] {
+        rig.bus
+            .send(EndpointId(2), CanFrame::new(0x080, bad).unwrap(), now);
+    }
+    side.pump(&mut rig);
+    assert!(!rig.master.cycle_complete());
+    // The plant's next Sample: the held SYNC is the master's, and its TPDOs complete the cycle.
+    side.fresh = true;
+    let (sync, _) = side
+        .gate
+        .release(now, side.fresh, None)
+        .expect("the master's SYNC is held");
+    assert_eq!(Message::decode(&sync), Ok(Message::Sync { counter: None }));
+    side.deliver_to_drives(&mut rig, &sync);
+    side.pump(&mut rig);
+    assert!(rig.master.cycle_complete(), "the cycle got its TPDOs");
+    for (drive, before) in rig.drives.iter().zip(&before) {
+        let counted = |reason| drive.counters().get(reason) - before.get(reason);
+        assert_eq!(counted(DropReason::WrongDlc), 1, "node {}", drive.node_id());
+        assert_eq!(
+            counted(DropReason::OutOfRange),
+            1,
+            "node {}",
+            drive.node_id()
+        );
+    }
+}
+
+/// A `candump -l` log replayed with `canplayer` lost plant cycles: a replayed (or a cyclic
+/// PLC) master sends its RPDOs right after the SYNC, without waiting for the TPDOs, and when
+/// the plant's Sample came later than that, the drive-sim held the SYNC, took the RPDOs
+/// meanwhile, and then waited for newer ones: every cycle after it answered a cycle late,
+/// and the last one never. The RPDOs after a SYNC answer its cycle, held or not.
+#[test]
+fn rpdos_that_come_while_their_sync_is_held_answer_its_cycle() {
+    let mut rig = Rig::new(&[1, 2], LoopbackBus::new());
+    rig.boot(50);
+    assert!(rig.master.all_enabled());
+    let mut side = DriveSimSide {
+        gate: SyncGate::default(),
+        fresh: false,
+    };
+    rig.now_ns += rig.period_ns;
+    let now = rig.now_ns;
+    let mut out = Vec::new();
+    rig.master.begin_cycle(now, &mut |frame| out.push(frame));
+    // The master sends the voltages at once, without the TPDOs of this cycle.
+    for drive_idx in 0..2 {
+        rig.master.set_voltage(
+            drive_idx,
+            VoltageCommand {
+                ud_v: 0.0,
+                uq_v: 1.5 + drive_idx as f64,
+            },
+        );
+    }
+    rig.master.send_commands(&mut |frame| out.push(frame));
+    for frame in out {
+        rig.bus.send(EndpointId(0), frame, now);
+    }
+    side.pump(&mut rig);
+    assert!(
+        side.gate.holding(),
+        "the plant has not answered: the SYNC waits"
+    );
+    assert!(
+        rig.drives.iter().all(|d| d.n_voltage_rpdos() > 0),
+        "the drives took the RPDOs"
+    );
+    side.fresh = true;
+    let (sync, answer) = side.gate.release(now, true, None).expect("the held SYNC");
+    side.deliver_to_drives(&mut rig, &sync);
+    assert!(
+        answer.complete(&rig.drives),
+        "the RPDOs that followed the SYNC answer its cycle: the Command goes to the plant"
+    );
+    let applied: Vec<f64> = rig
+        .drives
+        .iter()
+        .map(|d| d.voltage_command().uq_v)
+        .collect();
+    assert_eq!(applied, [1.5, 2.5]);
 }

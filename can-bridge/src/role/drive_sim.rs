@@ -23,7 +23,7 @@ use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
 
 use super::{BusPlan, BusPort, RoleError};
 use crate::drive::{DriveConfig, DriveMeasurement, DriveNode};
-use crate::frame::{cob, CanFrame};
+use crate::frame::{cob, CanFrame, Message};
 use crate::master::MAX_NODES;
 
 /// What a drive-sim run did.
@@ -53,8 +53,8 @@ struct Bridge<'a> {
     services: HilServices<ipc::Service>,
     latest: Option<Sample>,
     answered_seq: Option<u64>,
-    /// A SYNC waiting for a fresh Sample, with its arrival time.
-    held_sync: Option<(CanFrame, u64)>,
+    /// Which SYNCs start a cycle, and the one waiting for a fresh Sample.
+    sync_gate: SyncGate,
     /// The present bus cycle; `None` once answered.
     cycle: Option<BusCycle>,
     /// Whether a Command was published: from then on a node that is not operation
@@ -172,6 +172,90 @@ impl CycleAnswer {
     }
 }
 
+/// The drive-sim's rule for SYNCs: which received frames start a bus cycle, and when.
+///
+/// A SYNC that finds the plant's latest Sample unanswered starts its cycle at once. One that
+/// comes before the plant's next Sample is held until that Sample is there (in realtime for
+/// at most half a period); a newer SYNC replaces a held one (the plant missed a whole
+/// cycle: the earlier one is stale). A held SYNC's cycle is answered by the RPDOs that
+/// arrive after the SYNC, also those that arrive while it is held: a master that sends its
+/// RPDOs right after the SYNC, without waiting for the TPDOs (as a cyclic PLC master does,
+/// or a replayed log), must not lose them to a slow plant. Only a frame that decodes as a
+/// SYNC counts: a malformed frame on the SYNC COB-ID (a DLC above 1, counter 0 or above
+/// 240) starts no cycle and never replaces a held SYNC, which would leave the cycle without
+/// TPDOs; it goes to the nodes, which count and drop it like any malformed frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SyncGate {
+    /// The held SYNC, when it arrived \[ns\], and what answers its cycle as of then.
+    held: Option<(CanFrame, u64, CycleAnswer)>,
+}
+
+/// What [`SyncGate::on_frame`] makes of a received frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SyncStep {
+    /// Not a SYNC (perhaps a malformed frame on its COB-ID): the nodes take it.
+    ToNodes,
+    /// A SYNC that starts its cycle now.
+    Start,
+    /// A SYNC held until the plant's next Sample.
+    Held,
+    /// A SYNC held in place of an earlier held one, which is dropped (stale).
+    Replaced,
+}
+
+impl SyncGate {
+    /// Classifies `frame`, received at `now_ns`; `fresh`: whether the plant's latest Sample
+    /// is still unanswered. A SYNC that is held takes its [`CycleAnswer`] from `nodes` now
+    /// (`started`: whether a Command was published before).
+    pub fn on_frame(
+        &mut self,
+        frame: &CanFrame,
+        now_ns: u64,
+        fresh: bool,
+        nodes: &[DriveNode],
+        started: bool,
+    ) -> SyncStep {
+        let is_sync =
+            frame.id() == cob::SYNC && matches!(Message::decode(frame), Ok(Message::Sync { .. }));
+        if !is_sync {
+            return SyncStep::ToNodes;
+        }
+        if fresh {
+            return SyncStep::Start;
+        }
+        let answer = CycleAnswer::at_sync(nodes, started);
+        match self.held.replace((*frame, now_ns, answer)) {
+            Some(_) => SyncStep::Replaced,
+            None => SyncStep::Held,
+        }
+    }
+
+    /// Whether a SYNC is held.
+    pub fn holding(&self) -> bool {
+        self.held.is_some()
+    }
+
+    /// The held SYNC and what answers its cycle, if it may start the cycle at `now_ns`: the
+    /// plant's Sample is `fresh`, or the SYNC waited longer than `max_hold_ns` (`None`: no
+    /// limit, as in lockstep).
+    pub fn release(
+        &mut self,
+        now_ns: u64,
+        fresh: bool,
+        max_hold_ns: Option<u64>,
+    ) -> Option<(CanFrame, CycleAnswer)> {
+        let (sync, since_ns, answer) = self.held?;
+        let waited_too_long =
+            max_hold_ns.is_some_and(|max_ns| now_ns.saturating_sub(since_ns) > max_ns);
+        if fresh || waited_too_long {
+            self.held = None;
+            Some((sync, answer))
+        } else {
+            None
+        }
+    }
+}
+
 /// Runs the drive-sim until the plant's end-of-run Sample or `stop`.
 pub fn run(
     plan: &BusPlan,
@@ -239,7 +323,7 @@ pub fn run(
         services,
         latest: Some(first),
         answered_seq: None,
-        held_sync: None,
+        sync_gate: SyncGate::default(),
         cycle: None,
         started: false,
         faulted: [false; MAX_DRIVES],
@@ -276,22 +360,20 @@ impl Bridge<'_> {
                 self.latest = Some(sample);
             }
             let now = monotonic_ns();
-            if let Some((sync, since_ns)) = self.held_sync {
-                let waited_ns = now.saturating_sub(since_ns);
-                if self.fresh() || (!self.plan.lockstep && waited_ns > self.plan.period_ns / 2) {
-                    self.held_sync = None;
-                    self.feed_sync(&sync, now)?;
-                }
+            // In realtime a held SYNC waits at most half a period for the plant.
+            let max_hold_ns = (!self.plan.lockstep).then_some(self.plan.period_ns / 2);
+            if let Some((sync, answer)) = self.sync_gate.release(now, self.fresh(), max_hold_ns) {
+                self.feed_sync(&sync, now, Some(answer))?;
             }
             // While a SYNC is held, wait for the plant rather than the bus.
-            let timeout = if self.held_sync.is_some() {
+            let timeout = if self.sync_gate.holding() {
                 Duration::ZERO
             } else {
                 Duration::from_micros(200)
             };
             match self.port.recv(timeout, now)? {
                 Some(frame) => self.on_frame(&frame, monotonic_ns())?,
-                None if self.held_sync.is_some() => {
+                None if self.sync_gate.holding() => {
                     self.sample_rx.block(Duration::from_micros(200))?;
                 }
                 None => {}
@@ -349,16 +431,18 @@ impl Bridge<'_> {
     }
 
     fn on_frame(&mut self, frame: &CanFrame, now: u64) -> Result<(), RoleError> {
-        if frame.id() == cob::SYNC {
-            if self.fresh() {
-                return self.feed_sync(frame, now);
-            }
-            // A second SYNC while one is held means the plant missed a whole cycle:
-            // the earlier one is dropped (counted), the nodes see the newer one.
-            if self.held_sync.replace((*frame, now)).is_some() {
+        let fresh = self.fresh();
+        match self
+            .sync_gate
+            .on_frame(frame, now, fresh, &self.nodes, self.started)
+        {
+            SyncStep::Start => return self.feed_sync(frame, now, None),
+            SyncStep::Held => return Ok(()),
+            SyncStep::Replaced => {
                 self.summary.n_stale_syncs += 1;
+                return Ok(());
             }
-            return Ok(());
+            SyncStep::ToNodes => {}
         }
         for node_idx in 0..self.nodes.len() {
             if let Err(err) = self.nodes[node_idx].on_frame(frame, now) {
@@ -369,8 +453,14 @@ impl Bridge<'_> {
         self.maybe_answer(now)
     }
 
-    /// Hands a SYNC to the nodes with the latest Sample as their measurement.
-    fn feed_sync(&mut self, sync: &CanFrame, now: u64) -> Result<(), RoleError> {
+    /// Hands a SYNC to the nodes with the latest Sample as their measurement; `held`: what
+    /// answers its cycle, taken when it arrived (see [`SyncGate`]), else as of now.
+    fn feed_sync(
+        &mut self,
+        sync: &CanFrame,
+        now: u64,
+        held: Option<CycleAnswer>,
+    ) -> Result<(), RoleError> {
         let sample = self.latest.unwrap_or_default();
         if !self.fresh() {
             self.summary.n_stale_syncs += 1;
@@ -407,7 +497,7 @@ impl Bridge<'_> {
         self.cycle = Some(BusCycle {
             sample,
             sync_ns: now,
-            answer: CycleAnswer::at_sync(&self.nodes, self.started),
+            answer: held.unwrap_or_else(|| CycleAnswer::at_sync(&self.nodes, self.started)),
         });
         self.port.end_cycle(self.plan.period_ns);
         self.poll_nodes(now)
@@ -506,6 +596,50 @@ impl Bridge<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sync_gate_holds_a_sync_until_the_sample_is_fresh_and_counts_a_replaced_one_stale() {
+        let sync = Message::Sync { counter: None }.encode();
+        let newer = Message::Sync { counter: Some(7) }.encode();
+        let mut gate = SyncGate::default();
+        let released =
+            |gate: &mut SyncGate, now, fresh, max| gate.release(now, fresh, max).map(|r| r.0);
+        assert_eq!(gate.on_frame(&sync, 0, true, &[], false), SyncStep::Start);
+        assert!(!gate.holding());
+        assert_eq!(gate.on_frame(&sync, 10, false, &[], false), SyncStep::Held);
+        assert_eq!(
+            gate.on_frame(&newer, 20, false, &[], false),
+            SyncStep::Replaced
+        );
+        // Lockstep: no limit; realtime: at most the given hold.
+        assert_eq!(released(&mut gate, 1_000_000_000, false, None), None);
+        assert_eq!(released(&mut gate, 1_000, false, Some(2_000)), None);
+        assert_eq!(released(&mut gate, 2_021, false, Some(2_000)), Some(newer));
+        assert!(!gate.holding());
+        assert_eq!(gate.on_frame(&sync, 30, false, &[], false), SyncStep::Held);
+        assert_eq!(released(&mut gate, 31, true, None), Some(sync));
+    }
+
+    #[test]
+    fn sync_gate_passes_malformed_frames_on_the_sync_cob_id_to_the_nodes() {
+        let mut gate = SyncGate::default();
+        let sync = Message::Sync { counter: None }.encode();
+        assert_eq!(gate.on_frame(&sync, 0, false, &[], false), SyncStep::Held);
+        for bad in [&[1u8, 2][..], &[0], &[241], &[0; 8]] {
+            let frame = CanFrame::new(cob::SYNC, bad).unwrap();
+            assert_eq!(
+                gate.on_frame(&frame, 1, false, &[], false),
+                SyncStep::ToNodes,
+                "{frame}"
+            );
+            assert_eq!(
+                gate.on_frame(&frame, 1, true, &[], false),
+                SyncStep::ToNodes,
+                "{frame}"
+            );
+        }
+        assert_eq!(gate.release(2, true, None).map(|r| r.0), Some(sync));
+    }
 
     #[test]
     fn encoder_velocity_is_counts_over_sim_time_between_samples() {
