@@ -521,23 +521,7 @@ impl Master {
             self.sync_counter
         });
         out(Message::Sync { counter }.encode());
-        if let Some(next) = self.next_heartbeat_ns {
-            if now_ns >= next {
-                let period_ns = u64::from(self.config.heartbeat_period_ms) * 1_000_000;
-                self.tx.push(
-                    Message::Heartbeat {
-                        node: self.config.node_id,
-                        state: NmtState::Operational,
-                    }
-                    .encode(),
-                );
-                let mut next = next.saturating_add(period_ns);
-                if next <= now_ns {
-                    next = now_ns.saturating_add(period_ns);
-                }
-                self.next_heartbeat_ns = Some(next);
-            }
-        }
+        self.heartbeat_if_due(now_ns);
         for slot_idx in 0..MAX_NODES {
             self.run_timers(slot_idx, now_ns);
         }
@@ -573,6 +557,41 @@ impl Master {
         while let Some(frame) = self.tx.pop() {
             out(frame);
         }
+    }
+
+    /// Runs what is due at `now_ns` between cycles, the master's heartbeat, and hands the
+    /// queued frames to `out`. Call it while a cycle waits (for TPDOs, for the controller):
+    /// the heartbeat keeps its period however long a cycle takes (CiA 301 7.2.8.3.2.1), so
+    /// the drives' consumers do not take a slow cycle for a lost master.
+    pub fn poll(&mut self, now_ns: u64, out: &mut impl FnMut(CanFrame)) {
+        if self.started {
+            self.heartbeat_if_due(now_ns);
+        }
+        self.flush(out);
+    }
+
+    /// Queues the master's heartbeat if its period is due at `now_ns`.
+    fn heartbeat_if_due(&mut self, now_ns: u64) {
+        let Some(next) = self.next_heartbeat_ns else {
+            return;
+        };
+        if now_ns < next {
+            return;
+        }
+        let period_ns = u64::from(self.config.heartbeat_period_ms) * 1_000_000;
+        self.tx.push(
+            Message::Heartbeat {
+                node: self.config.node_id,
+                state: NmtState::Operational,
+            }
+            .encode(),
+        );
+        // Keep the phase, but never queue a burst after a long pause.
+        let mut next = next.saturating_add(period_ns);
+        if next <= now_ns {
+            next = now_ns.saturating_add(period_ns);
+        }
+        self.next_heartbeat_ns = Some(next);
     }
 
     /// Hands frames queued by [`on_frame`](Self::on_frame) (boot steps) to `out`.

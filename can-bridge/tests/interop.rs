@@ -300,3 +300,62 @@ fn rpdos_that_come_while_their_sync_is_held_answer_its_cycle() {
         .collect();
     assert_eq!(applied, [1.5, 2.5]);
 }
+
+/// With the flood's stall the master waited for TPDOs for seconds and sent no heartbeat
+/// meanwhile (it went out only when a cycle began), so its drives took it for lost. CiA 301
+/// has the producer send at its period whatever else it does: while one cycle waits (for
+/// TPDOs that do not come, for the controller) the master's heartbeat goes on every 50 ms,
+/// and a drive monitoring it with a short consumer time stays operation enabled.
+#[test]
+fn master_heartbeat_keeps_its_period_while_a_cycle_waits() {
+    use can_bridge::cia402::PowerState;
+    use can_bridge::frame::NmtState;
+    use can_bridge::master::{Master, MasterConfig};
+
+    // The drive's SYNC and RPDO watchdogs are off: only its heartbeat consumer watches.
+    let drive = DriveNode::new(
+        DriveConfig {
+            sync_timeout_ns: 0,
+            rpdo_timeout_ns: 0,
+            ..DriveConfig::new(node(1))
+        },
+        0,
+    );
+    let master = Master::new(MasterConfig::new(&[node(1)]).unwrap());
+    let mut rig = Rig::with_parts(master, vec![drive], LoopbackBus::new());
+    rig.boot(50);
+    assert!(rig.master.all_enabled());
+    // Configured by the master: its heartbeat is monitored with 150 ms.
+    assert_eq!(rig.drives[0].od().get(0x1016, 1), Some(0x007F_0096));
+    rig.now_ns += rig.period_ns;
+    let start = rig.now_ns;
+    rig.master.begin_cycle(start, &mut |_| {});
+    // One cycle that waits 1 s (its SYNC is lost): the master only polls meanwhile.
+    let mut beats = Vec::new();
+    for step in 1..=100u64 {
+        let now = start + step * 10_000_000;
+        let mut out = Vec::new();
+        rig.master.poll(now, &mut |frame| out.push(frame));
+        for frame in out {
+            if frame.id() == 0x77F {
+                beats.push(now);
+            }
+            rig.bus.send(EndpointId(0), frame, now);
+        }
+        let mut delivered = Vec::new();
+        rig.bus.deliver(now, |_, frame| delivered.push(*frame));
+        for frame in delivered {
+            let _ = rig.drives[0].on_frame(&frame, now);
+        }
+        rig.drives[0].poll(now, &mut |_| {});
+    }
+    let gaps: Vec<u64> = beats.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(
+        beats.len() >= 19 && gaps.iter().all(|g| *g <= 50_000_000),
+        "{} heartbeats in 1 s, gaps {gaps:?} ns",
+        beats.len()
+    );
+    let drive = &rig.drives[0];
+    assert_eq!(drive.nmt_state(), NmtState::Operational);
+    assert_eq!(drive.power_state(), PowerState::OperationEnabled);
+}

@@ -386,7 +386,8 @@ impl Bridge<'_> {
         }
     }
 
-    /// Processes frames for at most `wait` (returns after the first one).
+    /// Processes frames for at most `wait` (returns after the first one), and sends what
+    /// is due meanwhile (the master's heartbeat).
     fn pump(&mut self, wait: Duration) -> Result<(), RoleError> {
         let now = monotonic_ns();
         if let Some(frame) = self.port.recv(wait, now)? {
@@ -402,12 +403,18 @@ impl Bridge<'_> {
                     self.port.warn_dropped(&err, now);
                 }
             }
-            let mut out = Vec::with_capacity(8);
-            self.master.flush(&mut |frame| out.push(frame));
-            for frame in &out {
-                self.port.send(frame)?;
-            }
             self.log_events();
+        }
+        self.poll_master()
+    }
+
+    /// Sends what the master has due or queued (heartbeat, answers to frames).
+    fn poll_master(&mut self) -> Result<(), RoleError> {
+        let mut out = Vec::with_capacity(8);
+        self.master
+            .poll(monotonic_ns(), &mut |frame| out.push(frame));
+        for frame in &out {
+            self.port.send(frame)?;
         }
         Ok(())
     }
@@ -437,7 +444,9 @@ impl Bridge<'_> {
             if now >= deadline {
                 break;
             }
-            // The controller answers within microseconds; frames (heartbeats) can wait.
+            // The controller answers within microseconds; received frames can wait, but
+            // the heartbeat goes out on time however long it takes.
+            self.poll_master()?;
             self.command_rx
                 .block(Duration::from_nanos((deadline - now).min(100_000)))?;
         }
