@@ -92,6 +92,11 @@ impl VmCommand {
 pub struct VmSpec {
     /// (path in the VM, path on the host). Executables also get their shared libraries.
     pub files: Vec<(String, PathBuf)>,
+    /// (directory in the VM, directory on the host): copied as they are (symlinks kept,
+    /// modification times preserved); ELF files in them get their shared libraries.
+    pub trees: Vec<(String, PathBuf)>,
+    /// Patterns (tar `--exclude`) left out of every tree.
+    pub excludes: Vec<String>,
     /// Run in order; a failing command does not stop the later ones.
     pub commands: Vec<VmCommand>,
     /// vcan interfaces created (and set up) before the commands run.
@@ -105,6 +110,8 @@ impl VmSpec {
     pub fn new(timeout: Duration) -> Self {
         Self {
             files: Vec::new(),
+            trees: Vec::new(),
+            excludes: Vec::new(),
             commands: Vec::new(),
             vcan: vec!["vcan0".into(), "vcan1".into()],
             timeout,
@@ -114,6 +121,49 @@ impl VmSpec {
     /// Puts host file `host` at `vm_path` (absolute) in the VM.
     pub fn file(mut self, vm_path: &str, host: impl Into<PathBuf>) -> Self {
         self.files.push((vm_path.to_owned(), host.into()));
+        self
+    }
+
+    /// Puts the contents of host directory `host` at `vm_dir` (absolute) in the VM.
+    pub fn tree(mut self, vm_dir: &str, host: impl Into<PathBuf>) -> Self {
+        self.trees.push((vm_dir.to_owned(), host.into()));
+        self
+    }
+
+    /// Leaves what matches `pattern` (tar `--exclude`: a name or glob at any depth) out
+    /// of every tree.
+    pub fn exclude(mut self, pattern: &str) -> Self {
+        self.excludes.push(pattern.to_owned());
+        self
+    }
+
+    /// Puts the independent CAN tools of `tools` into the VM at their host paths (so a
+    /// command line naming them works natively and in the VM alike): the python
+    /// interpreter with its standard library (without tests, IDLE, Tk, lib2to3 and the
+    /// static libpython), the unpacked CANopen stack, and the can-utils programs.
+    pub fn tools(mut self, tools: &Tools) -> Self {
+        self = self.file(&path_str(&tools.python), &tools.python);
+        for dir in [&tools.python_lib, &tools.python_site] {
+            self = self.tree(&path_str(dir), dir);
+        }
+        for unwanted in [
+            "./config-3.*",
+            "./test",
+            "./idlelib",
+            "./tkinter",
+            "./turtledemo",
+            "./lib2to3",
+            "./ensurepip",
+            "./pydoc_data",
+            "_test*.so",
+            "xx*.so",
+        ] {
+            self = self.exclude(unwanted);
+        }
+        for name in CAN_UTILS {
+            let exe = tools.can_utils.join(name);
+            self = self.file(&path_str(&exe), exe);
+        }
         self
     }
 
@@ -143,6 +193,10 @@ impl VmSpec {
         self.vcan = ifaces.iter().map(|i| (*i).to_owned()).collect();
         self
     }
+}
+
+fn path_str(path: &Path) -> String {
+    path.to_string_lossy().into_owned()
 }
 
 fn vm_bin_path(host: &Path) -> String {
@@ -461,6 +515,19 @@ fn validate(spec: &VmSpec) -> Result<(), VmError> {
             return Err(VmError::Build(format!("bad interface name {iface:?}")));
         }
     }
+    for (vm, host) in &spec.trees {
+        if !vm.starts_with('/') || vm.contains('=') {
+            return Err(VmError::Build(format!(
+                "VM directory must be absolute without '=': {vm}"
+            )));
+        }
+        if !host.is_dir() {
+            return Err(VmError::Build(format!(
+                "host directory {} (for {vm}) does not exist",
+                host.display()
+            )));
+        }
+    }
     for (vm, host) in &spec.files {
         if !vm.starts_with('/') || vm.contains('=') {
             return Err(VmError::Build(format!(
@@ -486,18 +553,53 @@ fn echo_enabled() -> bool {
 pub struct Prepared {
     /// Kernel image to boot.
     pub kernel: PathBuf,
-    /// Directory with the four CAN modules.
+    /// Directory with the CAN modules.
     pub modules: PathBuf,
     /// Static busybox.
     pub busybox: PathBuf,
 }
 
-/// Runs `tests/vm/prepare.sh`: checks (outside CI: installs) host packages and
-/// fetches/caches the kernel.
-pub fn prepare() -> Result<Prepared, VmError> {
+/// The independent CAN tools the suite runs against `can-bridge`, as `prepare.sh` found or
+/// fetched them on this host; [`VmSpec::tools`] puts them into the VM at the same paths.
+#[derive(Debug, Clone)]
+pub struct Tools {
+    /// Debian's `python3.11`.
+    pub python: PathBuf,
+    /// Its standard library directory.
+    pub python_lib: PathBuf,
+    /// The unpacked wheels of `tests/vm/python/requirements.txt` (canopen, python-can, ...),
+    /// for `PYTHONPATH`.
+    pub python_site: PathBuf,
+    /// Directory holding the can-utils programs [`CAN_UTILS`].
+    pub can_utils: PathBuf,
+}
+
+/// The can-utils programs the suite uses.
+pub const CAN_UTILS: [&str; 4] = ["cangen", "candump", "canplayer", "cansend"];
+
+/// What `prepare.sh` printed: its `KEY=VALUE` lines, and its diagnostics.
+struct PrepareOutput {
+    lines: BTreeMap<String, PathBuf>,
+    stderr: String,
+}
+
+impl PrepareOutput {
+    fn get(&self, key: &str) -> Result<PathBuf, VmError> {
+        self.lines.get(key).cloned().ok_or_else(|| {
+            VmError::Prerequisite(format!(
+                "prepare.sh printed no {key} (printed {:?}):\n{}",
+                self.lines, self.stderr
+            ))
+        })
+    }
+}
+
+/// Runs `tests/vm/prepare.sh ARGS`.
+fn run_prepare(args: &[&str]) -> Result<PrepareOutput, VmError> {
     let script = scripts_dir().join("prepare.sh");
     let out = Command::new("bash")
         .arg(&script)
+        .args(args)
         .stdin(Stdio::null())
         .output()
         .map_err(|e| VmError::Prerequisite(format!("cannot run bash {}: {e}", script.display())))?;
@@ -509,21 +611,55 @@ pub fn prepare() -> Result<Prepared, VmError> {
             out.status
         )));
     }
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let get = |key: &str| {
-        stdout
-            .lines()
-            .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix('=')))
-            .map(PathBuf::from)
-            .ok_or_else(|| {
-                VmError::Prerequisite(format!("prepare.sh printed no {key}:\n{stdout}\n{stderr}"))
-            })
+    let lines = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_once('='))
+        .map(|(k, v)| (k.to_owned(), PathBuf::from(v)))
+        .collect();
+    Ok(PrepareOutput { lines, stderr })
+}
+
+fn tools_of(out: &PrepareOutput) -> Result<Tools, VmError> {
+    let tools = Tools {
+        python: out.get("VM_PYTHON")?,
+        python_lib: out.get("VM_PYTHON_LIB")?,
+        python_site: out.get("VM_PYTHON_SITE")?,
+        can_utils: out.get("VM_CAN_UTILS")?,
     };
+    let mut paths = vec![
+        tools.python.clone(),
+        tools.python_lib.clone(),
+        tools.python_site.clone(),
+    ];
+    paths.extend(CAN_UTILS.iter().map(|name| tools.can_utils.join(name)));
+    for path in paths {
+        if !path.exists() {
+            return Err(VmError::Prerequisite(format!(
+                "{} does not exist although prepare.sh reported it (install: \
+                 apt-get install -y --no-install-recommends can-utils python3.11; \
+                 then rerun tests/vm/prepare.sh)",
+                path.display()
+            )));
+        }
+    }
+    Ok(tools)
+}
+
+/// Runs `tests/vm/prepare.sh`: checks (outside CI: installs) host packages and
+/// fetches/caches the kernel and the Python CANopen stack.
+pub fn prepare() -> Result<Prepared, VmError> {
+    let out = run_prepare(&[])?;
     Ok(Prepared {
-        kernel: get("VM_KERNEL")?,
-        modules: get("VM_MODULES")?,
-        busybox: get("VM_BUSYBOX")?,
+        kernel: out.get("VM_KERNEL")?,
+        modules: out.get("VM_MODULES")?,
+        busybox: out.get("VM_BUSYBOX")?,
     })
+}
+
+/// Runs `tests/vm/prepare.sh --tools-only`: the can-utils and the Python CANopen stack
+/// (installed or fetched outside CI), without the kernel, for a native run too.
+pub fn prepare_tools() -> Result<Tools, VmError> {
+    tools_of(&run_prepare(&["--tools-only"])?)
 }
 
 static RUN_COUNTER: AtomicUsize = AtomicUsize::new(0);
@@ -570,10 +706,15 @@ pub fn build_initramfs(spec: &VmSpec, prepared: &Prepared, out: &Path) -> Result
         .env("VM_MODULES", &prepared.modules)
         .env("VM_BUSYBOX", &prepared.busybox)
         .stdin(Stdio::null());
-    for (vm, host) in &spec.files {
-        let mut arg = std::ffi::OsString::from(format!("{vm}="));
-        arg.push(host.as_os_str());
-        cmd.arg("--file").arg(arg);
+    for (flag, list) in [("--file", &spec.files), ("--tree", &spec.trees)] {
+        for (vm, host) in list {
+            let mut arg = std::ffi::OsString::from(format!("{vm}="));
+            arg.push(host.as_os_str());
+            cmd.arg(flag).arg(arg);
+        }
+    }
+    for pattern in &spec.excludes {
+        cmd.arg("--exclude").arg(pattern);
     }
     let o = cmd
         .output()
@@ -893,6 +1034,9 @@ pub fn run_native(spec: &VmSpec) -> Result<VmOutcome, VmError> {
 /// A minimal test runner for binaries that run on vcan (the `vcan-suite`
 /// binary): named cases, `VCAN-CASE` result lines, a summary, exit status.
 pub mod suite {
+    use std::collections::BTreeMap;
+    use std::path::PathBuf;
+    use std::sync::OnceLock;
     use std::time::Instant;
 
     /// What a case returns.
@@ -940,11 +1084,58 @@ pub mod suite {
             .collect()
     }
 
-    /// Runs `cases` per the command line (`--list`, `--exact NAME`, or
-    /// substring filters) and returns the process exit code: 0 only when at
-    /// least one case ran and all passed.
+    /// Option that names a tool for the cases: `--tool NAME=PATH`.
+    pub const TOOL_OPTION: &str = "--tool";
+
+    static TOOLS: OnceLock<BTreeMap<String, PathBuf>> = OnceLock::new();
+
+    /// The path given as `--tool name=PATH`; the error says how the suite must be started.
+    pub fn tool(name: &str) -> Result<PathBuf, String> {
+        TOOLS
+            .get()
+            .and_then(|tools| tools.get(name))
+            .cloned()
+            .ok_or_else(|| {
+                format!(
+                    "vcan-suite was started without {TOOL_OPTION} {name}=PATH \
+                     (tests/tests/vcan.rs passes it; see tests/vm/README.md)"
+                )
+            })
+    }
+
+    /// Splits the command line into `--tool` settings and the rest.
+    fn take_tools(args: Vec<String>) -> Result<(BTreeMap<String, PathBuf>, Vec<String>), String> {
+        let mut tools = BTreeMap::new();
+        let mut rest = Vec::new();
+        let mut args = args.into_iter();
+        while let Some(arg) = args.next() {
+            if arg != TOOL_OPTION {
+                rest.push(arg);
+                continue;
+            }
+            let setting = args
+                .next()
+                .ok_or_else(|| format!("{TOOL_OPTION} needs NAME=PATH"))?;
+            let (name, path) = setting
+                .split_once('=')
+                .ok_or_else(|| format!("{TOOL_OPTION} {setting}: expected NAME=PATH"))?;
+            tools.insert(name.to_owned(), PathBuf::from(path));
+        }
+        Ok((tools, rest))
+    }
+
+    /// Runs `cases` per the command line (`--list`, `--exact NAME`, substring
+    /// filters, and `--tool NAME=PATH` for [`tool`]) and returns the process exit
+    /// code: 0 only when at least one case ran and all passed.
     pub fn main(cases: &[Case]) -> std::process::ExitCode {
-        let args: Vec<String> = std::env::args().skip(1).collect();
+        let (tools, args) = match take_tools(std::env::args().skip(1).collect()) {
+            Ok(split) => split,
+            Err(e) => {
+                eprintln!("vcan-suite: {e}");
+                return std::process::ExitCode::FAILURE;
+            }
+        };
+        let _ = TOOLS.set(tools);
         if args.iter().any(|a| a == "--list") {
             for (name, _) in cases {
                 println!("{name}");

@@ -2,6 +2,7 @@
 # Build the initramfs of the vcan VM.
 #
 # usage: build-initramfs.sh --out FILE --commands FILE [--file VMPATH=HOSTPATH]...
+#                           [--tree VMDIR=HOSTDIR]... [--exclude PATTERN]...
 #                           [--vcan vcan0,vcan1] [--gzip]
 #
 #   --commands FILE   sh fragment sourced by /init (see tests/src/vm.rs for the
@@ -11,6 +12,12 @@
 #                     same path, plus the dynamic loader
 #                     (ELF files are copied with `objcopy --strip-debug` when
 #                     objcopy exists, unless GANTRY_VM_NO_STRIP=1)
+#   --tree V=H        put the contents of host directory H at VM directory V, as
+#                     they are (symlinks kept, modification times preserved, so
+#                     .pyc files stay valid; ELF files not stripped); every shared
+#                     library an ELF file in it needs is added as for --file
+#   --exclude P       leave out of every --tree what matches P (tar --exclude:
+#                     a name or glob, matched at any depth)
 #   --vcan LIST       vcan interfaces /init creates (default vcan0,vcan1)
 #   --gzip            gzip -1 the archive (default: uncompressed, which boots
 #                     faster under TCG and builds faster)
@@ -22,12 +29,14 @@ here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 die() { echo "vm/build-initramfs: ERROR: $*" >&2; exit 1; }
 
 out= commands= vcan="vcan0,vcan1" gz=0
-files=()
+files=() trees=() excludes=()
 while (($#)); do
     case $1 in
         --out) out=$2; shift 2 ;;
         --commands) commands=$2; shift 2 ;;
         --file) files+=("$2"); shift 2 ;;
+        --tree) trees+=("$2"); shift 2 ;;
+        --exclude) excludes+=(--exclude="$2"); shift 2 ;;
         --vcan) vcan=$2; shift 2 ;;
         --gzip) gz=1; shift ;;
         *) die "unknown argument $1" ;;
@@ -51,7 +60,7 @@ mknod -m 600 "$stage/dev/console" c 5 1 2>/dev/null || true
 mknod -m 666 "$stage/dev/null" c 1 3 2>/dev/null || true
 
 : > "$stage/gantry/modules"
-for m in can can-raw can-dev vcan; do
+for m in can can-raw can-bcm can-dev vcan; do
     [[ -f "$VM_MODULES/$m.ko" ]] || die "missing $VM_MODULES/$m.ko (rerun prepare.sh)"
     cp "$VM_MODULES/$m.ko" "$stage/lib/modules/gantry/"
     echo "$m" >> "$stage/gantry/modules"
@@ -101,6 +110,19 @@ for spec in "${files[@]}"; do
         objcopy --strip-debug "$stage$vm" 2>/dev/null || cp -L "$host" "$stage$vm"
     fi
     if [[ -x $host ]]; then add_libs "$host"; fi
+done
+
+for spec in "${trees[@]}"; do
+    vm=${spec%%=*} host=${spec#*=}
+    [[ $vm == /* ]] || die "VM path must be absolute: $spec"
+    case $vm in /proc*|/sys*|/dev*|/run*) die "$vm would be hidden by a mount in the VM" ;; esac
+    [[ -d $host ]] || die "host directory does not exist: $host (for $vm)"
+    mkdir -p "$stage$vm"
+    tar -C "$host" "${excludes[@]}" -cf - . | tar -C "$stage$vm" -xpf - \
+        || die "copying $host to $vm failed"
+    while IFS= read -r -d '' f; do
+        if [[ $(head -c 4 "$f" | od -An -tx1 | tr -d ' ') == 7f454c46 ]]; then add_libs "$f"; fi
+    done < <(find "$stage$vm" -type f \( -name '*.so' -o -name '*.so.*' -o -perm -u+x \) -print0)
 done
 
 mkdir -p "$(dirname "$out")"

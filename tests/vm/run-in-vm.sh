@@ -2,8 +2,8 @@
 # Run one executable inside the vcan VM (manual / CI debugging entry point;
 # the Rust harness in tests/src/vm.rs does the same with several commands).
 #
-# usage: run-in-vm.sh [--timeout SECONDS] [--file VMPATH=HOSTPATH]... [--vcan LIST]
-#                     [--keep DIR] -- EXECUTABLE [ARGS...]
+# usage: run-in-vm.sh [--timeout SECONDS] [--file VMPATH=HOSTPATH]... [--tree VMDIR=HOSTDIR]...
+#                     [--exclude PATTERN]... [--vcan LIST] [--keep DIR] -- EXECUTABLE [ARGS...]
 # Exit status: the executable's exit code inside the VM; 125 when the VM
 # failed (setup error, no sentinel, timeout).
 set -euo pipefail
@@ -14,6 +14,8 @@ while (($#)); do
     case $1 in
         --timeout) timeout=$2; shift 2 ;;
         --file) extra+=(--file "$2"); shift 2 ;;
+        --tree) extra+=(--tree "$2"); shift 2 ;;
+        --exclude) extra+=(--exclude "$2"); shift 2 ;;
         --vcan) vcan=$2; shift 2 ;;
         --keep) keep=$2; shift 2 ;;
         --) shift; break ;;
