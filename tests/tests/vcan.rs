@@ -4,7 +4,11 @@
 //! case that does not exist (must exit non-zero: proves that exit codes cross
 //! the VM boundary and that an empty selection is not a pass), and one case
 //! alone. Set `GANTRY_VCAN_MODE=vm` to force the VM on a kernel with vcan. The `hil`
-//! binary (built if missing or stale) goes along for the closed loop over CAN.
+//! binary (built if missing or stale) goes along for the closed loop over CAN, and so do
+//! the independent CAN tools the suite runs against it (`tests/vm/prepare.sh
+//! --tools-only`: can-utils, Debian's python3.11 with the `canopen` and `python-can`
+//! wheels, the scripts of tests/vm/python and can-bridge/drive.eds), each at its host path
+//! so the suite's `--tool` options name the same files natively and in the VM.
 
 use std::path::Path;
 use std::process::Command;
@@ -35,10 +39,32 @@ fn vcan_suite_passes_on_real_vcan() {
         "vcan-suite lists too few cases: {expected:?}"
     );
     let vm_exe = format!("{}/vcan-suite", vm::VM_BIN_DIR);
+    // A missing tool fails here, with the command that installs it.
+    let tools = vm::prepare_tools().unwrap_or_else(|e| panic!("{e}"));
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ is in the workspace");
+    let scripts = repo.join("tests/vm/python");
+    let eds = repo.join("can-bridge/drive.eds");
+    let as_str = |p: &Path| p.to_string_lossy().into_owned();
+    let tool_args: Vec<String> = [
+        ("python", as_str(&tools.python)),
+        ("python-site", as_str(&tools.python_site)),
+        ("python-scripts", as_str(&scripts)),
+        ("eds", as_str(&eds)),
+        ("can-utils", as_str(&tools.can_utils)),
+    ]
+    .iter()
+    .flat_map(|(name, path)| [suite::TOOL_OPTION.to_owned(), format!("{name}={path}")])
+    .collect();
+    let tool_refs: Vec<&str> = tool_args.iter().map(String::as_str).collect();
     // The closed-loop case runs the `hil` binary, which it finds next to itself.
     let spec = VmSpec::new(Duration::from_secs(600))
-        .executable("suite", Path::new(SUITE), &[])
+        .executable("suite", Path::new(SUITE), &tool_refs)
         .file(&format!("{}/hil", vm::VM_BIN_DIR), tests::hil_bin())
+        .tools(&tools)
+        .tree(&as_str(&scripts), &scripts)
+        .file(&as_str(&eds), &eds)
         .command(VmCommand::new(
             "no-such-case",
             &[&vm_exe, "--exact", "no_such_case"],

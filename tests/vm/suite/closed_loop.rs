@@ -11,11 +11,13 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use can_bridge::frame::{Message, NmtState};
+use can_bridge::io::SocketCanBus;
 use tests::vm::suite::CaseResult;
 
 /// Seed 000's gantry in lockstep at 1 kHz for 0.3 s, with a 1 mm step on both drives
 /// from t = 0 (the default scenario's step (34) starts at 1 s).
-const SCENARIO: &str = r#"
+pub(crate) const SCENARIO: &str = r#"
 [run]
 mode = "lockstep"
 rate_hz = 1000.0
@@ -69,7 +71,7 @@ fn realtime_scenario() -> String {
         )
 }
 
-const STEP_M: f64 = 0.001;
+pub(crate) const STEP_M: f64 = 0.001;
 const N_CYCLES: u64 = 300;
 
 pub(crate) fn hil_path() -> Result<PathBuf, String> {
@@ -87,26 +89,44 @@ pub(crate) fn hil_path() -> Result<PathBuf, String> {
 }
 
 /// A child process whose output is collected.
-struct Proc {
-    name: &'static str,
+pub(crate) struct Proc {
+    pub(crate) name: &'static str,
     child: Child,
 }
 
 impl Proc {
-    fn spawn(name: &'static str, hil: &PathBuf, args: &[&str]) -> Result<Self, String> {
-        let child = Command::new(hil)
-            .args(args)
+    pub(crate) fn spawn(name: &'static str, hil: &PathBuf, args: &[&str]) -> Result<Self, String> {
+        let mut command = Command::new(hil);
+        command.args(args);
+        Self::start(name, command)
+    }
+
+    /// Starts `command` with stdin closed and stdout and stderr collected.
+    pub(crate) fn start(name: &'static str, mut command: Command) -> Result<Self, String> {
+        let child = command
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
-            .map_err(|e| format!("start {name}: {e}"))?;
+            .map_err(|e| format!("start {name} ({command:?}): {e}"))?;
         Ok(Self { name, child })
+    }
+
+    /// Asks the process to end (SIGTERM: candump then flushes its log), then
+    /// [`finish`](Self::finish)es it.
+    pub(crate) fn terminate(self, timeout: Duration) -> (Option<i32>, String, String) {
+        if let Ok(pid) = i32::try_from(self.child.id()) {
+            // SAFETY: kill(2) on our own child, which has not been waited for yet.
+            unsafe {
+                libc::kill(pid, libc::SIGTERM);
+            }
+        }
+        self.finish(timeout)
     }
 
     /// Waits up to `timeout`; kills the process if it does not end. Returns exit code,
     /// stdout, stderr.
-    fn finish(mut self, timeout: Duration) -> (Option<i32>, String, String) {
+    pub(crate) fn finish(mut self, timeout: Duration) -> (Option<i32>, String, String) {
         let end = Instant::now() + timeout;
         let code = loop {
             match self.child.try_wait() {
@@ -140,29 +160,52 @@ impl Drop for Proc {
     }
 }
 
-/// The four processes of one closed loop over vcan0, started.
-struct Loop {
-    started: Instant,
-    dir: PathBuf,
-    log: String,
-    plant: Proc,
-    others: Vec<Proc>,
+/// Which processes of the loop [`Loop::start_sides`] starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Sides {
+    /// Plant-server, drive-sim, master and controller.
+    Both,
+    /// Plant-server and drive-sim: another CANopen master drives the bus.
+    Plant,
+    /// Master and controller: other CANopen drives are on the bus.
+    Controller,
+}
+
+/// The processes of one closed loop over vcan0 (or one side of it), started.
+pub(crate) struct Loop {
+    pub(crate) started: Instant,
+    pub(crate) dir: PathBuf,
+    /// The drive-sim's candump log (written with the plant side only).
+    pub(crate) log: String,
+    plant: Option<Proc>,
+    /// With how long each may take to end once the plant has.
+    others: Vec<(Proc, Duration)>,
 }
 
 /// What a finished loop left: exit codes, outputs, the plant's JSON report.
-struct Finished {
-    loop_time: Duration,
+pub(crate) struct Finished {
+    pub(crate) loop_time: Duration,
     plant_code: Option<i32>,
-    report_text: String,
+    pub(crate) report_text: String,
     plant_err: String,
     others: Vec<(&'static str, Option<i32>, String, String)>,
-    log: String,
-    dir: PathBuf,
+    pub(crate) log: String,
+    pub(crate) dir: PathBuf,
 }
 
 impl Loop {
-    /// Starts the loop; `bridge_args` go to both CAN roles.
+    /// Starts the whole loop; `bridge_args` go to both CAN roles.
     fn start(scenario_text: &str, name: &str, bridge_args: &[&str]) -> Result<Self, String> {
+        Self::start_sides(scenario_text, name, bridge_args, Sides::Both)
+    }
+
+    /// Starts `sides` of the loop; `bridge_args` go to the CAN roles started.
+    pub(crate) fn start_sides(
+        scenario_text: &str,
+        name: &str,
+        bridge_args: &[&str],
+        sides: Sides,
+    ) -> Result<Self, String> {
         let hil = hil_path()?;
         let tag = format!("{}-{:x}", std::process::id(), rand_tag());
         let plant_instance = format!("{name}-{tag}");
@@ -173,71 +216,107 @@ impl Loop {
         std::fs::write(&scenario, scenario_text).map_err(|e| e.to_string())?;
         let scenario = scenario.to_string_lossy().into_owned();
         let log = dir.join("drive-sim.log").to_string_lossy().into_owned();
-
-        let started = Instant::now();
-        let plant = Proc::spawn(
-            "plant-server",
-            &hil,
-            &[
-                "plant-server",
-                "--scenario",
-                &scenario,
-                "--instance",
-                &plant_instance,
-                "--json",
-            ],
-        )?;
         let with = |args: &[&'static str]| -> Vec<String> {
             args.iter()
                 .map(|a| a.to_string())
                 .chain(bridge_args.iter().map(|a| a.to_string()))
                 .collect()
         };
-        let mut drive_sim_args = with(&["can-bridge", "--role", "drive-sim", "--iface", "vcan0"]);
-        drive_sim_args.extend([
-            "--instance".into(),
-            plant_instance.clone(),
-            "--scenario".into(),
-            scenario.clone(),
-            "--log".into(),
-            log.clone(),
-        ]);
-        let mut master_args = with(&["can-bridge", "--role", "master", "--iface", "vcan0"]);
-        master_args.extend([
-            "--instance".into(),
-            bus_instance.clone(),
-            "--scenario".into(),
-            scenario.clone(),
-        ]);
-        let drive_sim = Proc::spawn("drive-sim", &hil, &as_refs(&drive_sim_args))?;
-        let master = Proc::spawn("master", &hil, &as_refs(&master_args))?;
-        let controller = Proc::spawn(
-            "controller",
-            &hil,
-            &[
+
+        let started = Instant::now();
+        let mut plant = None;
+        let mut others = Vec::new();
+        if sides != Sides::Controller {
+            plant = Some(Proc::spawn(
+                "plant-server",
+                &hil,
+                &[
+                    "plant-server",
+                    "--scenario",
+                    &scenario,
+                    "--instance",
+                    &plant_instance,
+                    "--json",
+                ],
+            )?);
+            let mut drive_sim_args =
+                with(&["can-bridge", "--role", "drive-sim", "--iface", "vcan0"]);
+            drive_sim_args.extend([
+                "--instance".into(),
+                plant_instance.clone(),
+                "--scenario".into(),
+                scenario.clone(),
+                "--log".into(),
+                log.clone(),
+            ]);
+            // With both sides, the master starts once the drive-sim's nodes are up (they
+            // power up with the plant's first Sample): otherwise a slow plant start costs
+            // boot restarts, and the boot cycles then fill the bus load statistics.
+            let mut bus = (sides == Sides::Both)
+                .then(|| SocketCanBus::open("vcan0"))
+                .transpose()
+                .map_err(|e| e.to_string())?;
+            let drive_sim = Proc::spawn("drive-sim", &hil, &as_refs(&drive_sim_args))?;
+            others.push((drive_sim, Duration::from_secs(10)));
+            if let Some(bus) = bus.as_mut() {
+                // Every scenario of this suite puts drives 0 and 1, nodes 1 and 2, on the bus.
+                wait_boot_up(bus, &[1, 2], Duration::from_secs(60)).map_err(|e| e.to_string())?;
+            }
+        }
+        if sides != Sides::Plant {
+            let mut master_args = with(&["can-bridge", "--role", "master", "--iface", "vcan0"]);
+            master_args.extend([
+                "--instance".into(),
+                bus_instance.clone(),
+                "--scenario".into(),
+                scenario.clone(),
+            ]);
+            let master = Proc::spawn("master", &hil, &as_refs(&master_args))?;
+            let controller = Proc::spawn(
                 "controller",
-                "--scenario",
-                &scenario,
-                "--instance",
-                &bus_instance,
-            ],
-        )?;
+                &hil,
+                &[
+                    "controller",
+                    "--scenario",
+                    &scenario,
+                    "--instance",
+                    &bus_instance,
+                ],
+            )?;
+            // Without a plant the master's run is what ends first.
+            let master_limit = if plant.is_some() { 10 } else { 180 };
+            others.push((master, Duration::from_secs(master_limit)));
+            others.push((controller, Duration::from_secs(10)));
+        }
         Ok(Self {
             started,
             dir,
             log,
             plant,
-            others: vec![drive_sim, master, controller],
+            others,
         })
     }
 
-    fn finish(self) -> Finished {
-        let (plant_code, report_text, plant_err) = self.plant.finish(Duration::from_secs(120));
-        let loop_time = self.started.elapsed();
+    /// Adds a process (an independent CAN peer, a frame generator) that ends with the loop:
+    /// it may take `timeout` to do so after the processes before it ended.
+    pub(crate) fn add(&mut self, process: Proc, timeout: Duration) {
+        self.others.push((process, timeout));
+    }
+
+    pub(crate) fn finish(self) -> Finished {
+        let (plant_code, report_text, plant_err) = match self.plant {
+            Some(plant) => plant.finish(Duration::from_secs(240)),
+            None => (None, String::new(), "(no plant-server in this run)".into()),
+        };
+        let mut loop_time = self.started.elapsed();
         let mut others = Vec::new();
-        for p in self.others {
+        for (p, timeout) in self.others {
             let name = p.name;
-            let (code, out, err) = p.finish(Duration::from_secs(10));
+            let (code, out, err) = p.finish(timeout);
+            if name == "master" && plant_code.is_none() {
+                // Without a plant the master's run is the loop's.
+                loop_time = self.started.elapsed();
+            }
             others.push((name, code, out, err));
         }
         Finished {
@@ -253,18 +332,24 @@ impl Loop {
 }
 
 impl Finished {
-    fn transcript(&self) -> String {
+    pub(crate) fn transcript(&self) -> String {
         let mut t = format!(
             "plant-server exit {:?}\n{}\n{}\n",
             self.plant_code, self.report_text, self.plant_err
         );
         for (name, code, out, err) in &self.others {
+            // The passed checks of the independent peers' scripts are noise here.
+            let out: String = out
+                .lines()
+                .filter(|l| !l.starts_with("PY-CHECK ok "))
+                .map(|l| format!("{l}\n"))
+                .collect();
             t.push_str(&format!("--- {name} exit {code:?}\n{out}{err}\n"));
         }
         t
     }
 
-    fn check(&self, ok: bool, what: &str) -> CaseResult {
+    pub(crate) fn check(&self, ok: bool, what: &str) -> CaseResult {
         if ok {
             Ok(())
         } else {
@@ -272,7 +357,7 @@ impl Finished {
         }
     }
 
-    fn report(&self) -> Result<serde_json::Value, String> {
+    pub(crate) fn report(&self) -> Result<serde_json::Value, String> {
         if self.plant_code != Some(0) {
             return Err(format!("plant-server failed\n{}", self.transcript()));
         }
@@ -280,19 +365,26 @@ impl Finished {
             .map_err(|e| format!("plant report is not JSON: {e}\n{}", self.transcript()))
     }
 
-    fn stderr_of(&self, name: &str) -> &str {
+    pub(crate) fn stderr_of(&self, name: &str) -> &str {
         self.others
             .iter()
             .find(|o| o.0 == name)
             .map_or("", |o| o.3.as_str())
     }
 
-    fn exit_code_of(&self, name: &str) -> Option<i32> {
+    pub(crate) fn stdout_of(&self, name: &str) -> &str {
+        self.others
+            .iter()
+            .find(|o| o.0 == name)
+            .map_or("", |o| o.2.as_str())
+    }
+
+    pub(crate) fn exit_code_of(&self, name: &str) -> Option<i32> {
         self.others.iter().find(|o| o.0 == name).and_then(|o| o.1)
     }
 
     /// Every process other than the plant exited with 0.
-    fn check_exit_codes(&self) -> CaseResult {
+    pub(crate) fn check_exit_codes(&self) -> CaseResult {
         for (name, code, _, _) in &self.others {
             self.check(*code == Some(0), &format!("{name} exit code {code:?}"))?;
         }
@@ -300,7 +392,7 @@ impl Finished {
     }
 
     /// The master's summary: cycles exchanged, incomplete, late commands.
-    fn master_counts(&self) -> (u64, u64, u64) {
+    pub(crate) fn master_counts(&self) -> (u64, u64, u64) {
         let master = self.stderr_of("master");
         (
             count_before(master, "cycles exchanged").unwrap_or(0),
@@ -332,7 +424,7 @@ impl Finished {
     /// command, no fault, both axes toward the step, every process exit 0.
     /// `max_rms_m`: bound of the rms tracking error (a fault costs some cycles at zero
     /// voltage).
-    fn check_lockstep_run(
+    pub(crate) fn check_lockstep_run(
         &self,
         n_cycles: u64,
         max_rms_m: f64,
@@ -435,9 +527,35 @@ fn as_refs(args: &[String]) -> Vec<&str> {
     args.iter().map(String::as_str).collect()
 }
 
-/// The number in `text` right before `suffix` (e.g. "12 recoveries"), if any.
+/// Waits until each node of `nodes` sent its boot-up message on `bus`.
+pub(crate) fn wait_boot_up(bus: &mut SocketCanBus, nodes: &[u8], timeout: Duration) -> CaseResult {
+    let give_up = Instant::now() + timeout;
+    let mut seen = vec![false; nodes.len()];
+    while !seen.iter().all(|s| *s) {
+        if Instant::now() > give_up {
+            return Err(format!(
+                "no boot-up from nodes {nodes:?} (seen {seen:?}) within {timeout:?}"
+            )
+            .into());
+        }
+        let Ok(Some(frame)) = bus.recv_timeout(Duration::from_millis(50)) else {
+            continue;
+        };
+        if let Ok(Message::Heartbeat {
+            node,
+            state: NmtState::BootUp,
+        }) = Message::decode(&frame)
+        {
+            if let Some(idx) = nodes.iter().position(|n| *n == node.get()) {
+                seen[idx] = true;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The numbers of the report's array `name` (nulls and a missing key give fewer).
-fn numbers(report: &serde_json::Value, name: &str) -> Vec<f64> {
+pub(crate) fn numbers(report: &serde_json::Value, name: &str) -> Vec<f64> {
     report
         .get(name)
         .and_then(serde_json::Value::as_array)
@@ -445,7 +563,8 @@ fn numbers(report: &serde_json::Value, name: &str) -> Vec<f64> {
         .unwrap_or_default()
 }
 
-fn count_before(text: &str, suffix: &str) -> Option<u64> {
+/// The number in `text` right before `suffix` (e.g. "12 recoveries"), if any.
+pub(crate) fn count_before(text: &str, suffix: &str) -> Option<u64> {
     let at = text.find(suffix)?;
     text[..at]
         .trim_end()
@@ -765,7 +884,7 @@ pub fn all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can() -> CaseRe
     Ok(())
 }
 
-fn rand_tag() -> u32 {
+pub(crate) fn rand_tag() -> u32 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.subsec_nanos())

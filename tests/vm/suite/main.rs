@@ -3,11 +3,15 @@
 //! Not run by `cargo test` directly (it is a `[[bin]]`): the `vcan` integration
 //! test runs it on this kernel when it has vcan, otherwise inside the qemu VM
 //! (tests/vm/), and asserts that every case passed. Add cases to a module here
-//! and list them in `CASES`. Usage: `vcan-suite [--list] [--exact] [FILTER...]`.
+//! and list them in `CASES`. Usage: `vcan-suite [--list] [--exact] [--tool NAME=PATH]...
+//! [FILTER...]`; the cases against independent CAN tools (`python`, `can_utils`) find them
+//! through `--tool` (python, python-site, python-scripts, eds, can-utils).
 
 mod bench;
 mod bus;
+mod can_utils;
 mod closed_loop;
+mod python;
 mod smoke;
 
 use tests::vm::suite::{self, Case};
@@ -70,6 +74,22 @@ const CASES: &[Case] = &[
     (
         "bench_can_reports_vcan_next_to_shm_round_trips",
         bench::bench_can_reports_vcan_next_to_shm_round_trips,
+    ),
+    (
+        "python_canopen_master_runs_the_drive_sim_over_vcan",
+        python::python_canopen_master_runs_the_drive_sim_over_vcan,
+    ),
+    (
+        "our_master_runs_python_canopen_drives_over_vcan",
+        python::our_master_runs_python_canopen_drives_over_vcan,
+    ),
+    (
+        "cangen_flood_is_counted_while_the_loop_runs_over_can",
+        can_utils::cangen_flood_is_counted_while_the_loop_runs_over_can,
+    ),
+    (
+        "candump_log_replayed_with_canplayer_into_the_drive_sim",
+        can_utils::candump_log_replayed_with_canplayer_into_the_drive_sim,
     ),
 ];
 
