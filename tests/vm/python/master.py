@@ -245,6 +245,13 @@ class Master:
                               [0x40, index & 0xFF, index >> 8, sub, 0, 0, 0, 0], 0x06020000)
         self.expect_abort("one heartbeat consumer: 1016:2 aborts 06090011", node,
                           [0x40, 0x16, 0x10, 2, 0, 0, 0, 0], 0x06090011)
+        # The fixed PDO set: communication and mapping parameters are read-only.
+        self.expect_abort("TPDO1 transmission type 1800:2 is read-only: 06010002", node,
+                          w(0x1800, 2, [0xFE]), 0x06010002)
+        self.expect_abort("RPDO2 COB-ID 1401:1 is read-only: 06010002", node,
+                          w(0x1401, 1, list(struct.pack("<I", 0x80000302))), 0x06010002)
+        self.expect_abort("TPDO1 mapping 1A00:1 is read-only: 06010002", node,
+                          w(0x1A00, 1, list(struct.pack("<I", 0x60410010))), 0x06010002)
         # Expedited download without the size indicated (0x22): the object's size is used.
         response = self.raw_sdo(node, [0x22, 0x17, 0x10, 0, 0x32, 0, 0, 0])
         self.n_sdo_down += 1
