@@ -14,6 +14,8 @@
 //!   stream socket).
 //!
 //! - `hil bench model`: ns per RK4 step of each plant model.
+//! - `hil bench sdk`: the round trip of a controller written with each SDK (Rust, C,
+//!   Python) next to the built-in controller.
 //!
 //! Benchmarks print what they measure; nothing here asserts on timing.
 //!
@@ -44,6 +46,7 @@ mod closed_loop;
 mod harness;
 mod model;
 mod scaling;
+mod sdk;
 mod seqlock;
 mod transport;
 
@@ -51,4 +54,5 @@ pub use can::{run_can, run_can_peer, CanArgs, CanPeerArgs};
 pub use closed_loop::{run_loop, LoopArgs};
 pub use model::{run_model, ModelArgs};
 pub use scaling::{run_payload_peer, run_scaling, PayloadPeerArgs, ScalingArgs};
+pub use sdk::{run_sdk, SdkArgs};
 pub use transport::{run_peer, run_transport, PeerArgs, TransportArgs};

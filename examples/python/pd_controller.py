@@ -2,8 +2,8 @@
 drives follow a 1 mm step. The same law, operation for operation, as examples/rust-pd and
 examples/c/pd_controller.c; in lockstep the three give bit-identical runs.
 
-Run it: cargo run --release --bin hil -- run --scenario examples/pd-python.toml
-(with the Python SDK importable: PYTHONPATH=sdk/python, and `pip install iceoryx2==0.10.0`).
+Run it: python3 -m venv .venv && .venv/bin/pip install ./sdk/python
+        cargo run --release --bin hil -- run --scenario examples/pd-python.toml
 """
 
 import sys

@@ -125,9 +125,10 @@ pub fn run_soak(args: &SoakArgs) -> anyhow::Result<i32> {
     runtime::report::print_table(&table, args.json, SoakTable::render_markdown)?;
     // Nothing recorded may be lost, and lockstep (which waits for everyone) may not miss a
     // delivery; a realtime plant counts what a preempted controller missed, as it should.
-    let clean = table.rows.iter().all(|r| {
-        r.lost == 0 && r.exit == 0 && (r.mode != "lockstep" || r.undelivered == 0)
-    });
+    let clean = table
+        .rows
+        .iter()
+        .all(|r| r.lost == 0 && r.exit == 0 && (r.mode != "lockstep" || r.undelivered == 0));
     Ok(if clean {
         runtime::process::EXIT_OK
     } else {

@@ -46,6 +46,14 @@ enum Commands {
     /// Re-run the plant of a lockstep recording on its commands and check it reproduces the
     /// recorded samples bit for bit.
     Replay(recording::replay::ReplayArgs),
+    /// Sizes, alignments and field offsets of the wire types (Sample, Command) that a
+    /// controller in another language mirrors.
+    #[command(name = "wire-layout")]
+    WireLayout {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Fault injection: runs the real processes, injects a fault per case and prints what
     /// happened (detected, how fast, the plant's reaction, samples lost, exit code).
     Faults(faults::FaultsArgs),
@@ -156,6 +164,9 @@ enum BenchCommand {
     Can(bench::CanArgs),
     /// Round trip and CPU against the number of controller processes and the payload size.
     Scaling(bench::ScalingArgs),
+    /// Round trip of a controller written with each SDK (Rust, C, Python) next to the
+    /// built-in controller.
+    Sdk(bench::SdkArgs),
     /// The answering process of `hil bench transport` and of the controller rows of
     /// `hil bench scaling`.
     #[command(hide = true)]
@@ -212,6 +223,7 @@ fn main() {
         Commands::Replay(args) => exit_code("hil replay", recording::replay::replay(&args)),
         Commands::Plot(args) => exit_code("hil plot", plot::main_with(&args)),
         Commands::Faults(args) => exit_code("hil faults", faults::run_faults(&args)),
+        Commands::WireLayout { json } => exit_code("hil wire-layout", wire_layout(json)),
         Commands::Soak(args) => exit_code("hil soak", faults::run_soak(&args)),
         Commands::FaultsPeer(args) => exit_code("faults-peer", faults::run_peer(&args)),
     };
@@ -252,6 +264,23 @@ fn design(law: DesignCommand) -> anyhow::Result<i32> {
             runtime::report::print_table(&design, args.json, |d| d.render_text())?;
         }
     }
+    Ok(EXIT_OK)
+}
+
+fn wire_layout(json: bool) -> anyhow::Result<i32> {
+    runtime::report::print_table(&runtime::wire::layouts(), json, |layouts| {
+        let mut out = String::new();
+        for l in layouts {
+            out.push_str(&format!(
+                "{} size {} align {}\n",
+                l.type_name, l.size, l.align
+            ));
+            for (field, offset) in &l.fields {
+                out.push_str(&format!("  {offset:>4} {field}\n"));
+            }
+        }
+        out
+    })?;
     Ok(EXIT_OK)
 }
 
@@ -312,6 +341,7 @@ fn bench(what: BenchCommand) -> anyhow::Result<i32> {
         BenchCommand::Scaling(args) => bench::run_scaling(&args),
         BenchCommand::PayloadPeer(args) => bench::run_payload_peer(&args),
         BenchCommand::Model(args) => bench::run_model(&args),
+        BenchCommand::Sdk(args) => bench::run_sdk(&args),
     }
 }
 

@@ -124,11 +124,17 @@ pub struct ExternalCommand {
     pub cwd: Option<std::path::PathBuf>,
     /// Environment: the `GANTRY_HIL_*` variables and the scenario's `env`.
     pub env: Vec<(String, String)>,
+    /// The CPU the program is pinned to, as our controller of the same index would be.
+    pub cpu: Option<usize>,
 }
 
 impl ExternalCommand {
     /// The external command of controller `c`, joining `config` (its SDK configuration).
-    pub fn new(c: &runtime::scenario::ControllerConfig, config: &hil_sdk::Config) -> Self {
+    pub fn new(
+        c: &runtime::scenario::ControllerConfig,
+        config: &hil_sdk::Config,
+        cpu: Option<usize>,
+    ) -> Self {
         let drives: Vec<String> = c.drives.iter().map(|d| d.to_string()).collect();
         let scenario = config
             .scenario
@@ -155,6 +161,7 @@ impl ExternalCommand {
             argv,
             cwd: c.cwd.clone(),
             env,
+            cpu,
         }
     }
 
@@ -202,9 +209,12 @@ pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::R
         process.current_dir(cwd);
     }
     runtime::process::die_with_parent(&mut process);
+    if let Some(cpu) = command.cpu {
+        runtime::process::pin_child_to_cpu(&mut process, cpu);
+    }
     let child = process.spawn().with_context(|| {
         format!(
-            "cannot start {role}: {program}{}",
+            "cannot start {role}{}",
             command
                 .cwd
                 .as_ref()

@@ -293,7 +293,9 @@ fn supervise(
             let mut config = hil_sdk::Config::for_scenario(scenario, idx, instance)
                 .context("the controller is in the scenario")?;
             config.scenario = Some(scenario_path.to_path_buf());
-            let external = ExternalCommand::new(c, &config);
+            let cpu =
+                runtime::clock::role_cpu(&scenario.run.rt, runtime::clock::Role::Controller(idx));
+            let external = ExternalCommand::new(c, &config, cpu);
             if c.attach {
                 attached = true;
                 eprintln!(

@@ -77,6 +77,12 @@ pub enum Rejection {
         /// The cycle being collected.
         current_seq: u64,
     },
+    /// The sender's controller id is not in the scenario.
+    #[error("controller {controller_id} is not a controller of this run's scenario (check its [[controller]] id and GANTRY_HIL_CONTROLLER_ID)")]
+    UnknownController {
+        /// The id the command claims.
+        controller_id: u32,
+    },
     /// The command is invalid for its sender or the plant.
     #[error(transparent)]
     Invalid(#[from] CommandError),
@@ -134,6 +140,12 @@ impl CycleCommands {
                 controller_id: cmd.controller_id,
                 sample_seq: cmd.sample_seq,
                 current_seq: self.seq,
+            });
+        }
+        if owned_mask == 0 {
+            // Every controller of a scenario owns at least one drive (validated).
+            return Verdict::Rejected(Rejection::UnknownController {
+                controller_id: cmd.controller_id,
             });
         }
         if let Err(e) = cmd.validate(owned_mask, n_drives) {

@@ -64,7 +64,7 @@ pub enum ServerError {
     #[error(transparent)]
     Ipc(#[from] IpcError),
     /// Not every process connected in time.
-    #[error("startup: after {timeout_s} s only {have} of {want} {what} connected to instance {instance:?}")]
+    #[error("startup: {waited} only {have} of {want} {what} connected to instance {instance:?}")]
     Startup {
         /// Instance.
         instance: String,
@@ -74,8 +74,8 @@ pub enum ServerError {
         have: usize,
         /// How many were expected.
         want: usize,
-        /// Timeout [s].
-        timeout_s: f64,
+        /// `after 20 s`, or `when it was stopped`.
+        waited: String,
     },
     /// The scenario has more controllers than the plant serves.
     #[error("scenario has {0} controllers; the plant-server serves at most {MAX_CONTROLLERS}")]
@@ -753,13 +753,18 @@ fn wait_for_peers<S: Service>(
         match missing {
             None => return Ok(()),
             Some(&(what, have, want)) => {
-                if monotonic_ns() > give_up || stop.load(Ordering::Relaxed) {
+                let stopped = stop.load(Ordering::Relaxed);
+                if monotonic_ns() > give_up || stopped {
                     return Err(ServerError::Startup {
                         instance: options.instance.clone(),
                         what,
                         have,
                         want,
-                        timeout_s,
+                        waited: if stopped {
+                            "when it was stopped".to_string()
+                        } else {
+                            format!("after {timeout_s} s")
+                        },
                     });
                 }
             }

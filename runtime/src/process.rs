@@ -76,6 +76,29 @@ pub fn die_with_parent(command: &mut std::process::Command) -> &mut std::process
     }
 }
 
+/// Makes the child started by `command` run on `cpu` only (set between fork and exec, so
+/// it holds for any program: a user's controller in any language is pinned as ours are).
+pub fn pin_child_to_cpu(
+    command: &mut std::process::Command,
+    cpu: usize,
+) -> &mut std::process::Command {
+    // SAFETY: the closure runs between fork and exec; it builds a cpu_set_t on the stack and
+    // makes one system call (sched_setaffinity is async-signal-safe); no allocation, no lock.
+    unsafe {
+        command.pre_exec(move || {
+            if cpu >= libc::CPU_SETSIZE as usize {
+                return Ok(());
+            }
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            // A refused pin (a restricted cpuset) leaves the child unpinned, as our own
+            // processes warn and go on.
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+            Ok(())
+        })
+    }
+}
+
 /// The exit code of a binary whose work returned `result`, printing an error as one line
 /// `role: error: cause: cause` on stderr (the one place errors of a process are printed).
 pub fn exit_code<E>(role: &str, result: Result<i32, E>) -> i32

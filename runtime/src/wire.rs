@@ -152,6 +152,66 @@ const _: () = assert!(core::mem::size_of::<Telemetry>() == 328);
 const _: () = assert!(core::mem::align_of::<Telemetry>() == 8);
 const _: () = assert!(core::mem::size_of::<RecorderProgress>() == 16);
 
+/// Size, alignment and field offsets of a wire type, as another language must mirror them
+/// (`hil wire-layout --json`; the Python SDK's ctypes structures are checked against it).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct TypeLayout {
+    /// The iceoryx2 type name.
+    pub type_name: &'static str,
+    /// Size [bytes].
+    pub size: usize,
+    /// Alignment [bytes].
+    pub align: usize,
+    /// Field name and byte offset, in declaration order.
+    pub fields: Vec<(&'static str, usize)>,
+}
+
+macro_rules! layout_of {
+    ($ty:ty, $name:literal, [$($field:ident),* $(,)?]) => {
+        TypeLayout {
+            type_name: $name,
+            size: core::mem::size_of::<$ty>(),
+            align: core::mem::align_of::<$ty>(),
+            fields: vec![$((stringify!($field), core::mem::offset_of!($ty, $field))),*],
+        }
+    };
+}
+
+/// The layouts of the types a controller in another language exchanges: Sample, Command.
+pub fn layouts() -> Vec<TypeLayout> {
+    vec![
+        layout_of!(
+            Sample,
+            "gantry_hil::Sample",
+            [
+                seq,
+                sim_time_ns,
+                publish_ns,
+                encoder_counts,
+                current_d_a,
+                current_q_a,
+                status,
+                n_encoders,
+                n_drives
+            ]
+        ),
+        layout_of!(
+            Command,
+            "gantry_hil::Command",
+            [
+                sample_seq,
+                rx_ns,
+                tx_ns,
+                ud_v,
+                uq_v,
+                reference_m,
+                controller_id,
+                drive_mask
+            ]
+        ),
+    ]
+}
+
 /// The bytes of a wire value, as they lie in shared memory.
 pub fn as_bytes<T: Pod>(value: &T) -> &[u8] {
     bytemuck::bytes_of(value)

@@ -1,6 +1,7 @@
 //! Helpers shared by the integration tests: locating the `hil` binary, running it, and
 //! checking that a run left nothing behind in shared memory.
 pub mod python;
+pub mod sdk;
 pub mod vm;
 
 use std::path::{Path, PathBuf};
