@@ -99,21 +99,33 @@ fn controllers(
     let python_env = vec![("PYTHONPATH".to_string(), "sdk/python".to_string())];
     Ok(vec![
         ("built-in (gslqr)".to_string(), None),
-        ("Rust SDK (PD)".to_string(), Some((vec![rust], Vec::new()))),
-        ("C API (PD)".to_string(), Some((vec![c], Vec::new()))),
+        (
+            "Rust SDK (PD)".to_string(),
+            Some(Program {
+                command: vec![rust],
+                env: Vec::new(),
+            }),
+        ),
+        (
+            "C API (PD)".to_string(),
+            Some(Program {
+                command: vec![c],
+                env: Vec::new(),
+            }),
+        ),
         (
             "Python SDK (PD)".to_string(),
-            Some((
-                vec![python, "examples/python/pd_controller.py".to_string()],
-                python_env,
-            )),
+            Some(Program {
+                command: vec![python, "examples/python/pd_controller.py".to_string()],
+                env: python_env,
+            }),
         ),
     ])
 }
 
 fn run_row(
     name: &str,
-    external: &Option<(Vec<String>, Vec<(String, String)>)>,
+    external: &Option<Program>,
     mode: Mode,
     rate_hz: f64,
     duration_s: f64,
@@ -122,12 +134,12 @@ fn run_row(
     scenario.run.mode = mode;
     scenario.run.rate_hz = rate_hz;
     scenario.run.duration_s = duration_s;
-    if let Some((command, env)) = external {
+    if let Some(program) = external {
         let c = &mut scenario.controllers[0];
         c.law = runtime::scenario::EXTERNAL_LAW.to_string();
         c.params = toml::Table::new();
-        c.command = command.clone();
-        c.env = env.iter().cloned().collect();
+        c.command = program.command.clone();
+        c.env = program.env.iter().cloned().collect();
     }
     scenario.validate("hil bench sdk")?;
     let report: RunReport = run_scenario(&scenario, &RunOptions::benchmark())
