@@ -62,10 +62,14 @@ struct SdkTable {
     rows: Vec<SdkRow>,
 }
 
-/// The controllers of the table: name and the `[[controller]]` lines that run it.
-fn controllers(
-    args: &SdkArgs,
-) -> anyhow::Result<Vec<(String, Option<(Vec<String>, Vec<(String, String)>)>)>> {
+/// A user's controller program: its command line and extra environment.
+struct Program {
+    command: Vec<String>,
+    env: Vec<(String, String)>,
+}
+
+/// The controllers of the table: name, and the program (none: the built-in controller).
+fn controllers(args: &SdkArgs) -> anyhow::Result<Vec<(String, Option<Program>)>> {
     let exe_dir = std::env::current_exe()
         .context("cannot find the hil executable")?
         .parent()
