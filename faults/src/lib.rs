@@ -887,12 +887,20 @@ fn recorder_stall(env: &Env) -> anyhow::Result<Row> {
         .report()
         .and_then(|r| r["undelivered_messages"].as_u64())
         .unwrap_or(u64::MAX);
+    // After the run the launcher continues the stopped recorder: it writes a whole file.
+    let state = recording_state(&file);
     let detected = fault.contains("recorder made no progress");
-    let ok = detected && undelivered == 0 && ended.code.is_some();
+    let ok = detected
+        && undelivered == 0
+        && ended.code == Some(3)
+        && state.starts_with("recording complete");
     let mut r = row(
         Mode::Lockstep,
         detected,
-        format!("plant: {}; {undelivered} undelivered", short(&fault)),
+        format!(
+            "plant: {}; {undelivered} undelivered; {state}",
+            short(&fault)
+        ),
         ended.exit_text(),
         ok,
     );

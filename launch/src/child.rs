@@ -28,6 +28,16 @@ impl Supervised {
         Ok(self.status)
     }
 
+    /// Whether the child is stopped (SIGSTOP, a debugger): it will not leave by itself.
+    pub(crate) fn is_stopped(&self) -> bool {
+        let pid = self.child.id();
+        std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+            stat.rsplit(')')
+                .next()
+                .is_some_and(|rest| matches!(rest.trim_start().chars().next(), Some('T' | 't')))
+        })
+    }
+
     pub(crate) fn signal(&mut self, signal: libc::c_int) {
         if self.status.is_none() {
             self.stopped_by_launcher = true;
@@ -234,6 +244,8 @@ pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::R
 pub(crate) fn stop_all(children: &mut [Supervised]) {
     for child in children.iter_mut() {
         child.signal(libc::SIGTERM);
+        // A stopped (SIGSTOP) child only handles the SIGTERM once it runs again.
+        child.signal(libc::SIGCONT);
     }
     let started = Instant::now();
     while started.elapsed() < Duration::from_secs(2) {

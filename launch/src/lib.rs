@@ -413,10 +413,11 @@ fn supervise(
             r
         }));
         stop_all(&mut children);
-        return Err(failure.context(format!(
-            "{}; stopped all processes",
+        return Err(anyhow::anyhow!(
+            "{}; {}",
+            runtime::describe_error(failure.as_ref()),
             stopped_text(&children)
-        )));
+        ));
     }
 
     // Controllers leave on the end-of-run sample; give them a moment, then stop them (a
@@ -435,7 +436,12 @@ fn supervise(
         .collect();
     stop_all(&mut children);
     if let Some(rec) = recorder.as_mut() {
-        // The recorder leaves once it has drained the end of the run and closed the file.
+        // The recorder leaves once it has drained the end of the run and closed the file; a
+        // stopped one is continued so that it can (the run is over: it only writes).
+        if rec.is_stopped() {
+            rec.signal(libc::SIGCONT);
+            rec.stopped_by_launcher = false;
+        }
         wait_for_exit(std::slice::from_mut(rec), RECORDER_DRAIN);
         let finished = rec.status;
         stop_all(std::slice::from_mut(rec));
@@ -459,14 +465,16 @@ fn supervise(
 }
 
 /// Polls `children` until each has exited or `limit` has passed.
+/// A stopped child (SIGSTOP) does not count as leaving: the wait ends when every child
+/// still running is stopped.
 fn wait_for_exit(children: &mut [Supervised], limit: Duration) {
     let started = Instant::now();
     while started.elapsed() < limit {
-        let mut running = false;
+        let mut leaving = false;
         for child in children.iter_mut() {
-            running |= matches!(child.poll(), Ok(None));
+            leaving |= matches!(child.poll(), Ok(None)) && !child.is_stopped();
         }
-        if !running {
+        if !leaving {
             return;
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -481,7 +489,7 @@ fn stopped_text(children: &[Supervised]) -> String {
         .map(|c| c.role.as_str())
         .collect();
     if stopped.is_empty() {
-        "every process had exited".to_string()
+        "every other process had exited".to_string()
     } else {
         format!("the launcher stopped {}", stopped.join(", "))
     }

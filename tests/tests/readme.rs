@@ -17,8 +17,14 @@ fn the_readme_examples_are_the_example_files() {
         let shown = &rest[body_start..body_start + body_len];
         let file = std::fs::read_to_string(repo.join(path))
             .unwrap_or_else(|e| panic!("README names {path}: {e}"));
-        assert_eq!(shown, file, "the README's copy of {path} differs from the file");
+        assert_eq!(
+            shown, file,
+            "the README's copy of {path} differs from the file"
+        );
         n_checked += 1;
     }
-    assert!(n_checked >= 3, "only {n_checked} examples marked in the README");
+    assert!(
+        n_checked >= 3,
+        "only {n_checked} examples marked in the README"
+    );
 }
