@@ -41,6 +41,7 @@
 //! baseline. `model` uses only the `models` crate.
 #![deny(missing_docs)]
 
+mod breakdown;
 mod can;
 mod closed_loop;
 mod harness;
@@ -50,6 +51,7 @@ mod sdk;
 mod seqlock;
 mod transport;
 
+pub use breakdown::{run_breakdown, BreakdownArgs};
 pub use can::{run_can, run_can_peer, CanArgs, CanPeerArgs};
 pub use closed_loop::{run_loop, LoopArgs};
 pub use model::{run_model, ModelArgs};

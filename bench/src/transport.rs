@@ -34,6 +34,7 @@ use crate::harness::endpoint::{
     default_controller_wait, Endpoint, HilEndpoint, RECEIVE_TIMEOUT_NS,
 };
 use crate::harness::peer::{pin_to_cpu, Peer};
+use crate::harness::blackboard::BlackboardEndpoint;
 use crate::harness::raw::{RawPorts, RawQos};
 use crate::harness::round_trip::{ping_pong, pong, Measured};
 use crate::harness::table::{load_average, Latency, MarkdownTable};
@@ -88,6 +89,11 @@ pub enum Transport {
     Seqlock,
     /// Raw iceoryx2 publish/subscribe, busy polling.
     Iceoryx2Poll,
+    /// Raw iceoryx2 publish/subscribe, busy polling, the smallest port configuration that
+    /// loses nothing (one message in flight, buffers of 2, safe overflow off), written in place.
+    Iceoryx2Small,
+    /// iceoryx2's blackboard (latest value per key), busy polling the entry's generation.
+    Iceoryx2Blackboard,
     /// Our runtime, wait strategy `spin`.
     HilSpin,
     /// Our runtime, wait strategy `spin-then-block:50`.
@@ -102,9 +108,11 @@ pub enum Transport {
     Udp,
 }
 
-const ALL_TRANSPORTS: [Transport; 8] = [
+const ALL_TRANSPORTS: [Transport; 10] = [
     Transport::Seqlock,
     Transport::Iceoryx2Poll,
+    Transport::Iceoryx2Small,
+    Transport::Iceoryx2Blackboard,
     Transport::HilSpin,
     Transport::HilSpinThenBlock,
     Transport::HilBlock,
@@ -119,6 +127,8 @@ impl Transport {
         match self {
             Self::Seqlock => "seqlock",
             Self::Iceoryx2Poll => "iceoryx2-poll",
+            Self::Iceoryx2Small => "iceoryx2-small",
+            Self::Iceoryx2Blackboard => "iceoryx2-blackboard",
             Self::HilSpin => "hil-spin",
             Self::HilSpinThenBlock => "hil-spin-then-block",
             Self::HilBlock => "hil-block",
@@ -152,7 +162,8 @@ impl Transport {
 const RAW_SAMPLE_SERVICE: &str = "bench/raw/sample";
 const RAW_COMMAND_SERVICE: &str = "bench/raw/command";
 
-/// Plain iceoryx2 with iceoryx2's default QoS, the payload copied in and out.
+/// Plain iceoryx2 (iceoryx2's default QoS, or the smallest one), the payload written into
+/// the loaned slot and copied out.
 struct RawEndpoint<Tx, Rx>
 where
     Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
@@ -162,28 +173,37 @@ where
 }
 
 impl RawEndpoint<Sample, Command> {
-    fn parent(instance: &str) -> anyhow::Result<Self> {
+    fn parent(instance: &str, qos: RawQos) -> anyhow::Result<Self> {
         let ports = RawPorts::open(
             instance,
             "bench-ping",
             RAW_SAMPLE_SERVICE,
             RAW_COMMAND_SERVICE,
-            RawQos::Defaults,
+            qos,
         )?;
         Ok(Self { ports })
     }
 }
 
 impl RawEndpoint<Command, Sample> {
-    fn peer(instance: &str) -> anyhow::Result<Self> {
+    fn peer(instance: &str, qos: RawQos) -> anyhow::Result<Self> {
         let ports = RawPorts::open(
             instance,
             "bench-pong",
             RAW_COMMAND_SERVICE,
             RAW_SAMPLE_SERVICE,
-            RawQos::Defaults,
+            qos,
         )?;
         Ok(Self { ports })
+    }
+}
+
+impl Transport {
+    fn raw_qos(self) -> RawQos {
+        match self {
+            Self::Iceoryx2Small => RawQos::OneInFlight,
+            _ => RawQos::Defaults,
+        }
     }
 }
 
@@ -337,7 +357,14 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
             args.warmup,
             "",
         ),
-        Transport::Iceoryx2Poll => pong(RawEndpoint::peer(rendezvous)?, args.warmup, ""),
+        Transport::Iceoryx2Poll | Transport::Iceoryx2Small => pong(
+            RawEndpoint::peer(rendezvous, args.transport.raw_qos())?,
+            args.warmup,
+            "",
+        ),
+        Transport::Iceoryx2Blackboard => {
+            pong(BlackboardEndpoint::peer(rendezvous)?, args.warmup, "")
+        }
         Transport::HilSpin
         | Transport::HilSpinThenBlock
         | Transport::HilBlock
@@ -423,8 +450,14 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
             let _ = std::fs::remove_file(&path);
             result
         }
-        Transport::Iceoryx2Poll => {
-            let result = RawEndpoint::parent(&instance)
+        Transport::Iceoryx2Poll | Transport::Iceoryx2Small => {
+            let result = RawEndpoint::parent(&instance, transport.raw_qos())
+                .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
+            runtime::ipc::cleanup_instance(&instance)?;
+            result
+        }
+        Transport::Iceoryx2Blackboard => {
+            let result = BlackboardEndpoint::parent(&instance)
                 .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
             runtime::ipc::cleanup_instance(&instance)?;
             result

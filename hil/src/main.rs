@@ -164,6 +164,9 @@ enum BenchCommand {
     Can(bench::CanArgs),
     /// Round trip and CPU against the number of controller processes and the payload size.
     Scaling(bench::ScalingArgs),
+    /// Where a round trip goes: each step of iceoryx2 publish-subscribe and of the
+    /// blackboard, timed.
+    Breakdown(bench::BreakdownArgs),
     /// Round trip of a controller written with each SDK (Rust, C, Python) next to the
     /// built-in controller.
     Sdk(bench::SdkArgs),
@@ -342,6 +345,7 @@ fn bench(what: BenchCommand) -> anyhow::Result<i32> {
         BenchCommand::PayloadPeer(args) => bench::run_payload_peer(&args),
         BenchCommand::Model(args) => bench::run_model(&args),
         BenchCommand::Sdk(args) => bench::run_sdk(&args),
+        BenchCommand::Breakdown(args) => bench::run_breakdown(&args),
     }
 }
 
