@@ -144,8 +144,14 @@ fn pubsub(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
     let result = std::thread::scope(|scope| -> anyhow::Result<Vec<Steps>> {
         let pong = scope.spawn(|| -> anyhow::Result<Vec<(&'static str, u64)>> {
             pin(1);
-            let subscriber = ping_service.subscriber_builder().create().map_err(|e| anyhow!("{e:?}"))?;
-            let publisher = pong_service.publisher_builder().create().map_err(|e| anyhow!("{e:?}"))?;
+            let subscriber = ping_service
+                .subscriber_builder()
+                .create()
+                .map_err(|e| anyhow!("{e:?}"))?;
+            let publisher = pong_service
+                .publisher_builder()
+                .create()
+                .map_err(|e| anyhow!("{e:?}"))?;
             ready.store(true, Ordering::Release);
             let mut stamps = Stamps::new(PONG_STEPS);
             for k in 0..total {
@@ -173,8 +179,14 @@ fn pubsub(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
             Ok(stamps.medians(stamp_ns))
         });
         pin(0);
-        let publisher = ping_service.publisher_builder().create().map_err(|e| anyhow!("{e:?}"))?;
-        let subscriber = pong_service.subscriber_builder().create().map_err(|e| anyhow!("{e:?}"))?;
+        let publisher = ping_service
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))?;
+        let subscriber = pong_service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))?;
         while !ready.load(Ordering::Acquire) {
             std::hint::spin_loop();
         }
@@ -240,8 +252,14 @@ fn blackboard(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
     let result = std::thread::scope(|scope| -> anyhow::Result<Vec<Steps>> {
         let pong = scope.spawn(|| -> anyhow::Result<Vec<(&'static str, u64)>> {
             pin(1);
-            let reader = ping_service.reader_builder().create().map_err(|e| anyhow!("{e:?}"))?;
-            let writer = pong_service.writer_builder().create().map_err(|e| anyhow!("{e:?}"))?;
+            let reader = ping_service
+                .reader_builder()
+                .create()
+                .map_err(|e| anyhow!("{e:?}"))?;
+            let writer = pong_service
+                .writer_builder()
+                .create()
+                .map_err(|e| anyhow!("{e:?}"))?;
             let entry = reader.entry::<Sample>(&0).map_err(|e| anyhow!("{e:?}"))?;
             let out = writer.entry::<Command>(&0).map_err(|e| anyhow!("{e:?}"))?;
             ready.store(true, Ordering::Release);
@@ -273,8 +291,14 @@ fn blackboard(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
             Ok(stamps.medians(stamp_ns))
         });
         pin(0);
-        let writer = ping_service.writer_builder().create().map_err(|e| anyhow!("{e:?}"))?;
-        let reader = pong_service.reader_builder().create().map_err(|e| anyhow!("{e:?}"))?;
+        let writer = ping_service
+            .writer_builder()
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))?;
+        let reader = pong_service
+            .reader_builder()
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))?;
         let out = writer.entry::<Sample>(&0).map_err(|e| anyhow!("{e:?}"))?;
         let entry = reader.entry::<Command>(&0).map_err(|e| anyhow!("{e:?}"))?;
         while !ready.load(Ordering::Acquire) {
@@ -325,7 +349,10 @@ fn blackboard(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
 /// `hil bench breakdown`.
 pub fn run_breakdown(args: &BreakdownArgs) -> anyhow::Result<i32> {
     if args.iterations == 0 || args.iterations > 100_000_000 {
-        anyhow::bail!("--iterations must be in 1..=100000000 (got {})", args.iterations);
+        anyhow::bail!(
+            "--iterations must be in 1..=100000000 (got {})",
+            args.iterations
+        );
     }
     let stamp_ns = stamp_cost_ns();
     let mut rows = pubsub(args.iterations, stamp_ns).context("publish-subscribe")?;

@@ -43,7 +43,7 @@ use runtime::clock::{monotonic_ns, process_cpu_ns};
 use runtime::stats::{LatencyHistogram, Percentiles};
 use serde::Serialize;
 
-use crate::harness::endpoint::{default_controller_wait, HilEndpoint};
+use crate::harness::endpoint::{default_controller_wait, HilParent, HilPeer};
 use crate::harness::peer::{Peer, ToParent};
 use crate::harness::round_trip::{ping_pong, pong, Measured};
 use crate::harness::table::{load_average, Latency, MarkdownTable};
@@ -564,7 +564,7 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
     let instance = runtime::names::unique_instance("bench-can");
     let shm_wait = default_controller_wait();
     let result = (|| -> anyhow::Result<(Measured, CanMeasured, MasterRig)> {
-        let mut endpoint = HilEndpoint::parent(&instance, shm_wait)?;
+        let mut endpoint = HilParent::open(&instance, shm_wait, 1)?;
         let mut peer = Peer::start(&[
             "bench".to_string(),
             "can-peer".to_string(),
@@ -736,7 +736,7 @@ pub fn run_can_peer(args: &CanPeerArgs) -> anyhow::Result<i32> {
     let ids = node_ids(args.nodes)?;
     let mut bus = open_bus(&args.iface)?;
     pong(
-        HilEndpoint::peer(&args.instance, default_controller_wait())?,
+        HilPeer::open(&args.instance, default_controller_wait())?,
         args.warmup,
         "",
     )?;

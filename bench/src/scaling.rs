@@ -2,7 +2,8 @@
 //! controller processes and with the payload size.
 //!
 //! Part 1, controllers: one process publishes a Sample through our runtime's real path
-//! (`HilServices`, `Sender::send`, `wait::receive_next` with the `--wait` strategy) and N `hil bench peer` processes (the controllers) each answer it with a
+//! (`HilServices`: the sample board, a command board per controller, `wait::receive_next` with
+//! the `--wait` strategy) and N `hil bench peer` processes (the controllers) each answer it with a
 //! Command. The round trip ends when all N answers have arrived. This is a fan-out
 //! ping-pong, not `hil run`: the scenario format gives each controller its own drives and the
 //! plants have two or three drives, so four controllers on one plant cannot be expressed.
@@ -26,7 +27,7 @@ use runtime::clock::monotonic_ns;
 use runtime::stats::LatencyHistogram;
 use serde::Serialize;
 
-use crate::harness::endpoint::{HilEndpoint, RECEIVE_TIMEOUT_NS};
+use crate::harness::endpoint::{HilParent, RECEIVE_TIMEOUT_NS};
 use crate::harness::peer::{serve, Answering, Peer};
 use crate::harness::raw::{RawPorts, RawQos};
 use crate::harness::round_trip::{ping_pong, record_round_trips, Measured};
@@ -37,7 +38,7 @@ use crate::transport::{spawn_peer, Transport};
 /// types, one instantiation per size).
 pub const PAYLOAD_SIZES: [usize; 5] = [128, 1024, 8192, 65536, 524288];
 
-/// Most controller processes: the sample topic has room for `runtime::ipc::MAX_SUBSCRIBERS`.
+/// Most controller processes (listeners of the sample event: `runtime::ipc::MAX_SUBSCRIBERS`).
 const MAX_CONTROLLERS: usize = runtime::ipc::MAX_SUBSCRIBERS;
 
 /// `hil bench scaling` arguments.
@@ -344,8 +345,7 @@ fn measure_fan_out(
     let strategy = wait
         .wait_strategy()
         .ok_or_else(|| anyhow!("--wait: {} is not a hil-* transport", wait.name()))?;
-    let result = HilEndpoint::parent(&instance, strategy).and_then(|endpoint| {
-        let mut endpoint = endpoint.with_receivers(n_controllers);
+    let result = HilParent::open(&instance, strategy, n_controllers).and_then(|mut endpoint| {
         let mut peers = Vec::with_capacity(n_controllers);
         for _ in 0..n_controllers {
             let mut peer = spawn_peer(wait, &instance, warmup, None)?;

@@ -9,7 +9,7 @@
 //! when the end-of-run Sample arrives.
 //!
 //! Rows:
-//! - `hil-*`: our runtime's path (`HilServices`, `Sender::send`, `wait::receive_next`) with
+//! - `hil-*`: our runtime's path (`HilServices`: the sample and command boards, `wait::receive_next`) with
 //!   one wait strategy on both sides. Ping-pong has no period, so the predictive strategy
 //!   gets no expected arrival and behaves as spin-then-block with its spin budget.
 //! - `iceoryx2-poll`: a plain iceoryx2 publisher and subscriber per direction, busy polling,
@@ -30,11 +30,11 @@ use runtime::wait::WaitStrategy;
 use runtime::wire::{as_bytes, from_bytes, Command, Sample};
 use serde::Serialize;
 
+use crate::harness::blackboard::BlackboardEndpoint;
 use crate::harness::endpoint::{
-    default_controller_wait, Endpoint, HilEndpoint, RECEIVE_TIMEOUT_NS,
+    default_controller_wait, Endpoint, HilParent, HilPeer, RECEIVE_TIMEOUT_NS,
 };
 use crate::harness::peer::{pin_to_cpu, Peer};
-use crate::harness::blackboard::BlackboardEndpoint;
 use crate::harness::raw::{RawPorts, RawQos};
 use crate::harness::round_trip::{ping_pong, pong, Measured};
 use crate::harness::table::{load_average, Latency, MarkdownTable};
@@ -373,7 +373,7 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
                 .transport
                 .wait_strategy()
                 .expect("hil rows have a wait strategy");
-            pong(HilEndpoint::peer(rendezvous, strategy)?, args.warmup, "")
+            pong(HilPeer::open(rendezvous, strategy)?, args.warmup, "")
         }
         Transport::Uds => {
             let endpoint = UdsEndpoint::bind(Path::new(rendezvous), UDS_PEER, UDS_PARENT)?;
@@ -469,7 +469,7 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
             let strategy = transport
                 .wait_strategy()
                 .expect("hil rows have a wait strategy");
-            let result = HilEndpoint::parent(&instance, strategy)
+            let result = HilParent::open(&instance, strategy, 1)
                 .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
             runtime::ipc::cleanup_instance(&instance)?;
             result

@@ -62,6 +62,9 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
     let startup = Duration::from_secs_f64(args.startup_s.clamp(0.1, 3600.0));
     let node = create_node::<ipc::Service>(&args.instance, "faults-peer")?;
     if args.kind == PeerKind::LayoutMismatch {
+        // The stream of Commands (the recorders' copy): open to any process of the user,
+        // so the one place a foreign layout can knock. The boards have no free port for it
+        // (their entry's layout is checked too: runtime's board tests).
         let name = runtime::names::InstanceNames::new(&args.instance).command;
         let service_name = ServiceName::new(&name).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         node.service_builder(&service_name)
@@ -72,14 +75,15 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
     }
     let services = HilServices::<ipc::Service>::open(&node, &args.instance, startup)?;
     if args.kind == PeerKind::ForeignPublisher {
-        services.command_publisher()?;
+        // Controller 1's board: its writer slot is the planned controller's.
+        services.command_poster(&node, 1)?;
         anyhow::bail!("a Command publisher the run did not plan for was accepted");
     }
-    let rx = services.sample_subscriber()?;
-    let mut tx = services.command_publisher()?;
+    let mut rx = services.sample_reader()?;
+    let mut tx = services.command_poster(&node, 1)?;
     loop {
         let deadline = runtime::clock::monotonic_ns() + startup.as_nanos() as u64;
-        let sample = receive_next(&rx, WaitStrategy::Block, None, deadline)?
+        let sample = receive_next(&mut rx, WaitStrategy::Block, None, deadline)?
             .context("no sample from the plant")?;
         if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
             return Ok(runtime::process::EXIT_OK);
@@ -99,6 +103,6 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
             reference_m: [f64::NAN; wire::MAX_ENCODERS],
             ..Command::default()
         };
-        tx.send(&command, services.command_subscriber_count())?;
+        tx.post(&command)?;
     }
 }

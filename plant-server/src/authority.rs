@@ -1,9 +1,12 @@
-//! Who may command the plant. At the start handshake (all planned command publishers
-//! connected, before cycle 0) the plant takes the set of connected command publishers; if
+//! Who may command the plant. Each planned controller id has a command board with one writer
+//! slot, so a process the run did not plan cannot post while the planned one is connected.
+//! At the start handshake (all planned board writers connected, before cycle 0) the plant
+//! takes the set of connected writers (the command publishers); if
 //! the launcher named the pids it started, every one of them must be such a pid. From then
 //! on a Command counts only if its publisher was in that set, and each controller id is
 //! bound to the publisher that first sent for it: a publisher that joined later, or one
-//! claiming a controller id bound to another publisher, is foreign.
+//! claiming a controller id bound to another publisher, or a Command on one controller's
+//! board that claims another's id, is foreign.
 //!
 //! This is no defence against a process of the same user that wants to do harm (it can map
 //! the shared memory itself); it rules out silent cross-talk: a second run, a stale
@@ -29,6 +32,16 @@ pub enum Foreign {
         pid: Option<u32>,
         /// The pids the run started, as text.
         expected: &'static str,
+    },
+    /// A Command read from one controller's board claims another controller id.
+    #[error("pid {} posted a command as controller {controller_id} on the command board of controller {board}", pid_text(*.pid))]
+    WrongBoard {
+        /// Claimed controller id.
+        controller_id: u32,
+        /// The board it was on.
+        board: u32,
+        /// Writer's pid, if known.
+        pid: Option<u32>,
     },
     /// The controller id is bound to another publisher.
     #[error("pid {} sent a command as controller {controller_id}, which is pid {}'s", pid_text(*.pid), pid_text(*.bound_pid))]
@@ -82,6 +95,13 @@ impl Authority {
     /// Whether a command of `controller_id` from `origin` counts; binds the id to its
     /// publisher the first time.
     pub fn check(&mut self, controller_id: u32, origin: &Origin) -> Result<(), Foreign> {
+        if let Some(board) = origin.board.filter(|&board| board != controller_id) {
+            return Err(Foreign::WrongBoard {
+                controller_id,
+                board,
+                pid: origin.pid,
+            });
+        }
         if !self
             .allowed
             .iter()
@@ -131,6 +151,7 @@ mod tests {
         PublisherInfo {
             publisher_id: id,
             pid: Some(pid),
+            board: None,
         }
     }
 
@@ -139,7 +160,26 @@ mod tests {
             publisher_id: id,
             node_id: id,
             pid: Some(pid),
+            board: None,
         }
+    }
+
+    #[test]
+    fn a_command_claiming_another_id_than_its_board_is_foreign() {
+        let (mut authority, _) = Authority::handshake(vec![publisher(10, 100)], &[]);
+        let on_board = |board| Origin {
+            board: Some(board),
+            ..origin(10, 100)
+        };
+        assert_eq!(authority.check(1, &on_board(1)), Ok(()));
+        assert_eq!(
+            authority.check(2, &on_board(1)),
+            Err(Foreign::WrongBoard {
+                controller_id: 2,
+                board: 1,
+                pid: Some(100)
+            })
+        );
     }
 
     #[test]

@@ -15,7 +15,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
 use runtime::iceoryx2::prelude::Service;
-use runtime::ipc::{HilServices, IpcError, Origin, Receiver, Role, Sender, ServiceLimits};
+use runtime::ipc::{
+    CommandBoards, HilServices, IpcError, Origin, Receiver, Role, SamplePoster, Sender,
+    ServiceLimits,
+};
 use runtime::report::RunReport;
 use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, Scenario};
 use runtime::stats::CycleStats;
@@ -194,9 +197,11 @@ struct Loop<'a, S: Service> {
     stop: &'a AtomicBool,
     node: runtime::iceoryx2::node::Node<S>,
     services: HilServices<S>,
-    sample_tx: Sender<S, Sample>,
+    sample_tx: SamplePoster<S>,
     telemetry_tx: Sender<S, Telemetry>,
-    command_rx: Receiver<S, Command>,
+    command_rx: CommandBoards<S>,
+    /// Every Command the plant receives, to the recorders.
+    command_stream: Sender<S, Command>,
     progress_rx: Receiver<S, RecorderProgress>,
     authority: Authority,
     owners: Owners,
@@ -258,7 +263,8 @@ impl<S: Service> Loop<'_, S> {
                 Mode::Realtime => deadline_ns,
                 Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
             };
-            let received = receive_next_from(&self.command_rx, run.plant_wait, None, wait_until)?;
+            let received =
+                receive_next_from(&mut self.command_rx, run.plant_wait, None, wait_until)?;
             let Some((cmd, origin)) = received else {
                 if wait_until < deadline_ns {
                     if self.stop.load(Ordering::Relaxed) {
@@ -274,6 +280,10 @@ impl<S: Service> Loop<'_, S> {
                 break;
             };
             let arrival_ns = monotonic_ns();
+            let recorders = self.services.command_stream_subscriber_count();
+            if recorders > 0 {
+                self.command_stream.send(&cmd, recorders)?;
+            }
             if let Err(foreign) = self.authority.check(cmd.controller_id, &origin) {
                 self.on_foreign(&foreign, &mut collected, counters);
                 continue;
@@ -321,7 +331,7 @@ impl<S: Service> Loop<'_, S> {
         if !dead_publishers.is_empty() {
             return Some(format!("{} died", dead_publishers.join(", ")));
         }
-        if self.services.command_publisher_count() == 0 {
+        if self.services.command_writer_count() == 0 {
             return Some(
                 "every command publisher (controller or CAN drive-sim) has gone".to_string(),
             );
@@ -441,15 +451,16 @@ pub fn run<S: Service>(
 
     let node = runtime::ipc::create_node::<S>(&options.instance, "plant-server")?;
     let limits = ServiceLimits::for_run(
-        n_controllers,
+        scenario.controllers.iter().map(|c| c.id).collect(),
         options.expect_recorders,
         options.expect_monitors,
     );
     let services = HilServices::<S>::join(&node, &options.instance, Role::Owner(limits))?;
     let mut lp = Loop {
-        sample_tx: services.sample_publisher()?,
+        sample_tx: services.sample_poster()?,
         telemetry_tx: services.telemetry_publisher()?,
-        command_rx: services.command_subscriber()?,
+        command_rx: services.command_reader(&node)?,
+        command_stream: services.command_stream()?,
         progress_rx: services.progress_subscriber()?,
         node,
         services,
@@ -476,7 +487,7 @@ pub fn run<S: Service>(
     let mut fault: Option<String> = None;
     // The start handshake: the command publishers connected now are the ones that command.
     let (authority, unplanned) =
-        Authority::handshake(lp.services.command_publishers(), &options.expect_pids);
+        Authority::handshake(lp.services.command_writers(), &options.expect_pids);
     lp.authority = authority;
     for foreign in &unplanned {
         counters.foreign(foreign);
@@ -530,7 +541,7 @@ pub fn run<S: Service>(
         let publish_ns = monotonic_ns();
         let sample = cycle_sample(seq, period, &measurement, sample_status, &info, publish_ns);
         lp.sample_tx
-            .send(&sample, lp.services.sample_subscriber_count())?;
+            .post(&sample, lp.services.sample_stream_subscriber_count())?;
         telemetry.sample_publish_ns = publish_ns;
 
         let mut collected = lp.collect(
@@ -606,7 +617,7 @@ pub fn run<S: Service>(
         last.encoder_counts = m.encoder_counts;
     }
     lp.sample_tx
-        .send(&last, lp.services.sample_subscriber_count())?;
+        .post(&last, lp.services.sample_stream_subscriber_count())?;
 
     let mut final_position = [0.0; MAX_ENCODERS];
     plant.encoder_positions_m(&mut final_position[..info.n_encoders]);
@@ -615,7 +626,10 @@ pub fn run<S: Service>(
         wall_s,
         fault,
         final_position,
-        undelivered: lp.sample_tx.n_undelivered + lp.telemetry_tx.n_undelivered,
+        undelivered: lp.sample_tx.n_undelivered()
+            + lp.telemetry_tx.n_undelivered
+            + lp.command_stream.n_undelivered,
+        overwritten: lp.command_rx.n_overwritten(),
     };
     Ok(report(
         scenario, options, &info, finished, counters, &tracking, &stats,
@@ -629,6 +643,7 @@ struct Finished {
     fault: Option<String>,
     final_position: [f64; MAX_ENCODERS],
     undelivered: u64,
+    overwritten: u64,
 }
 
 fn report(
@@ -648,6 +663,7 @@ fn report(
         fault,
         final_position,
         undelivered,
+        overwritten,
     } = finished;
     let n_enc = info.n_encoders;
     let latency = stats.summary();
@@ -681,6 +697,7 @@ fn report(
         final_position_m: final_position[..n_enc].to_vec(),
         deadline_misses: counters.deadline_misses,
         late_commands: counters.late_commands,
+        overwritten_commands: overwritten,
         rejected_commands: counters.rejected,
         saturated_cycles: counters.saturated_cycles,
         undelivered_messages: undelivered,
@@ -729,14 +746,19 @@ fn wait_for_peers<S: Service>(
     loop {
         let checks = [
             (
-                "command publishers (controllers)",
-                services.command_publisher_count(),
+                "command board writers (controllers)",
+                services.command_writer_count(),
                 n_controllers,
             ),
             (
-                "sample subscribers (controllers and recorders)",
-                services.sample_subscriber_count(),
-                n_controllers + options.expect_recorders,
+                "sample board readers (controllers)",
+                services.sample_reader_count(),
+                n_controllers,
+            ),
+            (
+                "sample stream subscribers (recorders)",
+                services.sample_stream_subscriber_count(),
+                options.expect_recorders,
             ),
             (
                 "telemetry subscribers (recorders and monitors)",

@@ -39,6 +39,45 @@ fn run_with(
     run_with_options(scenario, &options, script)
 }
 
+/// A controller (id 1) that answers every sample with `script(seq)` until the end of the
+/// run. Its command board holds the latest command only, so when a script posts several
+/// for one sample, it waits for each to appear on the plant's stream of received commands
+/// before it posts the next (none is overwritten unread).
+fn fake_controller(instance: &str, script: impl Fn(u64) -> Vec<Command>) {
+    let node = runtime::ipc::create_node::<local::Service>(instance, "fake").unwrap();
+    let services = HilServices::<local::Service>::open(&node, instance, STARTUP).unwrap();
+    let mut rx = services.sample_reader().unwrap();
+    let mut tx = services.command_poster(&node, 1).unwrap();
+    let mut received = None;
+    loop {
+        let Some(sample) = receive_next(&mut rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
+        else {
+            continue;
+        };
+        if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
+            return;
+        }
+        let commands = script(sample.seq);
+        if commands.len() > 1 && received.is_none() {
+            received = Some(services.recorder_subscribers().unwrap().1);
+        }
+        for mut cmd in commands {
+            cmd.sample_seq = sample.seq;
+            tx.post(&cmd).unwrap();
+            if let Some(stream) = &received {
+                let give_up = std::time::Instant::now() + STARTUP;
+                while stream.try_receive().unwrap().is_none() {
+                    assert!(
+                        std::time::Instant::now() < give_up,
+                        "the plant never read it"
+                    );
+                    std::hint::spin_loop();
+                }
+            }
+        }
+    }
+}
+
 /// [`run_with`] with the plant-server's `options`.
 fn run_with_options(
     scenario: &Scenario,
@@ -48,25 +87,7 @@ fn run_with_options(
     let stop = AtomicBool::new(false);
     thread::scope(|scope| {
         let inst = options.instance.clone();
-        let controller = scope.spawn(move || {
-            let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
-            let services = HilServices::<local::Service>::open(&node, &inst, STARTUP).unwrap();
-            let rx = services.sample_subscriber().unwrap();
-            let mut tx = services.command_publisher().unwrap();
-            loop {
-                let Some(sample) = receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
-                else {
-                    continue;
-                };
-                if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
-                    return;
-                }
-                for mut cmd in script(sample.seq) {
-                    cmd.sample_seq = sample.seq;
-                    tx.send(&cmd, 1).unwrap();
-                }
-            }
-        });
+        let controller = scope.spawn(move || fake_controller(&inst, script));
         let report = server::run::<local::Service>(scenario, options, &stop).unwrap();
         controller.join().unwrap();
         report
@@ -123,17 +144,19 @@ fn command_for_a_drive_the_sender_does_not_own_is_rejected_and_counted() {
     let report = run_with(&s, "local-reject", |seq| {
         let mut bad = constant(5.0);
         bad.drive_mask = 0b101;
-        let mut stranger = constant(5.0);
-        stranger.controller_id = 99;
         let mut nan = constant(5.0);
         nan.uq_v[1] = f64::NAN;
         if seq == 3 {
-            vec![bad, stranger, nan, constant(0.0)]
+            vec![bad, nan, constant(0.0)]
         } else {
             vec![constant(0.0)]
         }
     });
-    assert_eq!(report.rejected_commands, 3);
+    // A drive not owned and a NaN are rejected (a command claiming another controller id
+    // than its board's is foreign: `authority`'s tests).
+    assert_eq!(report.rejected_commands, 2);
+    assert_eq!(report.foreign_commands, 0);
+    assert_eq!(report.overwritten_commands, 0);
     assert_eq!(report.cycles, 20);
     assert_eq!(report.deadline_misses, 0);
     // Rejected voltages were never applied: with 0 V throughout the gantry stays at rest.
@@ -167,16 +190,17 @@ fn lockstep_run_ends_with_a_fault_when_every_command_publisher_has_gone() {
         let controller = scope.spawn(move || {
             let node = runtime::ipc::create_node::<local::Service>(&inst, "fake").unwrap();
             let services = HilServices::<local::Service>::open(&node, &inst, STARTUP).unwrap();
-            let rx = services.sample_subscriber().unwrap();
-            let mut tx = services.command_publisher().unwrap();
+            let mut rx = services.sample_reader().unwrap();
+            let mut tx = services.command_poster(&node, 1).unwrap();
             loop {
-                let Some(sample) = receive_next(&rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
+                let Some(sample) =
+                    receive_next(&mut rx, WaitStrategy::Spin, None, u64::MAX).unwrap()
                 else {
                     continue;
                 };
                 let mut cmd = constant(0.0);
                 cmd.sample_seq = sample.seq;
-                tx.send(&cmd, 1).unwrap();
+                tx.post(&cmd).unwrap();
                 if sample.seq == 9 {
                     return;
                 }

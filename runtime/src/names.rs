@@ -5,15 +5,17 @@
 pub struct InstanceNames {
     /// The instance name itself.
     pub instance: String,
-    /// Samples, plant to controllers.
+    /// The stream of Samples, plant to recorders (publish-subscribe).
     pub sample: String,
-    /// Commands, controllers to plant.
+    /// The stream of the Commands the plant received, plant to recorders.
     pub command: String,
+    /// The sample board, plant to controllers: the latest Sample (blackboard).
+    pub sample_board: String,
     /// Ground truth and timing, plant to recorders.
     pub telemetry: String,
     /// Event: a sample was published.
     pub sample_ready: String,
-    /// Event: a command was published.
+    /// Event: a command was posted.
     pub command_ready: String,
     /// Recorders to the lockstep plant: how far each has taken the recording.
     pub recorder_progress: String,
@@ -27,11 +29,20 @@ impl InstanceNames {
             instance: instance.to_string(),
             sample: format!("{base}/sample"),
             command: format!("{base}/command"),
+            sample_board: format!("{base}/sample_board"),
             telemetry: format!("{base}/telemetry"),
             sample_ready: format!("{base}/sample_ready"),
             command_ready: format!("{base}/command_ready"),
             recorder_progress: format!("{base}/recorder_progress"),
         }
+    }
+}
+
+impl InstanceNames {
+    /// The command board of controller `controller_id`, controller to plant: its latest
+    /// Command (blackboard, one writer).
+    pub fn command_board(&self, controller_id: u32) -> String {
+        format!("hil/{}/command_board/{controller_id}", self.instance)
     }
 }
 
@@ -73,6 +84,7 @@ mod tests {
         let b = InstanceNames::new("b");
         assert_eq!(a.sample, "hil/a/sample");
         assert_ne!(a.command, b.command);
+        assert_eq!(a.command_board(3), "hil/a/command_board/3");
     }
 
     #[test]

@@ -43,6 +43,10 @@ pub struct RunReport {
     pub deadline_misses: u64,
     /// Commands that arrived after their cycle was over (counted, then held as "last").
     pub late_commands: u64,
+    /// Commands a controller posted that the plant never read: the same controller posted a
+    /// newer one before the plant looked (its command board holds the latest only).
+    #[serde(default)]
+    pub overwritten_commands: u64,
     /// Commands rejected (drive not owned, non-finite voltage).
     pub rejected_commands: u64,
     /// Cycles in which a voltage was clipped at the bus voltage.
@@ -109,9 +113,10 @@ impl RunReport {
             line(format!("max |y1 - y2| synchronization error: {sync:.6} mm"));
         }
         line(format!(
-            "deadline misses {}  late commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
+            "deadline misses {}  late commands {}  overwritten commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
             self.deadline_misses,
             self.late_commands,
+            self.overwritten_commands,
             self.rejected_commands,
             self.saturated_cycles,
             self.undelivered_messages

@@ -8,10 +8,8 @@
 
 use std::time::Duration;
 
-use iceoryx2::prelude::{Service, ZeroCopySend};
-
 use crate::clock::{monotonic_ns, sleep_until_ns};
-use crate::ipc::{IpcError, Origin, Receiver};
+use crate::ipc::{Inbox, IpcError, Origin};
 
 /// Longest spin or guard time a wait strategy takes [us] (one second: beyond it a spin is a
 /// mistake, and `us * 1000` stays far inside a nanosecond clock).
@@ -125,23 +123,23 @@ const MAX_BLOCK: Duration = Duration::from_millis(20);
 
 /// Receives the next message with `strategy`, giving up at `deadline_ns` (CLOCK_MONOTONIC;
 /// `u64::MAX` waits forever). `expected_ns` is when the message is expected (predictive only).
-pub fn receive_next<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-    rx: &Receiver<S, T>,
+pub fn receive_next<I: Inbox>(
+    rx: &mut I,
     strategy: WaitStrategy,
     expected_ns: Option<u64>,
     deadline_ns: u64,
-) -> Result<Option<T>, IpcError> {
+) -> Result<Option<I::Item>, IpcError> {
     Ok(receive_next_from(rx, strategy, expected_ns, deadline_ns)?.map(|(value, _)| value))
 }
 
 /// [`receive_next`], with where the message came from.
-pub fn receive_next_from<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-    rx: &Receiver<S, T>,
+pub fn receive_next_from<I: Inbox>(
+    rx: &mut I,
     strategy: WaitStrategy,
     expected_ns: Option<u64>,
     deadline_ns: u64,
-) -> Result<Option<(T, Origin)>, IpcError> {
-    if let Some(msg) = rx.try_receive_from()? {
+) -> Result<Option<(I::Item, Origin)>, IpcError> {
+    if let Some(msg) = rx.try_take()? {
         return Ok(Some(msg));
     }
     let spin_until = match strategy {
@@ -155,7 +153,7 @@ pub fn receive_next_from<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy +
                     let wake = (expected - guard_us * 1000).min(deadline_ns);
                     rx.drain_notifications()?;
                     sleep_until_ns(wake);
-                    if let Some(msg) = rx.try_receive_from()? {
+                    if let Some(msg) = rx.try_take()? {
                         return Ok(Some(msg));
                     }
                     expected.saturating_add(spin_us * 1000)
@@ -166,7 +164,7 @@ pub fn receive_next_from<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy +
     }
     .min(deadline_ns);
     while monotonic_ns() < spin_until {
-        if let Some(msg) = rx.try_receive_from()? {
+        if let Some(msg) = rx.try_take()? {
             return Ok(Some(msg));
         }
         std::hint::spin_loop();
@@ -174,7 +172,7 @@ pub fn receive_next_from<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy +
     if matches!(strategy, WaitStrategy::Spin) || !rx.has_listener() {
         // Spin to the deadline (a receiver without listener cannot block).
         loop {
-            if let Some(msg) = rx.try_receive_from()? {
+            if let Some(msg) = rx.try_take()? {
                 return Ok(Some(msg));
             }
             if monotonic_ns() >= deadline_ns {
@@ -184,7 +182,7 @@ pub fn receive_next_from<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy +
         }
     }
     loop {
-        if let Some(msg) = rx.try_receive_from()? {
+        if let Some(msg) = rx.try_take()? {
             return Ok(Some(msg));
         }
         let now = monotonic_ns();

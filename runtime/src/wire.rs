@@ -143,6 +143,79 @@ pub struct RecorderProgress {
     pub reserved: u32,
 }
 
+/// A Sample as it lies on the plant's sample board (the control path, iceoryx2's blackboard:
+/// the latest value only): the Sample and how many the plant has posted so far. A reader
+/// takes a value as new when `n_posted` changed (a generation change alone can be
+/// spurious), and a jump by more than one tells it how many it missed.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
+#[repr(C)]
+#[type_name("gantry_hil::PostedSample")]
+pub struct PostedSample {
+    /// The Sample.
+    pub sample: Sample,
+    /// Posts on this board so far, this one included; 0: nothing posted yet.
+    pub n_posted: u64,
+}
+
+/// A Command as it lies on its controller's command board: the Command and how many that
+/// board's writer has posted so far (see [`PostedSample`]). The plant counts a jump by more
+/// than one as overwritten commands, and a count that goes back as a new writer.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
+#[repr(C)]
+#[type_name("gantry_hil::PostedCommand")]
+pub struct PostedCommand {
+    /// The Command.
+    pub command: Command,
+    /// Posts on this board so far, this one included; 0: nothing posted yet.
+    pub n_posted: u64,
+}
+
+/// A value of a board together with its post count: [`PostedSample`], [`PostedCommand`].
+pub trait Posted: Copy + Default + core::fmt::Debug + ZeroCopySend + Pod + 'static {
+    /// What is posted.
+    type Value: Copy + Default + core::fmt::Debug + 'static;
+    /// The value and its post count.
+    fn new(value: Self::Value, n_posted: u64) -> Self;
+    /// The value.
+    fn value(&self) -> &Self::Value;
+    /// The value, to write in place.
+    fn value_mut(&mut self) -> &mut Self::Value;
+    /// Posts so far, this one included (0: nothing posted yet).
+    fn n_posted(&self) -> u64;
+}
+
+impl Posted for PostedSample {
+    type Value = Sample;
+    fn new(sample: Sample, n_posted: u64) -> Self {
+        Self { sample, n_posted }
+    }
+    fn value(&self) -> &Sample {
+        &self.sample
+    }
+    fn value_mut(&mut self) -> &mut Sample {
+        &mut self.sample
+    }
+    fn n_posted(&self) -> u64 {
+        self.n_posted
+    }
+}
+
+impl Posted for PostedCommand {
+    type Value = Command;
+    fn new(command: Command, n_posted: u64) -> Self {
+        Self { command, n_posted }
+    }
+    fn value(&self) -> &Command {
+        &self.command
+    }
+    fn value_mut(&mut self) -> &mut Command {
+        &mut self.command
+    }
+    fn n_posted(&self) -> u64 {
+        self.n_posted
+    }
+}
+
 // Layout is part of the protocol: changing it must be a deliberate act.
 const _: () = assert!(core::mem::size_of::<Sample>() == 128);
 const _: () = assert!(core::mem::align_of::<Sample>() == 8);
@@ -151,6 +224,8 @@ const _: () = assert!(core::mem::align_of::<Command>() == 8);
 const _: () = assert!(core::mem::size_of::<Telemetry>() == 328);
 const _: () = assert!(core::mem::align_of::<Telemetry>() == 8);
 const _: () = assert!(core::mem::size_of::<RecorderProgress>() == 16);
+const _: () = assert!(core::mem::size_of::<PostedSample>() == 136);
+const _: () = assert!(core::mem::size_of::<PostedCommand>() == 136);
 
 /// Size, alignment and field offsets of a wire type, as another language must mirror them
 /// (`hil wire-layout --json`; the Python SDK's ctypes structures are checked against it).
@@ -177,7 +252,8 @@ macro_rules! layout_of {
     };
 }
 
-/// The layouts of the types a controller in another language exchanges: Sample, Command.
+/// The layouts of the types a controller in another language exchanges: Sample, Command,
+/// and the two as they lie on their boards.
 pub fn layouts() -> Vec<TypeLayout> {
     vec![
         layout_of!(
@@ -208,6 +284,12 @@ pub fn layouts() -> Vec<TypeLayout> {
                 controller_id,
                 drive_mask
             ]
+        ),
+        layout_of!(PostedSample, "gantry_hil::PostedSample", [sample, n_posted]),
+        layout_of!(
+            PostedCommand,
+            "gantry_hil::PostedCommand",
+            [command, n_posted]
         ),
     ]
 }

@@ -1,10 +1,11 @@
 //! Put your own controller in the loop: the controller side of a gantry-hil instance.
 //!
 //! A controller connects to a running instance as controller `id` owning some drives,
-//! takes the next Sample, and publishes the Command that answers it. The SDK fills in what
-//! the plant checks (the sample's sequence number echoed, the receive and send timestamps,
-//! the controller id and the drive mask); the voltages are written in place into the
-//! shared-memory slot that is published (zero-copy).
+//! takes the newest Sample from the plant's sample board, and posts the Command that answers
+//! it on its own command board (shared memory, latest value: one 136-byte copy each way, no
+//! serialization). The SDK fills in what the plant checks (the sample's sequence number
+//! echoed, the receive and send timestamps, the controller id and the drive mask), and
+//! counts the samples it skipped because a newer one had replaced them.
 //!
 //! ```no_run
 //! use hil_sdk::{Config, Controller};
@@ -32,11 +33,11 @@ use std::time::Duration;
 
 use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::prelude::{ipc, Service};
-use runtime::ipc::{HilServices, IpcError, Receiver, Sender};
+use runtime::ipc::{BoardReader, CommandPoster, HilServices, IpcError};
 use runtime::scenario::Mode;
 use runtime::wait::receive_next;
 pub use runtime::wire::{Command, Sample, MAX_DRIVES, MAX_ENCODERS};
-use runtime::wire::{SAMPLE_END_OF_RUN, SAMPLE_FAULT};
+use runtime::wire::{PostedSample, SAMPLE_END_OF_RUN, SAMPLE_FAULT};
 
 pub use config::{Config, ConfigError};
 
@@ -99,9 +100,10 @@ pub struct CommandValues<'a> {
 /// A controller connected to an instance.
 pub struct Controller<S: Service = ipc::Service> {
     config: Config,
-    rx: Receiver<S, Sample>,
-    tx: Sender<S, Command>,
-    services: HilServices<S>,
+    // Ports first: fields drop in order, ports before their services and node.
+    rx: BoardReader<S, PostedSample>,
+    tx: CommandPoster<S>,
+    _services: HilServices<S>,
     _node: runtime::iceoryx2::node::Node<S>,
     /// The sample to answer and when it was received.
     current: Option<(Sample, u64)>,
@@ -127,9 +129,9 @@ impl<S: Service> Controller<S> {
         let node = runtime::ipc::create_node::<S>(&config.instance, &node_name)?;
         let services = HilServices::<S>::open(&node, &config.instance, config.startup_timeout)?;
         Ok(Self {
-            rx: services.sample_subscriber()?,
-            tx: services.command_publisher()?,
-            services,
+            rx: services.sample_reader()?,
+            tx: services.command_poster(&node, config.controller_id)?,
+            _services: services,
             _node: node,
             current: None,
             expected_ns: None,
@@ -173,15 +175,14 @@ impl<S: Service> Controller<S> {
     /// [`Controller::next_sample`], giving up after `timeout` (`Ok(None)`).
     pub fn next_sample_timeout(&mut self, timeout: Duration) -> Result<Option<Next>, SdkError> {
         let deadline = monotonic_ns().saturating_add(timeout.as_nanos() as u64);
-        let Some(mut sample) =
-            receive_next(&self.rx, self.config.wait, self.expected_ns, deadline)?
+        let Some(sample) =
+            receive_next(&mut self.rx, self.config.wait, self.expected_ns, deadline)?
         else {
             return Ok(None);
         };
-        while let Some(newer) = self.rx.try_receive()? {
-            self.summary.n_skipped += 1;
-            sample = newer;
-        }
+        // The board holds the newest sample only: the ones posted since the last taken were
+        // skipped, and counted.
+        self.summary.n_skipped = self.rx.n_skipped;
         let rx_ns = monotonic_ns();
         self.last_sample_ns = rx_ns;
         if sample.status & SAMPLE_END_OF_RUN != 0 {
@@ -198,14 +199,13 @@ impl<S: Service> Controller<S> {
         Ok(Some(Next::Sample(sample)))
     }
 
-    /// Publishes the Command answering the last sample. `fill` writes the voltages (and the
-    /// reference) directly into the shared-memory slot; the SDK sets the echoed sequence
-    /// number, the timestamps, the controller id and the drive mask.
+    /// Posts the Command answering the last sample. `fill` writes the voltages (and the
+    /// reference); the SDK sets the echoed sequence number, the timestamps, the controller
+    /// id and the drive mask.
     pub fn send_with(&mut self, fill: impl FnOnce(CommandValues<'_>)) -> Result<(), SdkError> {
         let (sample, rx_ns) = self.current.take().ok_or(SdkError::NoSample)?;
         let (controller_id, drive_mask) = (self.config.controller_id, self.config.drive_mask());
-        let expected = self.services.command_subscriber_count();
-        self.tx.send_in_place(expected, |command| {
+        self.tx.post_with(|command| {
             command.reference_m = [f64::NAN; MAX_ENCODERS];
             fill(CommandValues {
                 ud_v: &mut command.ud_v,

@@ -272,10 +272,10 @@ fn a_wrong_controller_id_or_drive_or_layout_gives_one_clear_line() {
         r#"
 import ctypes, gantry_hil, gantry_hil.controller as c, gantry_hil.wire as w
 class Wrong(ctypes.Structure):
-    _fields_ = w.Command._fields_ + [("extra", ctypes.c_uint64)]
+    _fields_ = w.PostedCommand._fields_ + [("extra", ctypes.c_uint64)]
     @staticmethod
-    def type_name(): return "gantry_hil::Command"
-c.Command = Wrong
+    def type_name(): return "gantry_hil::PostedCommand"
+c.PostedCommand = Wrong
 cfg = c.Config(instance="{inst}", controller_id=1, drives=[0, 1], startup_timeout_s=10.0)
 try:
     c.Controller(cfg)

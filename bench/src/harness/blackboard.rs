@@ -24,7 +24,9 @@ const PARENT_SERVICE: &str = "bench/blackboard/parent";
 const PEER_SERVICE: &str = "bench/blackboard/peer";
 
 /// A message with a sequence number: what tells a new value from a spurious generation change.
-pub(crate) trait Sequenced: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {
+pub(crate) trait Sequenced:
+    Copy + Default + core::fmt::Debug + ZeroCopySend + 'static
+{
     /// Its sequence number.
     fn seq(&self) -> u64;
 }

@@ -1,14 +1,16 @@
-//! One side of a Sample/Command transport ([`Endpoint`]), and the endpoint on our
-//! runtime's real path ([`HilEndpoint`]) that the transport, scaling and CAN benchmarks all
-//! measure.
+//! One side of a Sample/Command transport ([`Endpoint`]), and the endpoints on our
+//! runtime's real path ([`HilParent`], [`HilPeer`]) that the transport, scaling and CAN
+//! benchmarks all measure.
 
 use anyhow::{anyhow, bail};
 use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::prelude::*;
 use runtime::iceoryx2::service::ipc;
-use runtime::ipc::{create_node, HilServices, Receiver, Sender};
+use runtime::ipc::{
+    create_node, BoardReader, CommandBoards, CommandPoster, HilServices, IpcError, SamplePoster,
+};
 use runtime::wait::{receive_next, WaitStrategy};
-use runtime::wire::{Command, Sample};
+use runtime::wire::{Command, PostedSample, Sample};
 
 /// A receive that sees nothing for this long fails the benchmark [ns].
 pub(crate) const RECEIVE_TIMEOUT_NS: u64 = 5_000_000_000;
@@ -34,110 +36,132 @@ pub(crate) fn default_controller_wait() -> WaitStrategy {
 /// How long a peer waits for the measuring side's services.
 const PEER_STARTUP: std::time::Duration = std::time::Duration::from_secs(10);
 
-/// Our runtime's path: `HilServices`, `Sender::send`, `wait::receive_next`.
-pub(crate) struct HilEndpoint<Tx, Rx>
-where
-    Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
-    Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
-{
+/// Our runtime's path on the measuring side, standing in for the plant: the sample board
+/// (`SamplePoster::post`), every command board (`CommandBoards`), `wait::receive_next`.
+pub(crate) struct HilParent {
     // Ports first: fields drop in order, ports before their services and node.
-    sender: Sender<ipc::Service, Tx>,
-    receiver: Receiver<ipc::Service, Rx>,
+    poster: SamplePoster<ipc::Service>,
+    reader: CommandBoards<ipc::Service>,
     strategy: WaitStrategy,
-    /// Subscribers every send must reach (the peers).
-    n_receivers: usize,
     _services: HilServices<ipc::Service>,
     _node: Node<ipc::Service>,
 }
 
-/// The ports a side of the ping-pong opens on the instance's services.
-type Ports<Tx, Rx> = (Sender<ipc::Service, Tx>, Receiver<ipc::Service, Rx>);
-
-impl<Tx, Rx> HilEndpoint<Tx, Rx>
-where
-    Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
-    Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
-{
-    fn open(
+impl HilParent {
+    /// Owns the services of `instance` with a command board for each of `n_peers`
+    /// answering processes (controller ids 1 to `n_peers`).
+    pub(crate) fn open(
         instance: &str,
-        node_name: &str,
-        (strategy, owner): (WaitStrategy, bool),
-        ports: impl FnOnce(&HilServices<ipc::Service>) -> anyhow::Result<Ports<Tx, Rx>>,
+        strategy: WaitStrategy,
+        n_peers: usize,
     ) -> anyhow::Result<Self> {
-        let node = create_node::<ipc::Service>(instance, node_name)?;
-        // The measuring side stands in for the plant: it owns the services; the peer waits
-        // for them.
-        let services = if owner {
-            HilServices::create(&node, instance)?
-        } else {
-            HilServices::open(&node, instance, PEER_STARTUP)?
-        };
-        let (sender, receiver) = ports(&services)?;
+        let node = create_node::<ipc::Service>(instance, "bench-ping")?;
+        let ids: Vec<u32> = (1..=n_peers as u32).collect();
+        let services = HilServices::create(&node, instance, &ids)?;
         Ok(Self {
-            sender,
-            receiver,
+            poster: services.sample_poster()?,
+            reader: services.command_reader(&node)?,
             strategy,
-            n_receivers: 1,
             _services: services,
             _node: node,
         })
     }
-
-    /// Every send must reach `n_receivers` subscribers (fan-out to several peers).
-    pub(crate) fn with_receivers(mut self, n_receivers: usize) -> Self {
-        self.n_receivers = n_receivers;
-        self
-    }
 }
 
-impl HilEndpoint<Sample, Command> {
-    /// The measuring side: publishes Samples, receives Commands.
-    pub(crate) fn parent(instance: &str, strategy: WaitStrategy) -> anyhow::Result<Self> {
-        Self::open(instance, "bench-ping", (strategy, true), |services| {
-            Ok((services.sample_publisher()?, services.command_subscriber()?))
-        })
-    }
-}
-
-impl HilEndpoint<Command, Sample> {
-    /// The answering side: receives Samples, publishes Commands.
-    pub(crate) fn peer(instance: &str, strategy: WaitStrategy) -> anyhow::Result<Self> {
-        Self::open(instance, "bench-pong", (strategy, false), |services| {
-            Ok((services.command_publisher()?, services.sample_subscriber()?))
-        })
-    }
-}
-
-impl<Tx, Rx> Endpoint<Tx, Rx> for HilEndpoint<Tx, Rx>
-where
-    Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
-    Rx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
-{
-    fn send(&mut self, value: &Tx) -> anyhow::Result<()> {
-        let delivered = self.sender.send(value, self.n_receivers)?;
-        if delivered < self.n_receivers {
-            bail!(
-                "{}: only {delivered} of {} peers got the message",
-                self.sender.service(),
-                self.n_receivers
-            );
-        }
+impl Endpoint<Sample, Command> for HilParent {
+    fn send(&mut self, value: &Sample) -> anyhow::Result<()> {
+        // No recorder: nothing is streamed.
+        self.poster.post(value, 0)?;
         Ok(())
     }
 
-    fn receive(&mut self) -> anyhow::Result<Rx> {
-        receive_next(
-            &self.receiver,
+    fn receive(&mut self) -> anyhow::Result<Command> {
+        let command = receive_next(
+            &mut self.reader,
             self.strategy,
             None,
             monotonic_ns() + RECEIVE_TIMEOUT_NS,
         )?
         .ok_or_else(|| {
             anyhow!(
-                "{}: no message within {} s",
-                self.receiver.service(),
+                "command boards: no command within {} s",
                 RECEIVE_TIMEOUT_NS / 1_000_000_000
             )
+        })?;
+        let overwritten = self.reader.n_overwritten();
+        if overwritten > 0 {
+            bail!("command boards: {overwritten} commands were overwritten before they were read");
+        }
+        Ok(command)
+    }
+}
+
+/// Our runtime's path on the answering side, a controller: the sample board
+/// (`BoardReader`), its own command board (`CommandPoster::post`), `wait::receive_next`.
+pub(crate) struct HilPeer {
+    // Ports first: fields drop in order, ports before their services and node.
+    poster: CommandPoster<ipc::Service>,
+    reader: BoardReader<ipc::Service, PostedSample>,
+    strategy: WaitStrategy,
+    _services: HilServices<ipc::Service>,
+    _node: Node<ipc::Service>,
+}
+
+impl HilPeer {
+    /// Opens the services of `instance` and takes the first command board whose writer
+    /// slot is free (the measuring side made one per peer; peers start one after another).
+    pub(crate) fn open(instance: &str, strategy: WaitStrategy) -> anyhow::Result<Self> {
+        let node = create_node::<ipc::Service>(instance, "bench-pong")?;
+        let services = HilServices::open(&node, instance, PEER_STARTUP)?;
+        let mut id = 1;
+        let poster = loop {
+            match services.command_poster(&node, id) {
+                Ok(poster) => break poster,
+                Err(IpcError::PortsExhausted { .. }) => id += 1,
+                Err(e) => return Err(e.into()),
+            }
+        };
+        Ok(Self {
+            poster,
+            reader: services.sample_reader()?,
+            strategy,
+            _services: services,
+            _node: node,
         })
+    }
+}
+
+impl Endpoint<Command, Sample> for HilPeer {
+    fn send(&mut self, value: &Command) -> anyhow::Result<()> {
+        let id = self.poster.controller_id();
+        self.poster.post(&Command {
+            controller_id: id,
+            ..*value
+        })?;
+        Ok(())
+    }
+
+    fn receive(&mut self) -> anyhow::Result<Sample> {
+        let sample = receive_next(
+            &mut self.reader,
+            self.strategy,
+            None,
+            monotonic_ns() + RECEIVE_TIMEOUT_NS,
+        )?
+        .ok_or_else(|| {
+            anyhow!(
+                "{}: no sample within {} s",
+                self.reader.service(),
+                RECEIVE_TIMEOUT_NS / 1_000_000_000
+            )
+        })?;
+        if self.reader.n_skipped > 0 {
+            bail!(
+                "{}: {} samples were replaced before they were read",
+                self.reader.service(),
+                self.reader.n_skipped
+            );
+        }
+        Ok(sample)
     }
 }

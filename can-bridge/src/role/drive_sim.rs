@@ -18,8 +18,8 @@ use std::time::Duration;
 
 use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::prelude::ipc;
-use runtime::ipc::{HilServices, Receiver, Sender};
-use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
+use runtime::ipc::{BoardReader, CommandPoster, HilServices, Inbox};
+use runtime::wire::{self, Command, PostedSample, Sample, MAX_DRIVES, MAX_ENCODERS};
 
 use super::{BusPlan, BusPort, RoleError};
 use crate::drive::{DriveConfig, DriveMeasurement, DriveNode};
@@ -48,9 +48,9 @@ struct Bridge<'a> {
     plan: &'a BusPlan,
     port: BusPort,
     nodes: Vec<DriveNode>,
-    sample_rx: Receiver<ipc::Service, Sample>,
-    command_tx: Sender<ipc::Service, Command>,
-    services: HilServices<ipc::Service>,
+    sample_rx: BoardReader<ipc::Service, PostedSample>,
+    command_tx: CommandPoster<ipc::Service>,
+    _services: HilServices<ipc::Service>,
     latest: Option<Sample>,
     answered_seq: Option<u64>,
     /// Which SYNCs start a cycle, and the one waiting for a fresh Sample.
@@ -276,13 +276,13 @@ pub fn run(
     let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-drive-sim")?;
     let startup = std::time::Duration::from_nanos(plan.startup_timeout_ns);
     let services = HilServices::<ipc::Service>::open(&node, instance, startup)?;
-    let sample_rx = services.sample_subscriber()?;
-    let command_tx = services.command_publisher()?;
+    let mut sample_rx = services.sample_reader()?;
+    let command_tx = services.command_poster(&node, plan.controller_id)?;
 
     // The nodes power up when the plant is there, so the master's boot finds a plant.
     let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
     let first = loop {
-        if let Some(sample) = sample_rx.try_receive()? {
+        if let Some(sample) = sample_rx.try_receive() {
             break sample;
         }
         if stop.load(Ordering::Relaxed) {
@@ -322,7 +322,7 @@ pub fn run(
         nodes,
         sample_rx,
         command_tx,
-        services,
+        _services: services,
         latest: Some(first),
         answered_seq: None,
         sync_gate: SyncGate::default(),
@@ -354,7 +354,7 @@ impl Bridge<'_> {
                 return Ok(());
             }
             // Newest Sample first: a held SYNC may go out now.
-            while let Some(sample) = self.sample_rx.try_receive()? {
+            if let Some(sample) = self.sample_rx.try_receive() {
                 if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
                     self.summary.plant_fault = sample.status & wire::SAMPLE_FAULT != 0;
                     return self.announce_end();
@@ -564,8 +564,7 @@ impl Bridge<'_> {
             self.summary.n_fault_commands += 1;
         }
         command.tx_ns = monotonic_ns().max(now);
-        self.command_tx
-            .send(&command, self.services.command_subscriber_count())?;
+        self.command_tx.post(&command)?;
         self.answered_seq = Some(sample.seq);
         self.started = true;
         self.cycle = None;

@@ -20,8 +20,8 @@ use std::time::Duration;
 
 use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::prelude::ipc;
-use runtime::ipc::{HilServices, Receiver, Sender};
-use runtime::wire::{self, Command, Sample, MAX_DRIVES, MAX_ENCODERS};
+use runtime::ipc::{CommandBoards, HilServices, Inbox, SamplePoster};
+use runtime::wire::{self, Sample, MAX_DRIVES, MAX_ENCODERS};
 
 use super::{BusPlan, BusPort, RoleError};
 use crate::drive::VoltageCommand;
@@ -66,8 +66,8 @@ struct Bridge<'a> {
     plan: &'a BusPlan,
     port: BusPort,
     master: Master,
-    sample_tx: Sender<ipc::Service, Sample>,
-    command_rx: Receiver<ipc::Service, Command>,
+    sample_tx: SamplePoster<ipc::Service>,
+    command_rx: CommandBoards<ipc::Service>,
     services: HilServices<ipc::Service>,
     last_recover_ns: [u64; MAX_DRIVES],
     /// Since when each drive reports NMT stopped.
@@ -87,10 +87,11 @@ pub fn run(
     stop: &AtomicBool,
 ) -> Result<MasterSummary, RoleError> {
     let node = runtime::ipc::create_node::<ipc::Service>(instance, "can-master")?;
-    // The master stands in for the plant on its instance: it owns the services.
-    let services = HilServices::<ipc::Service>::create(&node, instance)?;
-    let sample_tx = services.sample_publisher()?;
-    let command_rx = services.command_subscriber()?;
+    // The master stands in for the plant on its instance: it owns the services, with the
+    // command board of the controller it bridges.
+    let services = HilServices::<ipc::Service>::create(&node, instance, &[plan.controller_id])?;
+    let sample_tx = services.sample_poster()?;
+    let command_rx = services.command_reader(&node)?;
     let port = BusPort::open(
         iface,
         "can-bridge master",
@@ -118,7 +119,7 @@ pub fn run(
 
     // The first Sample must reach the controller: wait until it is connected.
     let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
-    while services.command_publisher_count() < 1 || services.sample_subscriber_count() < 1 {
+    while services.command_writer_count() < 1 || services.sample_reader_count() < 1 {
         if stop.load(Ordering::Relaxed) {
             return Ok(MasterSummary::default());
         }
@@ -162,9 +163,8 @@ pub fn run(
     if result.is_err() {
         last.status |= wire::SAMPLE_FAULT;
     }
-    let end_sent = bridge
-        .sample_tx
-        .send(&last, bridge.services.sample_subscriber_count());
+    let recorders = bridge.services.sample_stream_subscriber_count();
+    let end_sent = bridge.sample_tx.post(&last, recorders);
     bridge.port.finish()?;
     eprintln!(
         "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} boot restarts, {} frames dropped; {}",
@@ -425,7 +425,7 @@ impl Bridge<'_> {
         let seq = self.summary.n_exchanges;
         let sample = self.sample(seq);
         self.sample_tx
-            .send(&sample, self.services.sample_subscriber_count())?;
+            .post(&sample, self.services.sample_stream_subscriber_count())?;
         let deadline = if self.plan.unpaced() {
             monotonic_ns().saturating_add(self.plan.startup_timeout_ns)
         } else {
@@ -433,7 +433,7 @@ impl Bridge<'_> {
         };
         let mut answer = None;
         while answer.is_none() {
-            while let Some(command) = self.command_rx.try_receive()? {
+            while let Some((command, _)) = self.command_rx.try_take()? {
                 if command.sample_seq == seq {
                     answer = Some(command);
                 }

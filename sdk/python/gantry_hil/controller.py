@@ -8,10 +8,18 @@ from typing import Iterator, Optional, Sequence
 
 import iceoryx2 as iox2
 
-from .wire import MAX_DRIVES, MAX_ENCODERS, SAMPLE_END_OF_RUN, SAMPLE_FAULT, Command, Sample
+from .wire import (
+    MAX_DRIVES,
+    MAX_ENCODERS,
+    SAMPLE_END_OF_RUN,
+    SAMPLE_FAULT,
+    Command,
+    PostedCommand,
+    PostedSample,
+)
 
-# The receive buffer of a control-path subscriber (runtime::ipc::CONTROL_SUBSCRIBER_BUFFER).
-_CONTROL_SUBSCRIBER_BUFFER = 256
+# The key of the one entry of a board (runtime::ipc's BOARD_KEY).
+_BOARD_KEY = ctypes.c_uint64(0)
 
 
 class HilError(Exception):
@@ -100,8 +108,9 @@ class Config:
 class Controller:
     """A controller connected to an instance.
 
-    `next()` waits for the newest Sample (older ones still waiting are skipped and counted),
-    `send()` publishes the Command answering it. `samples()` iterates until the end of the run.
+    `next()` waits for the newest Sample on the plant's sample board (the ones it never saw
+    are counted as skipped), `send()` posts the Command answering it on this controller's
+    command board. `samples()` iterates until the end of the run.
     """
 
     def __init__(self, config: Config):
@@ -121,20 +130,25 @@ class Controller:
         )
         base = f"hil/{config.instance}"
         deadline = time.monotonic() + config.startup_timeout_s
-        sample_service = self._open(f"{base}/sample", Sample, deadline)
-        command_service = self._open(f"{base}/command", Command, deadline)
+        # The event services last: the plant creates them after the boards.
         sample_ready = self._open_event(f"{base}/sample_ready", deadline)
         command_ready = self._open_event(f"{base}/command_ready", deadline)
-        self._subscriber = (
-            sample_service.subscriber_builder().buffer_size(_CONTROL_SUBSCRIBER_BUFFER).create()
-        )
+        sample_board = self._open_board(f"{base}/sample_board", deadline)
+        command_board_name = f"{base}/command_board/{config.controller_id}"
+        command_board = self._open_board(command_board_name, deadline, planned=True)
+        self._reader = sample_board.reader_builder().create()
+        self._sample_entry = self._entry(self._reader, PostedSample, f"{base}/sample_board")
+        self._latest = self._sample_entry.get()
+        self._last_taken = None
         try:
-            self._publisher = command_service.publisher_builder().create()
-        except iox2.PublisherCreateError as e:
+            self._writer = command_board.writer_builder().create()
+        except iox2.WriterCreateError as e:
             raise HilError(
-                f"cannot create a Command publisher on {base}/command: {e} (every slot the "
-                "run planned is taken: is this controller id started twice?)"
+                f"cannot write the command board {command_board_name}: {e} (its one writer "
+                "slot is taken: is this controller id started twice?)"
             ) from None
+        self._command_entry = self._entry(self._writer, PostedCommand, command_board_name)
+        self._n_posted = 0
         self._listener = sample_ready.listener_builder().create()
         self._notifier = command_ready.notifier_builder().create()
         self._current = None
@@ -158,28 +172,46 @@ class Controller:
         """The cycle period [s], as the plant steps it."""
         return self.config.period_ns * 1e-9
 
-    def _open(self, name, payload, deadline):
+    def _open_board(self, name, deadline, planned=False):
         while True:
             try:
                 return (
                     self._node.service_builder(iox2.ServiceName.new(name))
-                    .publish_subscribe(payload)
+                    .blackboard_opener(ctypes.c_uint64)
                     .open()
                 )
-            except iox2.PublishSubscribeOpenError as e:
+            except iox2.BlackboardOpenError as e:
                 text = str(e)
-                if "IncompatibleTypes" in text or "Incompatible" in text and "Type" in text:
+                if "IncompatibleKeys" in text:
                     raise WireLayoutMismatch(
-                        f"wire layout mismatch on service {name!r}: the instance's "
-                        f"{payload.type_name()} is not this package's ({ctypes.sizeof(payload)} "
-                        "bytes); `hil wire-layout --json` lists the instance's"
+                        f"wire layout mismatch on service {name!r}: its key is not a u64"
                     ) from None
                 if time.monotonic() > deadline:
+                    if planned:
+                        raise HilError(
+                            f"instance {self.config.instance!r} has no command board for "
+                            f"controller {self.config.controller_id} within "
+                            f"{self.config.startup_timeout_s} s: the run did not plan that "
+                            f"controller id, or no plant-server serves it ({text})"
+                        ) from None
                     raise HilError(
                         f"no plant-server serves instance {self.config.instance!r}: its services "
                         f"did not appear within {self.config.startup_timeout_s} s ({text})"
                     ) from None
                 time.sleep(0.01)
+
+    @staticmethod
+    def _entry(port, payload, name):
+        try:
+            return port.entry(_BOARD_KEY, payload)
+        except (iox2.EntryHandleError, iox2.EntryHandleMutError) as e:
+            if "EntryDoesNotExist" in str(e):
+                raise WireLayoutMismatch(
+                    f"wire layout mismatch on service {name!r}: the instance's "
+                    f"{payload.type_name()} is not this package's ({ctypes.sizeof(payload)} "
+                    "bytes); `hil wire-layout --json` lists the instance's"
+                ) from None
+            raise HilError(f"cannot use the entry of {name!r}: {e}") from None
 
     def _open_event(self, name, deadline):
         while True:
@@ -191,13 +223,19 @@ class Controller:
                 time.sleep(0.01)
 
     def _take(self):
-        received = self._subscriber.receive()
-        if received is None:
+        """The newest sample if this controller has not taken it yet (its post count moved;
+        a generation change alone can be spurious); counts the ones it never saw."""
+        if self._sample_entry.is_up_to_date(self._latest):
             return None
-        copy = Sample()
-        ctypes.memmove(ctypes.byref(copy), received.payload(), ctypes.sizeof(Sample))
-        del received
-        return copy
+        self._latest = self._sample_entry.get()
+        posted = self._latest.decode_as(PostedSample)
+        n = posted.n_posted
+        if n == 0 or n == self._last_taken:
+            return None
+        if self._last_taken is not None and n > self._last_taken:
+            self.n_skipped += n - self._last_taken - 1
+        self._last_taken = n
+        return posted.sample
 
     def next(self, timeout_s: Optional[float] = None) -> Optional[Sample]:
         """The next sample (the newest waiting), or None at the end of the run. Raises
@@ -220,12 +258,6 @@ class Controller:
                     self._listener.timed_wait(iox2.Duration.from_millis(20))
                 except iox2.ListenerWaitError:
                     pass  # a signal interrupted the wait: look again
-        while True:
-            newer = self._take()
-            if newer is None:
-                break
-            self.n_skipped += 1
-            sample = newer
         rx_ns = monotonic_ns()
         if sample.status & SAMPLE_END_OF_RUN:
             self._current = None
@@ -240,7 +272,7 @@ class Controller:
         uq_v: Optional[Sequence[float]] = None,
         reference_m: Optional[Sequence[float]] = None,
     ) -> None:
-        """Publishes the Command answering the last sample (voltages per drive [V]; the
+        """Posts the Command answering the last sample (voltages per drive [V]; the
         reference per encoder channel [m], NaN where none). Unset drives get 0 V."""
         if self._current is None:
             raise HilError("no sample to answer: call next() first (each sample is answered once)")
@@ -260,9 +292,8 @@ class Controller:
         command.drive_mask = self.config.drive_mask
         command.rx_ns = rx_ns
         command.tx_ns = monotonic_ns()
-        loaned = self._publisher.loan_uninit()
-        loaned = loaned.write_payload(command)
-        loaned.send()
+        self._n_posted += 1
+        self._command_entry.update_with_copy(PostedCommand(command, self._n_posted))
         self._notifier.notify()
         self.n_answered += 1
 

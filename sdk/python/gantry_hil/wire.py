@@ -1,4 +1,5 @@
-"""The wire types of gantry-hil as ctypes structures: Sample and Command.
+"""The wire types of gantry-hil as ctypes structures: Sample and Command, and the two as they
+lie on their boards (PostedSample, PostedCommand).
 
 Their type names and layouts are those of `runtime::wire` in the Rust crates; iceoryx2
 refuses to connect a process whose structure differs in size or alignment, and
@@ -57,10 +58,38 @@ class Command(ctypes.Structure):
         return "gantry_hil::Command"
 
 
+class PostedSample(ctypes.Structure):
+    """A Sample as it lies on the plant's sample board, with how many the plant posted."""
+
+    _fields_ = [
+        ("sample", Sample),
+        ("n_posted", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The type name both sides register with iceoryx2."""
+        return "gantry_hil::PostedSample"
+
+
+class PostedCommand(ctypes.Structure):
+    """A Command as it lies on its controller's command board, with how many were posted."""
+
+    _fields_ = [
+        ("command", Command),
+        ("n_posted", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The type name both sides register with iceoryx2."""
+        return "gantry_hil::PostedCommand"
+
+
 def layout() -> dict:
     """Sizes, alignments and field offsets, in the form of `hil wire-layout --json`."""
     out = {}
-    for cls in (Sample, Command):
+    for cls in (Sample, Command, PostedSample, PostedCommand):
         out[cls.type_name()] = {
             "size": ctypes.sizeof(cls),
             "align": ctypes.alignment(cls),

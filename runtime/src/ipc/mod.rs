@@ -9,36 +9,36 @@
 use core::time::Duration;
 
 use iceoryx2::node::NodeView;
-use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::publisher::PublisherCreateError;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::subscriber::SubscriberCreateError;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::blackboard::{BlackboardCreateError, BlackboardOpenError};
 use iceoryx2::service::builder::event::{EventCreateError, EventOpenError};
 use iceoryx2::service::builder::publish_subscribe::{
     PublishSubscribeCreateError, PublishSubscribeOpenError,
 };
-use iceoryx2::service::header::payload_header::PayloadHeader;
-use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::port_factory::{blackboard, event, publish_subscribe};
 
 use crate::names::InstanceNames;
-use crate::wire::{Command, RecorderProgress, Sample, Telemetry};
+use crate::wire::{
+    Command, Posted, PostedCommand, PostedSample, RecorderProgress, Sample, Telemetry,
+};
+
+mod board;
+mod stream;
+
+pub use board::{BoardReader, BoardWriter, CommandBoards, CommandPoster, SamplePoster};
+pub use stream::{Receiver, Sender};
 
 /// Most processes that may attach to one instance (plant, controllers, bridges, recorder, bench).
 pub const MAX_NODES: usize = 16;
 /// Most subscribers per topic (controllers, CAN bridge, recorder, inspectors).
 pub const MAX_SUBSCRIBERS: usize = 8;
-/// Most command publishers (controllers and CAN master bridges).
-pub const MAX_COMMAND_PUBLISHERS: usize = 8;
 /// Deepest buffer a subscriber may ask for: a recorder keeps this many messages of slack
 /// (0.8 s at 10 kHz) before the plant sees a failed delivery.
 pub const MAX_SUBSCRIBER_BUFFER: usize = 8192;
-/// Buffer of a control-path subscriber. It only needs the newest message, but with safe
-/// overflow off a full buffer would lose the newest one; 256 messages (25 ms at 10 kHz) let a
-/// preempted controller catch up, skip to the newest and count the ones it skipped.
-pub const CONTROL_SUBSCRIBER_BUFFER: usize = 256;
+/// Buffer of the lockstep plant's subscriber of recorder progress: it drains it every cycle.
+pub const PROGRESS_SUBSCRIBER_BUFFER: usize = 256;
 
 /// iceoryx2's own error, kept as the typed source of an [`IpcError`].
 pub type Iox2Error = Box<dyn std::error::Error + Send + Sync + 'static>;
@@ -104,6 +104,14 @@ pub enum IpcError {
         max: usize,
         /// The live processes of the instance: node name and pid.
         holders: Vec<(String, u32)>,
+    },
+    /// A process asked for the command board of a controller id the run did not plan.
+    #[error("instance {instance:?} has no command board for controller {controller_id}: the run did not plan that controller id")]
+    UnplannedController {
+        /// Instance.
+        instance: String,
+        /// The id asked for.
+        controller_id: u32,
     },
     /// The service's payload type has another layout than this program's (another version
     /// of gantry-hil, or a binding whose structure does not match `runtime::wire`).
@@ -275,9 +283,20 @@ pub type RecorderReceivers<S> = (
 );
 
 /// The services of one plant instance.
+///
+/// The control path is on boards (iceoryx2 blackboards, latest value only): the sample
+/// board, which the plant writes and the controllers read, and one command board per
+/// controller id, which that controller writes and the plant reads; an event per direction
+/// wakes a blocked reader. Everything that must reach a recorder is on streams
+/// (publish-subscribe with deep buffers): the Samples, the Commands the plant received,
+/// Telemetry, and the recorders' progress.
 pub struct HilServices<S: Service> {
     /// Names of the services.
     pub names: InstanceNames,
+    /// The owner's command boards, by controller id (empty for a participant, which opens
+    /// the board of its id when it asks for a command poster).
+    command_boards: Vec<(u32, blackboard::PortFactory<S, u64>)>,
+    sample_board: blackboard::PortFactory<S, u64>,
     sample: publish_subscribe::PortFactory<S, Sample, ()>,
     command: publish_subscribe::PortFactory<S, Command, ()>,
     telemetry: publish_subscribe::PortFactory<S, Telemetry, ()>,
@@ -287,39 +306,39 @@ pub struct HilServices<S: Service> {
 }
 
 /// How many ports of each kind the owner of an instance allows when it creates the services:
-/// exactly what the run needs, so that a process the run did not plan for cannot publish
-/// Commands (its publisher is refused while the planned ones are connected, and a slot it
-/// takes first leaves a planned process without one, which fails the run loudly).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// exactly what the run needs, so that a process the run did not plan for cannot post
+/// Commands (a command board has one writer: the planned controller's; a board of an id the
+/// run did not plan does not exist; a slot a foreign process takes first leaves a planned
+/// process without one, which fails the run loudly).
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceLimits {
-    /// Command publishers: the controllers (or the CAN drive-sims standing in for them).
-    pub command_publishers: usize,
-    /// Sample subscribers: the controllers (or drive-sims) and the recorders.
-    pub sample_subscribers: usize,
-    /// Command subscribers: the plant and the recorders.
-    pub command_subscribers: usize,
-    /// Telemetry subscribers: the recorders and the monitors.
-    pub telemetry_subscribers: usize,
-    /// Recorders (publishers of recorder progress).
+    /// The controller ids (or those of the CAN drive-sims standing in for them): one
+    /// command board each, and one sample-board reader each.
+    pub controller_ids: Vec<u32>,
+    /// Recorders: subscribers of every stream, publishers of recorder progress.
     pub recorders: usize,
+    /// Monitors (progress display, live view): subscribers of the streams.
+    pub monitors: usize,
 }
 
 impl ServiceLimits {
-    /// The limits of a plant with `n_controllers` controllers, `n_recorders` recorders and
-    /// `n_monitors` monitors.
-    pub fn for_run(n_controllers: usize, n_recorders: usize, n_monitors: usize) -> Self {
+    /// The limits of a plant with the controllers `controller_ids`, `n_recorders` recorders
+    /// and `n_monitors` monitors.
+    pub fn for_run(controller_ids: Vec<u32>, n_recorders: usize, n_monitors: usize) -> Self {
         Self {
-            command_publishers: n_controllers.max(1),
-            sample_subscribers: (n_controllers + n_recorders).max(1),
-            command_subscribers: 1 + n_recorders,
-            telemetry_subscribers: (n_recorders + n_monitors).max(1),
-            recorders: n_recorders.max(1),
+            controller_ids,
+            recorders: n_recorders,
+            monitors: n_monitors,
         }
+    }
+
+    fn stream_subscribers(&self) -> usize {
+        (self.recorders + self.monitors).max(1)
     }
 }
 
 /// How a process takes part in an instance's services.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Role {
     /// The owner (the plant-server, or a CAN master standing in for it) creates the services
     /// with these limits; it fails if they exist and a live process holds them.
@@ -394,6 +413,45 @@ fn events<S: Service>(
             | EventOpenError::ServiceInCorruptedState => Attempt::Missing,
             e => Attempt::failed(name, e),
         }),
+    }
+}
+
+/// The key of the one entry of a board.
+const BOARD_KEY: u64 = 0;
+
+/// Creates (with `max_readers`) or opens a board: a blackboard with one entry, of type `P`.
+fn board_service<S: Service, P: Posted>(
+    node: &Node<S>,
+    name: &str,
+    max_readers: Option<usize>,
+) -> Result<blackboard::PortFactory<S, u64>, Attempt> {
+    let service = service_name(name).map_err(Attempt::Failed)?;
+    match max_readers {
+        Some(max_readers) => node
+            .service_builder(&service)
+            .blackboard_creator::<u64>()
+            .max_readers(max_readers)
+            .max_nodes(MAX_NODES)
+            .add::<P>(BOARD_KEY, P::default())
+            .create()
+            .map_err(|e| match e {
+                BlackboardCreateError::AlreadyExists
+                | BlackboardCreateError::IsBeingCreatedByAnotherInstance => Attempt::Exists,
+                e => Attempt::failed(name, e),
+            }),
+        None => node
+            .service_builder(&service)
+            .blackboard_opener::<u64>()
+            .open()
+            .map_err(|e| match e {
+                BlackboardOpenError::DoesNotExist
+                | BlackboardOpenError::InsufficientPermissions
+                | BlackboardOpenError::ServiceInCorruptedState => Attempt::Missing,
+                BlackboardOpenError::IncompatibleKeys => Attempt::Failed(IpcError::WireLayout {
+                    service: name.to_string(),
+                }),
+                e => Attempt::failed(name, e),
+            }),
     }
 }
 
@@ -474,7 +532,7 @@ impl<S: Service> HilServices<S> {
         let started_ns = crate::clock::monotonic_ns();
         let mut cleaned = false;
         loop {
-            match Self::attempt(node, instance, role) {
+            match Self::attempt(node, instance, &role) {
                 Ok(services) => return Ok(services),
                 Err(Attempt::Failed(e)) => return Err(e),
                 Err(Attempt::Exists) if !cleaned => {
@@ -504,40 +562,59 @@ impl<S: Service> HilServices<S> {
         }
     }
 
-    fn attempt(node: &Node<S>, instance: &str, role: Role) -> Result<Self, Attempt> {
+    fn attempt(node: &Node<S>, instance: &str, role: &Role) -> Result<Self, Attempt> {
         let names = InstanceNames::new(instance);
         let limits = match role {
             Role::Owner(limits) => Some(limits),
             Role::Participant { .. } => None,
         };
-        let max = |publishers: usize, subscribers: usize| limits.map(|_| (publishers, subscribers));
-        let l = limits.unwrap_or(ServiceLimits::for_run(1, 0, 0));
+        // The command boards first: a participant that finds the other services finds them.
+        let mut command_boards = Vec::new();
+        if let Some(l) = limits {
+            for &id in &l.controller_ids {
+                let board =
+                    board_service::<S, PostedCommand>(node, &names.command_board(id), Some(1))?;
+                command_boards.push((id, board));
+            }
+        }
+        let streams = limits.map(|l| l.stream_subscribers());
+        let max = |publishers: usize| streams.map(|subscribers| (publishers, subscribers));
         Ok(Self {
-            sample: pubsub(node, &names.sample, max(1, l.sample_subscribers))?,
-            command: pubsub(
+            command_boards,
+            sample_board: board_service::<S, PostedSample>(
                 node,
-                &names.command,
-                max(l.command_publishers, l.command_subscribers),
+                &names.sample_board,
+                limits.map(|l| l.controller_ids.len().max(1)),
             )?,
-            telemetry: pubsub(node, &names.telemetry, max(1, l.telemetry_subscribers))?,
-            progress: pubsub(node, &names.recorder_progress, max(l.recorders, 1))?,
+            sample: pubsub(node, &names.sample, max(1))?,
+            command: pubsub(node, &names.command, max(1))?,
+            telemetry: pubsub(node, &names.telemetry, max(1))?,
+            progress: pubsub(
+                node,
+                &names.recorder_progress,
+                limits.map(|l| (l.recorders.max(1), 1)),
+            )?,
             sample_ready: events(node, &names.sample_ready, limits.map(|_| 1))?,
             command_ready: events(
                 node,
                 &names.command_ready,
-                limits.map(|l| l.command_publishers),
+                limits.map(|l| l.controller_ids.len().max(1)),
             )?,
             names,
         })
     }
 
-    /// The owner's services with generous limits, for tools and tests that make an
-    /// instance of their own.
-    pub fn create(node: &Node<S>, instance: &str) -> Result<Self, IpcError> {
+    /// The owner's services with generous stream limits, for tools and tests that make an
+    /// instance of their own: a command board for each of `controller_ids`.
+    pub fn create(
+        node: &Node<S>,
+        instance: &str,
+        controller_ids: &[u32],
+    ) -> Result<Self, IpcError> {
         Self::join(
             node,
             instance,
-            Role::Owner(ServiceLimits::for_run(MAX_COMMAND_PUBLISHERS, 2, 2)),
+            Role::Owner(ServiceLimits::for_run(controller_ids.to_vec(), 2, 2)),
         )
     }
 
@@ -548,47 +625,94 @@ impl<S: Service> HilServices<S> {
         Self::join(node, instance, Role::Participant { deadline_ns })
     }
 
-    /// Publisher of Samples (the plant-server, or a CAN master bridge).
-    pub fn sample_publisher(&self) -> Result<Sender<S, Sample>, IpcError> {
-        Sender::new(&self.sample, &self.sample_ready, &self.names.sample)
+    /// The poster of Samples (the plant-server, or a CAN master bridge): writes the sample
+    /// board, wakes blocked controllers, and streams every Sample to the recorders.
+    pub fn sample_poster(&self) -> Result<SamplePoster<S>, IpcError> {
+        Ok(SamplePoster {
+            board: BoardWriter::new(&self.sample_board, &self.names.sample_board)?,
+            notifier: notifier(&self.sample_ready, &self.names.sample_ready)?,
+            stream: Sender::new(&self.sample, &self.names.sample)?,
+            n_streamed_short: 0,
+        })
     }
 
-    /// Subscriber of Samples for a control loop (short buffer).
-    pub fn sample_subscriber(&self) -> Result<Receiver<S, Sample>, IpcError> {
-        Receiver::new(
-            &self.sample,
-            &self.sample_ready,
-            &self.names.sample,
-            CONTROL_SUBSCRIBER_BUFFER,
+    /// A controller's reader of the sample board, with a listener to block on.
+    pub fn sample_reader(&self) -> Result<BoardReader<S, PostedSample>, IpcError> {
+        BoardReader::new(
+            &self.sample_board,
+            &self.names.sample_board,
+            Some(listener(&self.sample_ready, &self.names.sample_ready)?),
         )
     }
 
-    /// Publisher of Commands (a controller).
-    pub fn command_publisher(&self) -> Result<Sender<S, Command>, IpcError> {
-        Sender::new(&self.command, &self.command_ready, &self.names.command)
+    /// The poster of controller `controller_id`'s Commands: the writer of its command board
+    /// (one per board: a second process asking for the same id is refused) and a notifier
+    /// that wakes a blocked plant. An id the run did not plan has no board: an error that
+    /// says so.
+    pub fn command_poster(
+        &self,
+        node: &Node<S>,
+        controller_id: u32,
+    ) -> Result<CommandPoster<S>, IpcError> {
+        let name = self.names.command_board(controller_id);
+        // The owner opens its own board like everyone else: the port must own its service.
+        let board = board_service::<S, PostedCommand>(node, &name, None).map_err(|e| match e {
+            Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
+                instance: self.names.instance.clone(),
+                controller_id,
+            },
+            Attempt::Failed(e) => e,
+        })?;
+        Ok(CommandPoster {
+            writer: BoardWriter::new(&board, &name)?,
+            notifier: notifier(&self.command_ready, &self.names.command_ready)?,
+            controller_id,
+            _board: board,
+        })
     }
 
-    /// Subscriber of Commands for the plant (short buffer).
-    pub fn command_subscriber(&self) -> Result<Receiver<S, Command>, IpcError> {
-        Receiver::new(
-            &self.command,
-            &self.command_ready,
-            &self.names.command,
-            CONTROL_SUBSCRIBER_BUFFER,
+    /// The owner's reader of every command board (the plant, or a CAN master), with a
+    /// listener to block on.
+    pub fn command_reader(&self, node: &Node<S>) -> Result<CommandBoards<S>, IpcError> {
+        let boards = self
+            .command_boards
+            .iter()
+            .map(|(id, _)| {
+                let name = self.names.command_board(*id);
+                board_service::<S, PostedCommand>(node, &name, None)
+                    .map(|board| (*id, board))
+                    .map_err(|e| match e {
+                        Attempt::Failed(e) => e,
+                        Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
+                            instance: self.names.instance.clone(),
+                            controller_id: *id,
+                        },
+                    })
+            })
+            .collect::<Result<Vec<_>, IpcError>>()?;
+        CommandBoards::new(
+            boards,
+            &self.names,
+            listener(&self.command_ready, &self.names.command_ready)?,
         )
+    }
+
+    /// The publisher of the stream of Commands the plant received (the plant-server).
+    pub fn command_stream(&self) -> Result<Sender<S, Command>, IpcError> {
+        Sender::new(&self.command, &self.names.command)
     }
 
     /// Publisher of Telemetry (the plant-server).
     pub fn telemetry_publisher(&self) -> Result<Sender<S, Telemetry>, IpcError> {
-        Sender::new_without_event(&self.telemetry, &self.names.telemetry)
+        Sender::new(&self.telemetry, &self.names.telemetry)
     }
 
-    /// Recorder-side subscribers: deep buffers on all three topics, no event listeners.
+    /// Recorder-side subscribers: deep buffers on the three streams.
     pub fn recorder_subscribers(&self) -> Result<RecorderReceivers<S>, IpcError> {
         Ok((
-            Receiver::new_without_event(&self.sample, &self.names.sample, MAX_SUBSCRIBER_BUFFER)?,
-            Receiver::new_without_event(&self.command, &self.names.command, MAX_SUBSCRIBER_BUFFER)?,
-            Receiver::new_without_event(
+            Receiver::new(&self.sample, &self.names.sample, MAX_SUBSCRIBER_BUFFER)?,
+            Receiver::new(&self.command, &self.names.command, MAX_SUBSCRIBER_BUFFER)?,
+            Receiver::new(
                 &self.telemetry,
                 &self.names.telemetry,
                 MAX_SUBSCRIBER_BUFFER,
@@ -596,11 +720,11 @@ impl<S: Service> HilServices<S> {
         ))
     }
 
-    /// A telemetry subscriber for a monitor (a progress display): the deepest buffer, no
-    /// event listener. Its owner should drain it at least every `MAX_SUBSCRIBER_BUFFER`
-    /// cycles, else it misses updates (the plant does not count monitors as undelivered).
+    /// A telemetry subscriber for a monitor (a progress display): the deepest buffer. Its
+    /// owner should drain it at least every `MAX_SUBSCRIBER_BUFFER` cycles, else it misses
+    /// updates (the plant does not count monitors as undelivered).
     pub fn telemetry_monitor(&self) -> Result<Receiver<S, Telemetry>, IpcError> {
-        Receiver::new_without_event(
+        Receiver::new(
             &self.telemetry,
             &self.names.telemetry,
             MAX_SUBSCRIBER_BUFFER,
@@ -609,206 +733,140 @@ impl<S: Service> HilServices<S> {
 
     /// Publisher of a recorder's progress (the recorder).
     pub fn progress_publisher(&self) -> Result<Sender<S, RecorderProgress>, IpcError> {
-        Sender::new_without_event(&self.progress, &self.names.recorder_progress)
+        Sender::new(&self.progress, &self.names.recorder_progress)
     }
 
     /// Subscriber of the recorders' progress (the lockstep plant, which waits for it).
     pub fn progress_subscriber(&self) -> Result<Receiver<S, RecorderProgress>, IpcError> {
-        Receiver::new_without_event(
+        Receiver::new(
             &self.progress,
             &self.names.recorder_progress,
-            CONTROL_SUBSCRIBER_BUFFER,
+            PROGRESS_SUBSCRIBER_BUFFER,
         )
     }
 
-    /// Number of publishers currently connected to the command topic.
+    /// Number of recorders connected (publishers of recorder progress).
     pub fn recorder_count(&self) -> usize {
         self.progress.dynamic_config().number_of_publishers()
     }
 
-    /// Number of subscribers currently connected to the telemetry topic.
+    /// Number of subscribers currently connected to the telemetry stream.
     pub fn telemetry_subscriber_count(&self) -> usize {
         self.telemetry.dynamic_config().number_of_subscribers()
     }
 
-    /// Number of subscribers currently connected to the command topic.
-    pub fn command_subscriber_count(&self) -> usize {
+    /// Number of subscribers currently connected to the command stream (recorders).
+    pub fn command_stream_subscriber_count(&self) -> usize {
         self.command.dynamic_config().number_of_subscribers()
     }
 
-    /// Number of publishers currently connected to the command topic.
-    pub fn command_publisher_count(&self) -> usize {
-        self.command.dynamic_config().number_of_publishers()
-    }
-
-    /// The command publishers connected now: the start handshake of the plant.
-    pub fn command_publishers(&self) -> Vec<PublisherInfo> {
-        let mut publishers = Vec::new();
-        self.command.dynamic_config().list_publishers(|details| {
-            publishers.push(PublisherInfo {
-                publisher_id: details.publisher_id.value(),
-                pid: details.node_id.pid::<S>().ok().map(|p| p.value() as u32),
-            });
-            CallbackProgression::Continue
-        });
-        publishers
-    }
-
-    /// Number of publishers currently connected to the sample topic.
-    pub fn sample_publisher_count(&self) -> usize {
-        self.sample.dynamic_config().number_of_publishers()
-    }
-
-    /// Number of subscribers currently connected to the sample topic.
-    pub fn sample_subscriber_count(&self) -> usize {
+    /// Number of subscribers currently connected to the sample stream (recorders).
+    pub fn sample_stream_subscriber_count(&self) -> usize {
         self.sample.dynamic_config().number_of_subscribers()
     }
-}
 
-/// A publisher plus the notifier that wakes blocked receivers.
-pub struct Sender<S: Service, T: core::fmt::Debug + ZeroCopySend + 'static> {
-    publisher: Publisher<S, T, ()>,
-    notifier: Option<Notifier<S>>,
-    service: String,
-    /// Deliveries that did not reach every connected subscriber (a full buffer).
-    pub n_undelivered: u64,
-}
-
-impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Sender<S, T> {
-    fn new(
-        topic: &publish_subscribe::PortFactory<S, T, ()>,
-        ready: &event::PortFactory<S>,
-        service: &str,
-    ) -> Result<Self, IpcError> {
-        let mut sender = Self::new_without_event(topic, service)?;
-        sender.notifier = Some(
-            ready
-                .notifier_builder()
-                .create()
-                .map_err(|e| IpcError::Port {
-                    port: "notifier",
-                    service: service.to_string(),
-                    source: Box::new(e),
-                })?,
-        );
-        Ok(sender)
+    /// Number of command-board writers connected now, over the owner's boards (the
+    /// controllers, or the CAN drive-sims standing in for them). A participant has no boards
+    /// and sees 0.
+    pub fn command_writer_count(&self) -> usize {
+        self.command_boards
+            .iter()
+            .map(|(_, board)| board.dynamic_config().number_of_writers())
+            .sum()
     }
 
-    fn new_without_event(
-        topic: &publish_subscribe::PortFactory<S, T, ()>,
-        service: &str,
-    ) -> Result<Self, IpcError> {
-        let publisher = topic
-            .publisher_builder()
-            .max_loaned_samples(2)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(|e| match e {
-                PublisherCreateError::ExceedsMaxSupportedPublishers => IpcError::PortsExhausted {
-                    port: "publisher",
-                    service: service.to_string(),
-                    max: topic.static_config().max_publishers(),
-                    holders: live_nodes(instance_of(service)),
-                },
-                e => IpcError::Port {
-                    port: "publisher",
-                    service: service.to_string(),
-                    source: Box::new(e),
-                },
-            })?;
-        Ok(Self {
-            publisher,
-            notifier: None,
+    /// The command-board writers connected now: the start handshake of the plant.
+    pub fn command_writers(&self) -> Vec<PublisherInfo> {
+        let mut writers = Vec::new();
+        for (id, board) in &self.command_boards {
+            writers.extend(
+                board_writers::<S>(board)
+                    .into_iter()
+                    .map(|(publisher_id, pid)| PublisherInfo {
+                        publisher_id,
+                        pid,
+                        board: Some(*id),
+                    }),
+            );
+        }
+        writers
+    }
+
+    /// Number of readers of the sample board connected now (the controllers).
+    pub fn sample_reader_count(&self) -> usize {
+        self.sample_board.dynamic_config().number_of_readers()
+    }
+
+    /// Number of writers of the sample board connected now (the plant).
+    pub fn sample_writer_count(&self) -> usize {
+        self.sample_board.dynamic_config().number_of_writers()
+    }
+}
+
+/// The writers of a board: port id and pid of its node.
+fn board_writers<S: Service>(board: &blackboard::PortFactory<S, u64>) -> Vec<(u128, Option<u32>)> {
+    let mut writers = Vec::new();
+    board.dynamic_config().list_writers(|details| {
+        writers.push((
+            details.writer_id.value(),
+            details.node_id.pid::<S>().ok().map(|p| p.value() as u32),
+        ));
+        CallbackProgression::Continue
+    });
+    writers
+}
+
+fn notifier<S: Service>(
+    ready: &event::PortFactory<S>,
+    service: &str,
+) -> Result<Notifier<S>, IpcError> {
+    ready
+        .notifier_builder()
+        .create()
+        .map_err(|e| IpcError::Port {
+            port: "notifier",
             service: service.to_string(),
-            n_undelivered: 0,
+            source: Box::new(e),
         })
-    }
-
-    /// Publishes `value` into shared memory and wakes receivers that block.
-    /// `expected_receivers` is how many subscribers must get it; fewer is counted in
-    /// `n_undelivered` (never silently lost).
-    pub fn send(&mut self, value: &T, expected_receivers: usize) -> Result<usize, IpcError> {
-        let sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| self.transfer_error("loan", Box::new(e)))?;
-        let sample = sample.write_payload(*value);
-        let delivered = sample
-            .send()
-            .map_err(|e| self.transfer_error("send", Box::new(e)))?;
-        self.after_send(delivered, expected_receivers)
-    }
-
-    /// Publishes a message written in place: `fill` gets the loaned shared-memory slot
-    /// (initialized to `T::default()`) and writes it; nothing is copied afterwards.
-    pub fn send_in_place(
-        &mut self,
-        expected_receivers: usize,
-        fill: impl FnOnce(&mut T),
-    ) -> Result<usize, IpcError>
-    where
-        T: Default,
-    {
-        let mut sample = self
-            .publisher
-            .loan()
-            .map_err(|e| self.transfer_error("loan", Box::new(e)))?;
-        fill(sample.payload_mut());
-        let delivered = sample
-            .send()
-            .map_err(|e| self.transfer_error("send", Box::new(e)))?;
-        self.after_send(delivered, expected_receivers)
-    }
-
-    fn after_send(
-        &mut self,
-        delivered: usize,
-        expected_receivers: usize,
-    ) -> Result<usize, IpcError> {
-        if delivered < expected_receivers {
-            self.n_undelivered += 1;
-        }
-        if let Some(notifier) = &self.notifier {
-            notifier
-                .notify()
-                .map_err(|e| self.transfer_error("notify", Box::new(e)))?;
-        }
-        Ok(delivered)
-    }
-
-    /// Service name.
-    pub fn service(&self) -> &str {
-        &self.service
-    }
-
-    fn transfer_error(&self, op: &'static str, source: Iox2Error) -> IpcError {
-        IpcError::Transfer {
-            op,
-            service: self.service.clone(),
-            source,
-        }
-    }
 }
 
-/// Where a received message came from: iceoryx2's ids of the publishing port and node, and
-/// the pid of the node's process.
+fn listener<S: Service>(
+    ready: &event::PortFactory<S>,
+    service: &str,
+) -> Result<Listener<S>, IpcError> {
+    ready
+        .listener_builder()
+        .create()
+        .map_err(|e| IpcError::Port {
+            port: "listener",
+            service: service.to_string(),
+            source: Box::new(e),
+        })
+}
+
+/// Where a received value came from: iceoryx2's ids of the writing port and node, and the
+/// pid of the node's process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Origin {
-    /// The publisher port (`UniquePublisherId`).
+    /// The publisher or board writer port (`UniquePublisherId`, `UniqueWriterId`).
     pub publisher_id: u128,
-    /// The publishing node (`UniqueNodeId`).
+    /// The publishing node (`UniqueNodeId`); 0 when not known.
     pub node_id: u128,
     /// Process id of the publishing node, if iceoryx2 can tell.
     pub pid: Option<u32>,
+    /// The controller id of the command board the value was read from; `None` on a stream.
+    pub board: Option<u32>,
 }
 
-/// A publisher connected to a service.
+/// A publisher or board writer connected to a service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PublisherInfo {
-    /// Its port id (`UniquePublisherId`), as in the [`Origin`] of its messages.
+    /// Its port id, as in the [`Origin`] of its values.
     pub publisher_id: u128,
     /// Process id of its node, if iceoryx2 can tell.
     pub pid: Option<u32>,
+    /// The controller id of its command board; `None` on a stream.
+    pub board: Option<u32>,
 }
 
 /// The instance part of a service name `hil/<instance>/<topic>`.
@@ -816,137 +874,18 @@ fn instance_of(service: &str) -> &str {
     service.split('/').nth(1).unwrap_or(service)
 }
 
-/// A subscriber plus an optional listener to block on.
-pub struct Receiver<S: Service, T: core::fmt::Debug + ZeroCopySend + 'static> {
-    subscriber: Subscriber<S, T, ()>,
-    listener: Option<Listener<S>>,
-    service: String,
-}
-
-impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Receiver<S, T> {
-    fn new(
-        topic: &publish_subscribe::PortFactory<S, T, ()>,
-        ready: &event::PortFactory<S>,
-        service: &str,
-        buffer: usize,
-    ) -> Result<Self, IpcError> {
-        let mut receiver = Self::new_without_event(topic, service, buffer)?;
-        receiver.listener =
-            Some(
-                ready
-                    .listener_builder()
-                    .create()
-                    .map_err(|e| IpcError::Port {
-                        port: "listener",
-                        service: service.to_string(),
-                        source: Box::new(e),
-                    })?,
-            );
-        Ok(receiver)
-    }
-
-    fn new_without_event(
-        topic: &publish_subscribe::PortFactory<S, T, ()>,
-        service: &str,
-        buffer: usize,
-    ) -> Result<Self, IpcError> {
-        let subscriber = topic
-            .subscriber_builder()
-            .buffer_size(buffer)
-            .create()
-            .map_err(|e| match e {
-                SubscriberCreateError::ExceedsMaxSupportedSubscribers => IpcError::PortsExhausted {
-                    port: "subscriber",
-                    service: service.to_string(),
-                    max: topic.static_config().max_subscribers(),
-                    holders: live_nodes(instance_of(service)),
-                },
-                e => IpcError::Port {
-                    port: "subscriber",
-                    service: service.to_string(),
-                    source: Box::new(e),
-                },
-            })?;
-        Ok(Self {
-            subscriber,
-            listener: None,
-            service: service.to_string(),
-        })
-    }
-
-    /// Takes the oldest unread message, if any, without blocking.
-    pub fn try_receive(&self) -> Result<Option<T>, IpcError> {
-        Ok(self.try_receive_from()?.map(|(value, _)| value))
-    }
-
-    /// [`Receiver::try_receive`], with where the message came from.
-    pub fn try_receive_from(&self) -> Result<Option<(T, Origin)>, IpcError> {
-        match self.subscriber.receive() {
-            Ok(Some(sample)) => {
-                let header = sample.header();
-                let node = header.node_id();
-                let origin = Origin {
-                    publisher_id: header.publisher_id().value(),
-                    node_id: node.value(),
-                    pid: node.pid::<S>().ok().map(|pid| pid.value() as u32),
-                };
-                Ok(Some((*sample.payload(), origin)))
-            }
-            Ok(None) => Ok(None),
-            Err(e) => Err(IpcError::Transfer {
-                op: "receive",
-                service: self.service.clone(),
-                source: Box::new(e),
-            }),
-        }
-    }
-
-    /// Blocks until a sender notifies or `timeout` passes. Returns immediately if
-    /// notifications are pending. Without a listener this sleeps for `timeout`.
-    pub fn block(&self, timeout: Duration) -> Result<(), IpcError> {
-        match &self.listener {
-            // A signal (SIGCONT after a stop, a profiler's timer) interrupts the wait; that is
-            // a spurious wake-up, not an error: the caller checks for a message and waits again.
-            Some(listener) => match listener.timed_wait(|_| {}, timeout) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-                Err(e) => Err(IpcError::Transfer {
-                    op: "wait",
-                    service: self.service.clone(),
-                    source: Box::new(e),
-                }),
-            },
-            None => {
-                std::thread::sleep(timeout);
-                Ok(())
-            }
-        }
-    }
-
+/// What a control loop receives from: the next value, and an event to block on.
+pub trait Inbox {
+    /// What it receives.
+    type Item;
+    /// Takes the next new value, if any, without blocking.
+    fn try_take(&mut self) -> Result<Option<(Self::Item, Origin)>, IpcError>;
+    /// Blocks until a writer notifies or `timeout` passes; returns at once if notifications
+    /// are pending. Without a listener this sleeps for `timeout`.
+    fn block(&self, timeout: Duration) -> Result<(), IpcError>;
     /// Consumes pending notifications without blocking, so that a later `block` waits for a
-    /// new one instead of returning at once for a message already received.
-    pub fn drain_notifications(&self) -> Result<(), IpcError> {
-        if let Some(listener) = &self.listener {
-            match listener.try_wait(|_| {}) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => {
-                    return Err(IpcError::Transfer {
-                        op: "wait",
-                        service: self.service.clone(),
-                        source: Box::new(e),
-                    })
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Whether this receiver can block on events.
-    pub fn has_listener(&self) -> bool {
-        self.listener.is_some()
-    }
-
-    /// Service name.
-    pub fn service(&self) -> &str {
-        &self.service
-    }
+    /// new one instead of returning at once for a value already taken.
+    fn drain_notifications(&self) -> Result<(), IpcError>;
+    /// Whether it can block on an event.
+    fn has_listener(&self) -> bool;
 }

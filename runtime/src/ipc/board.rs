@@ -1,0 +1,562 @@
+//! Boards (iceoryx2 blackboards, the latest value only): the control path. The plant writes
+//! the sample board, each controller its own command board. A value carries how many its
+//! writer has posted ([`Posted`]), so a reader takes a value as new only when that count
+//! moved (a generation change alone can be spurious) and counts the values it never saw
+//! (the count jumped): nothing is lost unnoticed, while a late reader always gets the newest.
+
+use core::time::Duration;
+
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::reader::{BlackboardValue, EntryHandle, Reader, ReaderCreateError};
+use iceoryx2::port::writer::{EntryHandleMut, Writer, WriterCreateError};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::blackboard;
+
+use super::stream::Sender;
+use super::{board_writers, instance_of, live_nodes, Inbox, IpcError, Origin, BOARD_KEY};
+use crate::names::InstanceNames;
+use crate::wire::{Command, Posted, PostedCommand, PostedSample, Sample};
+
+/// The writer of a board.
+pub struct BoardWriter<S: Service, P: Posted> {
+    // The entry handle borrows the writer's shared state: it drops first.
+    entry: EntryHandleMut<S, u64, P>,
+    _writer: Writer<S, u64>,
+    service: String,
+    /// Values posted so far.
+    pub n_posted: u64,
+}
+
+impl<S: Service, P: Posted> BoardWriter<S, P> {
+    pub(super) fn new(
+        board: &blackboard::PortFactory<S, u64>,
+        service: &str,
+    ) -> Result<Self, IpcError> {
+        let writer = board.writer_builder().create().map_err(|e| match e {
+            WriterCreateError::ExceedsMaxSupportedWriters => IpcError::PortsExhausted {
+                port: "board writer",
+                service: service.to_string(),
+                max: 1,
+                holders: live_nodes(instance_of(service)),
+            },
+            e => IpcError::Port {
+                port: "board writer",
+                service: service.to_string(),
+                source: Box::new(e),
+            },
+        })?;
+        // The entry exists with the owner's type; another layout (same name, other size or
+        // alignment) is not found.
+        let entry = writer
+            .entry::<P>(&BOARD_KEY)
+            .map_err(|_| IpcError::WireLayout {
+                service: service.to_string(),
+            })?;
+        Ok(Self {
+            entry,
+            _writer: writer,
+            service: service.to_string(),
+            n_posted: 0,
+        })
+    }
+
+    /// Posts `value`: readers see it (and its post count) from now on.
+    pub fn post(&mut self, value: &P::Value) {
+        self.n_posted += 1;
+        self.entry.update_with_copy(P::new(*value, self.n_posted));
+    }
+
+    /// Service name.
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// A reader of a board with the last value it took.
+pub struct BoardReader<S: Service, P: Posted> {
+    // The entry handle borrows the reader's shared state: it drops first.
+    entry: EntryHandle<S, u64, P>,
+    latest: BlackboardValue<P>,
+    /// The post count of the last value taken; `None` before the first.
+    last_taken: Option<u64>,
+    listener: Option<Listener<S>>,
+    _reader: Reader<S, u64>,
+    service: String,
+    /// Values posted that this reader never took: a newer one had replaced them (a late
+    /// reader). Counted from the first value taken on.
+    pub n_skipped: u64,
+}
+
+impl<S: Service, P: Posted> BoardReader<S, P> {
+    pub(super) fn new(
+        board: &blackboard::PortFactory<S, u64>,
+        service: &str,
+        listener: Option<Listener<S>>,
+    ) -> Result<Self, IpcError> {
+        let reader = board.reader_builder().create().map_err(|e| match e {
+            ReaderCreateError::ExceedsMaxSupportedReaders => IpcError::PortsExhausted {
+                port: "board reader",
+                service: service.to_string(),
+                max: board.static_config().max_readers(),
+                holders: live_nodes(instance_of(service)),
+            },
+            e => IpcError::Port {
+                port: "board reader",
+                service: service.to_string(),
+                source: Box::new(e),
+            },
+        })?;
+        let entry = reader
+            .entry::<P>(&BOARD_KEY)
+            .map_err(|_| IpcError::WireLayout {
+                service: service.to_string(),
+            })?;
+        Ok(Self {
+            latest: entry.get(),
+            entry,
+            last_taken: None,
+            listener,
+            _reader: reader,
+            service: service.to_string(),
+            n_skipped: 0,
+        })
+    }
+
+    /// The newest value, if it is one this reader has not taken yet; with how many posts
+    /// came in between. One atomic load when nothing changed.
+    pub fn try_take_posted(&mut self) -> Option<(P::Value, u64)> {
+        if self.entry.is_up_to_date(&self.latest) {
+            return None;
+        }
+        self.latest = self.entry.get();
+        let n = self.latest.n_posted();
+        if n == 0 || self.last_taken == Some(n) {
+            // Nothing posted yet, or a spurious generation change.
+            return None;
+        }
+        let skipped = match self.last_taken {
+            Some(last) if n > last => n - last - 1,
+            // The first value, or a new writer whose count started again.
+            _ => 0,
+        };
+        self.last_taken = Some(n);
+        self.n_skipped += skipped;
+        Some((*self.latest.value(), skipped))
+    }
+
+    /// The newest value, if not taken yet.
+    pub fn try_receive(&mut self) -> Option<P::Value> {
+        self.try_take_posted().map(|(value, _)| value)
+    }
+
+    /// Service name.
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+fn block_on<S: Service>(
+    listener: Option<&Listener<S>>,
+    service: &str,
+    timeout: Duration,
+) -> Result<(), IpcError> {
+    match listener {
+        // A signal (SIGCONT after a stop, a profiler's timer) interrupts the wait; that is a
+        // spurious wake-up, not an error: the caller checks for a value and waits again.
+        Some(listener) => match listener.timed_wait(|_| {}, timeout) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(IpcError::Transfer {
+                op: "wait",
+                service: service.to_string(),
+                source: Box::new(e),
+            }),
+        },
+        None => {
+            std::thread::sleep(timeout);
+            Ok(())
+        }
+    }
+}
+
+fn drain<S: Service>(listener: Option<&Listener<S>>, service: &str) -> Result<(), IpcError> {
+    if let Some(listener) = listener {
+        match listener.try_wait(|_| {}) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => {
+                return Err(IpcError::Transfer {
+                    op: "wait",
+                    service: service.to_string(),
+                    source: Box::new(e),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
+impl<S: Service, P: Posted> Inbox for BoardReader<S, P> {
+    type Item = P::Value;
+
+    /// The origin of a sample-board value is not looked up (one writer: the owner).
+    fn try_take(&mut self) -> Result<Option<(P::Value, Origin)>, IpcError> {
+        Ok(self.try_receive().map(|value| {
+            (
+                value,
+                Origin {
+                    publisher_id: 0,
+                    node_id: 0,
+                    pid: None,
+                    board: None,
+                },
+            )
+        }))
+    }
+
+    fn block(&self, timeout: Duration) -> Result<(), IpcError> {
+        block_on(self.listener.as_ref(), &self.service, timeout)
+    }
+
+    fn drain_notifications(&self) -> Result<(), IpcError> {
+        drain(self.listener.as_ref(), &self.service)
+    }
+
+    fn has_listener(&self) -> bool {
+        self.listener.is_some()
+    }
+}
+
+/// The plant's poster of Samples: the sample board for the controllers, an event that wakes
+/// the blocked ones, and the sample stream for the recorders.
+pub struct SamplePoster<S: Service> {
+    pub(super) board: BoardWriter<S, PostedSample>,
+    pub(super) notifier: Notifier<S>,
+    pub(super) stream: Sender<S, Sample>,
+    /// Samples that did not reach every connected stream subscriber (a full recorder
+    /// buffer).
+    pub(super) n_streamed_short: u64,
+}
+
+impl<S: Service> SamplePoster<S> {
+    /// Posts `sample` on the board, wakes the controllers that block, and streams it to
+    /// `stream_subscribers` subscribers (fewer delivered is counted in
+    /// [`SamplePoster::n_undelivered`]; with none, nothing is streamed).
+    pub fn post(&mut self, sample: &Sample, stream_subscribers: usize) -> Result<(), IpcError> {
+        self.board.post(sample);
+        self.notifier.notify().map_err(|e| IpcError::Transfer {
+            op: "notify",
+            service: self.board.service().to_string(),
+            source: Box::new(e),
+        })?;
+        if stream_subscribers > 0 {
+            let delivered = self.stream.send(sample, stream_subscribers)?;
+            if delivered < stream_subscribers {
+                self.n_streamed_short += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Samples the stream did not deliver to every subscriber it had to reach.
+    pub fn n_undelivered(&self) -> u64 {
+        self.n_streamed_short
+    }
+
+    /// Samples posted so far.
+    pub fn n_posted(&self) -> u64 {
+        self.board.n_posted
+    }
+}
+
+/// A controller's poster of Commands: the writer of its command board and the event that
+/// wakes a blocked plant.
+pub struct CommandPoster<S: Service> {
+    pub(super) writer: BoardWriter<S, PostedCommand>,
+    pub(super) notifier: Notifier<S>,
+    pub(super) controller_id: u32,
+    pub(super) _board: blackboard::PortFactory<S, u64>,
+}
+
+impl<S: Service> CommandPoster<S> {
+    /// Posts `command` on this controller's board and wakes the plant. The command's
+    /// `controller_id` should be the board's; the plant rejects it otherwise.
+    pub fn post(&mut self, command: &Command) -> Result<(), IpcError> {
+        self.writer.post(command);
+        self.notifier.notify().map_err(|e| IpcError::Transfer {
+            op: "notify",
+            service: self.writer.service().to_string(),
+            source: Box::new(e),
+        })?;
+        Ok(())
+    }
+
+    /// Posts a Command written by `fill`, starting from `Command::default()` with this
+    /// board's controller id.
+    pub fn post_with(&mut self, fill: impl FnOnce(&mut Command)) -> Result<(), IpcError> {
+        let mut command = Command {
+            controller_id: self.controller_id,
+            ..Command::default()
+        };
+        fill(&mut command);
+        self.post(&command)
+    }
+
+    /// The controller id of the board.
+    pub fn controller_id(&self) -> u32 {
+        self.controller_id
+    }
+
+    /// Commands posted so far.
+    pub fn n_posted(&self) -> u64 {
+        self.writer.n_posted
+    }
+
+    /// Service name.
+    pub fn service(&self) -> &str {
+        self.writer.service()
+    }
+}
+
+/// One command board as the plant reads it.
+struct CommandBoard<S: Service> {
+    id: u32,
+    reader: BoardReader<S, PostedCommand>,
+    /// The board's writer when last looked up; refreshed on its first value and whenever
+    /// the post count goes back (a new writer).
+    origin: Option<Origin>,
+    last_n: u64,
+    board: blackboard::PortFactory<S, u64>,
+}
+
+/// The plant's reader of every command board, round robin, with the event that wakes it.
+pub struct CommandBoards<S: Service> {
+    boards: Vec<CommandBoard<S>>,
+    next: usize,
+    listener: Listener<S>,
+    service: String,
+}
+
+impl<S: Service> CommandBoards<S> {
+    pub(super) fn new(
+        boards: Vec<(u32, blackboard::PortFactory<S, u64>)>,
+        names: &InstanceNames,
+        listener: Listener<S>,
+    ) -> Result<Self, IpcError> {
+        let boards = boards
+            .into_iter()
+            .map(|(id, board)| {
+                Ok(CommandBoard {
+                    id,
+                    reader: BoardReader::new(&board, &names.command_board(id), None)?,
+                    origin: None,
+                    last_n: 0,
+                    board,
+                })
+            })
+            .collect::<Result<Vec<_>, IpcError>>()?;
+        Ok(Self {
+            boards,
+            next: 0,
+            listener,
+            service: names.command_ready.clone(),
+        })
+    }
+
+    /// Commands posted that the plant never read: a newer one from the same controller had
+    /// replaced them, over all boards.
+    pub fn n_overwritten(&self) -> u64 {
+        self.boards.iter().map(|b| b.reader.n_skipped).sum()
+    }
+}
+
+impl<S: Service> Inbox for CommandBoards<S> {
+    type Item = Command;
+
+    /// The next new Command of any board, taking the boards in turn so that none starves;
+    /// its origin names the board and its writer.
+    fn try_take(&mut self) -> Result<Option<(Command, Origin)>, IpcError> {
+        let n = self.boards.len();
+        for k in 0..n {
+            let i = (self.next + k) % n;
+            let board = &mut self.boards[i];
+            let Some((command, _)) = board.reader.try_take_posted() else {
+                continue;
+            };
+            let n_posted = board.reader.last_taken.unwrap_or(0);
+            if board.origin.is_none() || n_posted <= board.last_n {
+                board.origin = board_writers::<S>(&board.board)
+                    .first()
+                    .map(|&(publisher_id, pid)| Origin {
+                        publisher_id,
+                        node_id: 0,
+                        pid,
+                        board: Some(board.id),
+                    })
+                    // The writer left after posting: keep the one seen last.
+                    .or(board.origin);
+            }
+            board.last_n = n_posted;
+            self.next = (i + 1) % n;
+            let origin = board.origin.unwrap_or(Origin {
+                publisher_id: 0,
+                node_id: 0,
+                pid: None,
+                board: Some(board.id),
+            });
+            return Ok(Some((command, origin)));
+        }
+        Ok(None)
+    }
+
+    fn block(&self, timeout: Duration) -> Result<(), IpcError> {
+        block_on(Some(&self.listener), &self.service, timeout)
+    }
+
+    fn drain_notifications(&self) -> Result<(), IpcError> {
+        drain(Some(&self.listener), &self.service)
+    }
+
+    fn has_listener(&self) -> bool {
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ipc::{create_node, HilServices};
+    use iceoryx2::prelude::local;
+
+    const STARTUP: Duration = Duration::from_secs(5);
+
+    fn sample(seq: u64) -> Sample {
+        Sample {
+            seq,
+            ..Sample::default()
+        }
+    }
+
+    #[test]
+    fn a_reader_takes_the_newest_sample_once_and_counts_the_ones_it_never_saw() {
+        let inst = format!("board-take-{}", std::process::id());
+        let node = create_node::<local::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1]).unwrap();
+        let mut poster = services.sample_poster().unwrap();
+        let mut reader = services.sample_reader().unwrap();
+        assert_eq!(reader.try_receive(), None, "nothing posted yet");
+        poster.post(&sample(0), 0).unwrap();
+        assert_eq!(reader.try_receive().map(|s| s.seq), Some(0));
+        assert_eq!(reader.try_receive(), None, "each value once");
+        for seq in 1..=3 {
+            poster.post(&sample(seq), 0).unwrap();
+        }
+        assert_eq!(
+            reader.try_take_posted().map(|(s, k)| (s.seq, k)),
+            Some((3, 2))
+        );
+        assert_eq!(reader.n_skipped, 2);
+        assert_eq!(reader.try_receive(), None);
+        assert_eq!(poster.n_posted(), 4);
+    }
+
+    #[test]
+    fn a_rewrite_of_the_same_post_is_not_a_new_value() {
+        // A generation change without a new post (what a spurious change looks like to
+        // the reader): the post count did not move, so nothing is taken.
+        let inst = format!("board-spurious-{}", std::process::id());
+        let node = create_node::<local::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1]).unwrap();
+        let mut writer = BoardWriter::<local::Service, PostedSample>::new(
+            &services.sample_board,
+            &services.names.sample_board,
+        )
+        .unwrap();
+        let mut reader = services.sample_reader().unwrap();
+        writer.post(&sample(7));
+        assert_eq!(reader.try_receive().map(|s| s.seq), Some(7));
+        writer
+            .entry
+            .update_with_copy(PostedSample::new(sample(7), writer.n_posted));
+        assert_eq!(reader.try_receive(), None);
+        assert_eq!(reader.n_skipped, 0);
+    }
+
+    #[test]
+    fn one_writer_per_command_board_and_no_board_for_an_unplanned_id() {
+        let inst = format!("board-writers-{}", std::process::id());
+        let node = create_node::<local::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1, 2]).unwrap();
+        let peer = create_node::<local::Service>(&inst, "controller").unwrap();
+        let opened = HilServices::open(&peer, &inst, STARTUP).unwrap();
+        let _first = opened.command_poster(&peer, 1).unwrap();
+        let second = opened.command_poster(&peer, 1).err().unwrap();
+        assert!(
+            matches!(second, IpcError::PortsExhausted { .. }),
+            "{second}"
+        );
+        assert!(second
+            .to_string()
+            .contains("slots the run planned are taken"));
+        let unplanned = opened.command_poster(&peer, 3).err().unwrap();
+        assert!(
+            unplanned
+                .to_string()
+                .contains("no command board for controller 3"),
+            "{unplanned}"
+        );
+        assert_eq!(services.command_writer_count(), 1);
+        let writers = services.command_writers();
+        assert_eq!(writers.len(), 1);
+        assert_eq!(writers[0].board, Some(1));
+        assert_eq!(writers[0].pid, Some(std::process::id()));
+    }
+
+    #[test]
+    fn the_plant_reads_every_board_in_turn_and_counts_overwritten_commands() {
+        let inst = format!("board-commands-{}", std::process::id());
+        let node = create_node::<local::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1, 2]).unwrap();
+        let mut boards = services.command_reader(&node).unwrap();
+        let mut one = services.command_poster(&node, 1).unwrap();
+        let mut two = services.command_poster(&node, 2).unwrap();
+        let command = |seq, id| Command {
+            sample_seq: seq,
+            controller_id: id,
+            ..Command::default()
+        };
+        one.post(&command(0, 1)).unwrap();
+        two.post(&command(0, 2)).unwrap();
+        let mut taken = Vec::new();
+        while let Some((c, origin)) = boards.try_take().unwrap() {
+            assert_eq!(origin.board, Some(c.controller_id));
+            assert_eq!(origin.pid, Some(std::process::id()));
+            taken.push((c.sample_seq, c.controller_id));
+        }
+        taken.sort();
+        assert_eq!(taken, vec![(0, 1), (0, 2)]);
+        // Controller 1 posts twice before the plant looks: the first is overwritten, and
+        // counted.
+        one.post(&command(1, 1)).unwrap();
+        one.post(&command(2, 1)).unwrap();
+        let (c, _) = boards.try_take().unwrap().unwrap();
+        assert_eq!((c.sample_seq, c.controller_id), (2, 1));
+        assert!(boards.try_take().unwrap().is_none());
+        assert_eq!(boards.n_overwritten(), 1);
+    }
+
+    #[test]
+    fn a_board_entry_of_another_layout_is_refused() {
+        let inst = format!("board-layout-{}", std::process::id());
+        let node = create_node::<local::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1]).unwrap();
+        // The sample board's entry is a PostedSample; a writer asking for a PostedCommand
+        // there (same size, another type name) does not find it.
+        let wrong = BoardWriter::<local::Service, PostedCommand>::new(
+            &services.sample_board,
+            &services.names.sample_board,
+        )
+        .err()
+        .unwrap();
+        assert!(matches!(wrong, IpcError::WireLayout { .. }), "{wrong}");
+    }
+}
