@@ -239,6 +239,7 @@ fn run(command: launch::RunCommandArgs) -> i32 {
             record: command.record.clone(),
             plot: command.plot.clone(),
             display: launch::Display::OnTerminal,
+            hil_exe: None,
         };
         launch::run_scenario(&scenario, &options)
     });

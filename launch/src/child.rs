@@ -104,10 +104,13 @@ impl ChildCommand {
     }
 }
 
-/// Starts `command` as a child of this executable that dies with the launcher.
-pub(crate) fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Supervised> {
-    let exe = std::env::current_exe().context("cannot find the hil executable")?;
-    let mut process = std::process::Command::new(&exe);
+/// Starts `command` as a child of `exe` (the `hil` executable) that dies with the launcher.
+pub(crate) fn spawn(
+    exe: &std::path::Path,
+    role: &str,
+    command: &ChildCommand,
+) -> anyhow::Result<Supervised> {
+    let mut process = std::process::Command::new(exe);
     process
         .args(command.argv())
         .stdin(Stdio::null())
@@ -173,6 +176,20 @@ impl ExternalCommand {
             env,
             cpu,
         }
+    }
+
+    /// Replaces `{hil_dir}` in the program and its arguments by the directory of `hil_exe`
+    /// (the `hil` executable of the run), where a cargo build puts the other binaries of the
+    /// same workspace (the SDK examples).
+    pub fn with_hil_exe(mut self, hil_exe: &std::path::Path) -> Self {
+        let dir = hil_exe
+            .parent()
+            .map(|d| d.display().to_string())
+            .unwrap_or_default();
+        for arg in &mut self.argv {
+            *arg = arg.replace("{hil_dir}", &dir);
+        }
+        self
     }
 
     /// The line a user pastes to start it by hand (attach mode).

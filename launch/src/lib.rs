@@ -23,7 +23,7 @@ pub use crate::child::ExternalCommand;
 use crate::child::{describe, spawn, spawn_external, stop_all, Supervised};
 pub use crate::progress::Display;
 use crate::progress::Progress;
-pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
+pub use crate::resolve::{resolve_scenario, validate_scenario, RunArgs, RunCommandArgs};
 
 mod child;
 pub mod progress;
@@ -132,6 +132,10 @@ pub struct RunOptions {
     pub plot: Option<PathBuf>,
     /// Whether to show the progress display.
     pub display: Display,
+    /// The `hil` executable started as the plant-server, controller and recorder processes
+    /// (its hidden subcommands); this executable if `None`. A program that is not `hil`
+    /// itself (a test binary using `hiltest`) names the `hil` to start here.
+    pub hil_exe: Option<PathBuf>,
 }
 
 impl RunOptions {
@@ -156,6 +160,10 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
     if let Some(dir) = plot {
         plot::prepare_output_dir(dir, "--plot")?;
     }
+    let hil_exe = match &options.hil_exe {
+        Some(exe) => exe.clone(),
+        None => std::env::current_exe().context("cannot find the hil executable")?,
+    };
     let stop = runtime::signals::install_stop_flag();
     let instance = scenario
         .run
@@ -184,6 +192,7 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
             record: record.as_deref(),
             display: options.display,
         },
+        &hil_exe,
     )
     .err();
     // Whatever happened, remove what dead processes of this instance left in shared memory.
@@ -258,12 +267,14 @@ fn supervise(
     timeout: Duration,
     stop: &std::sync::atomic::AtomicBool,
     observers: Observers<'_>,
+    hil_exe: &Path,
 ) -> anyhow::Result<()> {
     let Observers { record, display } = observers;
     // The recorder and the controllers start first and wait for the plant's services; the
     // plant is told their pids (only those may command), then waits for all of them.
     let mut recorder = match record {
         Some(out) => Some(spawn(
+            hil_exe,
             "recorder",
             &ChildCommand::Recorder(recording::recorder::RecordArgs {
                 instance: instance.to_string(),
@@ -280,6 +291,7 @@ fn supervise(
             let role = format!("controller {} (law {})", c.id, c.law);
             if !c.is_external() {
                 children.push(spawn(
+                    hil_exe,
                     &role,
                     &ChildCommand::Controller(controllers::cli::Args {
                         scenario: Some(scenario_path.to_path_buf()),
@@ -295,7 +307,7 @@ fn supervise(
             config.scenario = Some(scenario_path.to_path_buf());
             let cpu =
                 runtime::clock::role_cpu(&scenario.run.rt, runtime::clock::Role::Controller(idx));
-            let external = ExternalCommand::new(c, &config, cpu);
+            let external = ExternalCommand::new(c, &config, cpu).with_hil_exe(hil_exe);
             if c.attach {
                 attached = true;
                 eprintln!(
@@ -319,6 +331,7 @@ fn supervise(
         children.insert(
             0,
             spawn(
+                hil_exe,
                 "plant-server",
                 &ChildCommand::PlantServer(plant_server::cli::Args {
                     scenario: Some(scenario_path.to_path_buf()),

@@ -122,16 +122,23 @@ pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
     } else {
         origin
     };
-    scenario.validate(&origin)?;
-    plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
+    validate_scenario(&scenario, &origin)?;
+    Ok(scenario)
+}
+
+/// Validates everything of a scenario before any process starts: its fields, the model
+/// and the laws (built once here); `origin` names it in errors.
+pub fn validate_scenario(scenario: &Scenario, origin: &str) -> anyhow::Result<()> {
+    scenario.validate(origin)?;
+    plant_server::server::build_plant(scenario).with_context(|| origin.to_string())?;
     for (idx, c) in scenario.controllers.iter().enumerate() {
         // The user's own programs are validated by starting them; ours are built here.
         if !c.is_external() {
-            controllers::process::build_for_scenario(&scenario, idx)
-                .with_context(|| origin.clone())?;
+            controllers::process::build_for_scenario(scenario, idx)
+                .with_context(|| origin.to_string())?;
         }
     }
-    Ok(scenario)
+    Ok(())
 }
 
 fn args_override_anything(args: &RunArgs) -> bool {

@@ -33,6 +33,10 @@ pub struct Scenario {
     /// The controllers' nominal model, when it is not the plant's own parameter file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nominal: Option<NominalConfig>,
+    /// `[[expect]]`: pass/fail criteria of `hil test` (a metric, a comparison, a limit),
+    /// validated by the `hiltest` crate; a run (`hil run`) does not use them.
+    #[serde(rename = "expect", default, skip_serializing_if = "Vec::is_empty")]
+    pub expectations: Vec<toml::Table>,
 }
 
 /// `[nominal]`: the model the control laws design from, separate from the simulated plant.
@@ -307,8 +311,9 @@ pub struct ControllerConfig {
     #[serde(default)]
     pub wait: Option<ControllerWait>,
     /// `law = "external"`: the program and its arguments that `hil run` starts, supervises
-    /// and stops like its own controllers. `{instance}`, `{controller_id}`, `{drives}` and
-    /// `{scenario}` in an argument are replaced; the `GANTRY_HIL_*` variables are set too.
+    /// and stops like its own controllers. `{instance}`, `{controller_id}`, `{drives}`,
+    /// `{scenario}` and `{hil_dir}` (the directory of the `hil` executable) in an argument are
+    /// replaced; the `GANTRY_HIL_*` variables are set too.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub command: Vec<String>,
     /// `law = "external"`: working directory of the program (relative to where `hil run`
@@ -778,6 +783,20 @@ mod tests {
             format!("{DEFAULT_SCENARIO_TOML}\n[nominal]\nscale = {{ mass_crossbeam_kg = -1.0 }}\n");
         let err = Scenario::parse(&bad, "n.toml").unwrap_err().to_string();
         assert!(err.contains("nominal.scale.mass_crossbeam_kg"), "{err}");
+    }
+
+    #[test]
+    fn expectations_are_kept_as_tables_and_round_trip_through_toml() {
+        let text = format!(
+            "{DEFAULT_SCENARIO_TOML}\n[[expect]]\nmetric = \"max_sync_error_mm\"\nop = \"<=\"\nlimit = 0.8\n\n\
+             [[expect]]\nmetric = \"rise_time_s\"\naxis = \"y1\"\nop = \"<\"\nlimit = 0.1\nwindow_s = [0.9, 2.0]\n"
+        );
+        let s = Scenario::parse(&text, "e.toml").unwrap();
+        assert_eq!(s.expectations.len(), 2);
+        assert_eq!(s.expectations[1]["axis"].as_str(), Some("y1"));
+        assert_eq!(Scenario::parse(&s.to_toml(), "again").unwrap(), s);
+        // Without expectations the resolved scenario has no `expect` key at all.
+        assert!(!Scenario::default_scenario().to_toml().contains("expect"));
     }
 
     #[test]
