@@ -27,6 +27,12 @@ enum Commands {
         #[command(subcommand)]
         seed: ReproduceCommand,
     },
+    /// Run scenario files and check their `[[expect]]` entries: a table (or JSON), JUnit
+    /// XML with --junit, exit code 0 only if every expectation held.
+    Test(hiltest::cli::TestArgs),
+    /// A misbehaving controller of the scenarios of `hil test` (started by `hil run`).
+    #[command(name = "test-peer", hide = true)]
+    TestPeer(hiltest::peer::PeerArgs),
     /// Many lockstep runs of the seed laws on plants perturbed away from their nominal
     /// model (grid or seeded random), one process pair per CPU; prints the worst and
     /// percentile errors per law and the runs per second.
@@ -212,6 +218,8 @@ fn main() {
         Commands::Design { law } => exit_code("hil design", design(law)),
         Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
         Commands::Sweep(args) => exit_code("hil sweep", sweep(args)),
+        Commands::Test(args) => exit_code("hil test", hiltest::cli::main_with(&args)),
+        Commands::TestPeer(args) => exit_code("test-peer", hiltest::peer::run_peer(&args)),
         Commands::Bench { what } => exit_code("hil bench", bench(what)),
         Commands::PlantServer(args) => {
             exit_code("plant-server", plant_server::cli::main_with(args))
