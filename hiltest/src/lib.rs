@@ -4,13 +4,13 @@
 //! scenario in its own instance, lockstep ones in parallel) with its table, JSON and JUnit
 //! output, and a small API for `#[test]` functions in a user's crate.
 //!
-//! From a Rust test (this is `hiltest/tests/from_rust.rs`, run by `cargo test -p hiltest`):
+//! From a Rust test (`hiltest/tests/rust_api.rs` does this, and the README shows it):
 //!
 //! ```no_run
 //! #[test]
-//! fn gslqr_keeps_the_gantry_square_on_the_seed_step() {
+//! fn the_k1_decoupling_steps_z_without_cross_talk() {
 //!     let options = hiltest::TestOptions::default();
-//!     let result = hiltest::run_file("scenarios/tests/seed000-gslqr.toml", &options).unwrap();
+//!     let result = hiltest::run_file("scenarios/tests/seed003/decoupled-k1.toml", &options).unwrap();
 //!     result.assert_passed();
 //! }
 //! ```
@@ -90,8 +90,8 @@ pub fn run_file(path: impl AsRef<Path>, options: &TestOptions) -> Result<CaseRes
 
 /// The `hil` executable for a program that is not `hil` itself: this one if it is `hil`,
 /// else `hil` in this executable's directory or the one above it (a test binary lives in
-/// `target/<profile>/deps`, `hil` in `target/<profile>`). Build it first
-/// (`cargo build -p hil`); the error says where it looked.
+/// `target/<profile>/deps`, `hil` in `target/<profile>`), else `hil` on `PATH` (an installed
+/// one). Build it first (`cargo build -p hil`); the error says where it looked.
 pub fn locate_hil() -> Result<PathBuf, String> {
     let exe = std::env::current_exe().map_err(|e| format!("no path of this executable: {e}"))?;
     if exe.file_stem().is_some_and(|s| s == "hil") {
@@ -104,6 +104,15 @@ pub fn locate_hil() -> Result<PathBuf, String> {
             return Ok(candidate);
         }
         looked.push(candidate.display().to_string());
+    }
+    if let Some(path) = std::env::var_os("PATH") {
+        if let Some(found) = std::env::split_paths(&path)
+            .map(|dir| dir.join("hil"))
+            .find(|candidate| candidate.is_file())
+        {
+            return Ok(found);
+        }
+        looked.push("PATH".to_string());
     }
     Err(format!(
         "not at {} (build it with `cargo build -p hil`, or set TestOptions::hil_exe)",

@@ -230,6 +230,24 @@ pub struct CaseResult {
 }
 
 impl CaseResult {
+    /// The result of the first expectation on `metric`.
+    pub fn check(&self, metric: &str) -> Option<&CheckResult> {
+        self.checks.iter().find(|c| c.metric == metric)
+    }
+
+    /// Panics with every broken expectation (and the run's error) if the scenario failed:
+    /// what a `#[test]` function calls.
+    #[track_caller]
+    pub fn assert_passed(&self) {
+        if !self.passed {
+            let mut text = format!("scenario {} ({}) failed:\n", self.name, self.file.display());
+            for line in self.failure_lines() {
+                text.push_str(&format!("  {line}\n"));
+            }
+            panic!("{text}");
+        }
+    }
+
     /// One line per broken expectation (and the run's error).
     pub fn failure_lines(&self) -> Vec<String> {
         let mut lines: Vec<String> = self.error.iter().map(|e| format!("run failed: {e}")).collect();
@@ -264,14 +282,15 @@ impl TestSummary {
     #[track_caller]
     pub fn assert_passed(&self) {
         if !self.passed() {
-            let mut text = String::new();
-            for case in self.failed() {
-                text.push_str(&format!("scenario {} ({}) failed:\n", case.name, case.file.display()));
-                for line in case.failure_lines() {
-                    text.push_str(&format!("  {line}\n"));
-                }
-            }
-            panic!("{text}");
+            let text: Vec<String> = self
+                .failed()
+                .map(|case| {
+                    let lines: Vec<String> =
+                        case.failure_lines().iter().map(|l| format!("  {l}\n")).collect();
+                    format!("scenario {} ({}) failed:\n{}", case.name, case.file.display(), lines.concat())
+                })
+                .collect();
+            panic!("{}", text.concat());
         }
     }
 }
