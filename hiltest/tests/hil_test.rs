@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{hil, repo, run_python};
+use common::{hil, hil_bin, repo, run_python, serial};
 
 /// Reads a JUnit file with junitparser: one JSON object per testcase.
 const READ_JUNIT: &str = r#"
@@ -46,6 +46,7 @@ fn scenario_files(dir: &std::path::Path) -> Vec<String> {
 
 #[test]
 fn the_shipped_scenarios_pass_and_their_junit_file_reads_in_junitparser() {
+    let _machine = serial();
     let dir = tempfile::tempdir().unwrap();
     let junit = dir.path().join("reports/junit.xml");
     let (code, stdout, stderr) = hil(&["test", "scenarios/tests", "--junit", junit.to_str().unwrap()]);
@@ -83,6 +84,7 @@ fn the_shipped_scenarios_pass_and_their_junit_file_reads_in_junitparser() {
 
 #[test]
 fn a_broken_controller_parameter_fails_the_right_expectation_with_measured_and_limit() {
+    let _machine = serial();
     let dir = tempfile::tempdir().unwrap();
     // GSLQR with an input weight 100 times the seed's: the beam follows the step too slowly.
     let good = std::fs::read_to_string(repo().join("scenarios/tests/seed000/gslqr.toml")).unwrap();
@@ -171,6 +173,7 @@ fn a_broken_controller_parameter_fails_the_right_expectation_with_measured_and_l
 
 #[test]
 fn a_bad_expectation_is_an_error_naming_the_file_and_field_before_anything_runs() {
+    let _machine = serial();
     let dir = tempfile::tempdir().unwrap();
     let base = std::fs::read_to_string(repo().join("scenarios/tests/seed000/gslqr.toml")).unwrap();
     let cases = [
@@ -178,6 +181,7 @@ fn a_bad_expectation_is_an_error_naming_the_file_and_field_before_anything_runs(
         ("axis", "metric = \"rise_time_s\"\naxis = \"y3\"\nop = \"<\"\nlimit = 1\n", "expect[11].axis"),
         ("window", "metric = \"rise_time_s\"\nwindow_s = [1.0, 9.0]\nop = \"<\"\nlimit = 1\n", "expect[11].window_s"),
     ];
+    hil_bin();
     for (what, entry, field) in cases {
         let path = dir.path().join(format!("bad-{what}.toml"));
         std::fs::write(&path, format!("{base}\n[[expect]]\n{entry}")).unwrap();
@@ -199,6 +203,7 @@ fn a_bad_expectation_is_an_error_naming_the_file_and_field_before_anything_runs(
 
 #[test]
 fn filter_selects_scenarios_by_name_and_an_empty_selection_is_an_error() {
+    let _machine = serial();
     let (code, stdout, stderr) = hil(&["test", "scenarios/tests", "--filter", "faults/", "--json"]);
     assert_eq!(code, 0, "{stdout}{stderr}");
     let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{hil, run_python};
+use common::{hil, run_python, serial};
 use hiltest::expect::{FinalValue, Metric, NumericCheck, Op};
 use hiltest::measure::{step_of_axis, Trace};
 use hiltest::step::{step_info, StepInfo, StepOptions};
@@ -103,6 +103,7 @@ fn check(final_value: FinalValue, step: StepOptions, window: Option<hiltest::exp
 
 #[test]
 fn step_metrics_of_recorded_runs_agree_with_python_control() {
+    let _machine = serial();
     let dir = tempfile::tempdir().unwrap();
     let wide = StepOptions {
         settling_band: 0.05,

@@ -39,6 +39,13 @@ pub fn hil_bin() -> PathBuf {
         .clone()
 }
 
+/// Holds the machine for one test: each `hil test` already runs a run per CPU, and several
+/// at once on a loaded machine starve iceoryx2's service creation (`HangsInCreation`).
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// Runs `hil ARGS` in the repository root: (exit code, stdout, stderr).
 pub fn hil(args: &[&str]) -> (i32, String, String) {
     let out = Command::new(hil_bin())
