@@ -57,8 +57,13 @@ pub fn main_with(args: &TestArgs) -> anyhow::Result<i32> {
     let summary = crate::run_cases(&cases, &options)?;
     if let Some(path) = &args.junit {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("--junit {}: cannot create {}", path.display(), dir.display()))?;
+            std::fs::create_dir_all(dir).with_context(|| {
+                format!(
+                    "--junit {}: cannot create {}",
+                    path.display(),
+                    dir.display()
+                )
+            })?;
         }
         std::fs::write(path, summary.to_junit())
             .with_context(|| format!("--junit {}: cannot write it", path.display()))?;

@@ -109,32 +109,176 @@ pub enum RoundTripStat {
 
 /// Every metric: (name in the scenario, metric, unit, what it is per, source).
 pub const METRICS: &[(&str, Metric, &str, Per, Source)] = &[
-    ("max_tracking_error_m", Metric::MaxTrackingError, "m", Per::Axis, Source::Report),
-    ("rms_tracking_error_m", Metric::RmsTrackingError, "m", Per::Axis, Source::Report),
-    ("max_sync_error_mm", Metric::MaxSyncError, "mm", Per::Run, Source::Report),
-    ("final_position_m", Metric::FinalPosition, "m", Per::Axis, Source::Report),
-    ("deadline_misses", Metric::DeadlineMisses, "", Per::Run, Source::Report),
-    ("saturated_cycles", Metric::SaturatedCycles, "", Per::Run, Source::Report),
-    ("late_commands", Metric::LateCommands, "", Per::Run, Source::ReportOnly),
-    ("rejected_commands", Metric::RejectedCommands, "", Per::Run, Source::ReportOnly),
-    ("undelivered_messages", Metric::UndeliveredMessages, "", Per::Run, Source::ReportOnly),
-    ("foreign_commands", Metric::ForeignCommands, "", Per::Run, Source::ReportOnly),
+    (
+        "max_tracking_error_m",
+        Metric::MaxTrackingError,
+        "m",
+        Per::Axis,
+        Source::Report,
+    ),
+    (
+        "rms_tracking_error_m",
+        Metric::RmsTrackingError,
+        "m",
+        Per::Axis,
+        Source::Report,
+    ),
+    (
+        "max_sync_error_mm",
+        Metric::MaxSyncError,
+        "mm",
+        Per::Run,
+        Source::Report,
+    ),
+    (
+        "final_position_m",
+        Metric::FinalPosition,
+        "m",
+        Per::Axis,
+        Source::Report,
+    ),
+    (
+        "deadline_misses",
+        Metric::DeadlineMisses,
+        "",
+        Per::Run,
+        Source::Report,
+    ),
+    (
+        "saturated_cycles",
+        Metric::SaturatedCycles,
+        "",
+        Per::Run,
+        Source::Report,
+    ),
+    (
+        "late_commands",
+        Metric::LateCommands,
+        "",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "rejected_commands",
+        Metric::RejectedCommands,
+        "",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "undelivered_messages",
+        Metric::UndeliveredMessages,
+        "",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "foreign_commands",
+        Metric::ForeignCommands,
+        "",
+        Per::Run,
+        Source::ReportOnly,
+    ),
     ("cycles", Metric::Cycles, "", Per::Run, Source::ReportOnly),
-    ("round_trip_p50_ns", Metric::RoundTrip(RoundTripStat::P50), "ns", Per::Run, Source::ReportOnly),
-    ("round_trip_p90_ns", Metric::RoundTrip(RoundTripStat::P90), "ns", Per::Run, Source::ReportOnly),
-    ("round_trip_p99_ns", Metric::RoundTrip(RoundTripStat::P99), "ns", Per::Run, Source::ReportOnly),
-    ("round_trip_p999_ns", Metric::RoundTrip(RoundTripStat::P999), "ns", Per::Run, Source::ReportOnly),
-    ("round_trip_max_ns", Metric::RoundTrip(RoundTripStat::Max), "ns", Per::Run, Source::ReportOnly),
-    ("round_trip_mean_ns", Metric::RoundTrip(RoundTripStat::Mean), "ns", Per::Run, Source::ReportOnly),
-    ("rise_time_s", Metric::RiseTime, "s", Per::Axis, Source::Recording),
-    ("settling_time_s", Metric::SettlingTime, "s", Per::Axis, Source::Recording),
-    ("overshoot_percent", Metric::Overshoot, "%", Per::Axis, Source::Recording),
-    ("undershoot_percent", Metric::Undershoot, "%", Per::Axis, Source::Recording),
+    (
+        "round_trip_p50_ns",
+        Metric::RoundTrip(RoundTripStat::P50),
+        "ns",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "round_trip_p90_ns",
+        Metric::RoundTrip(RoundTripStat::P90),
+        "ns",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "round_trip_p99_ns",
+        Metric::RoundTrip(RoundTripStat::P99),
+        "ns",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "round_trip_p999_ns",
+        Metric::RoundTrip(RoundTripStat::P999),
+        "ns",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "round_trip_max_ns",
+        Metric::RoundTrip(RoundTripStat::Max),
+        "ns",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "round_trip_mean_ns",
+        Metric::RoundTrip(RoundTripStat::Mean),
+        "ns",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "rise_time_s",
+        Metric::RiseTime,
+        "s",
+        Per::Axis,
+        Source::Recording,
+    ),
+    (
+        "settling_time_s",
+        Metric::SettlingTime,
+        "s",
+        Per::Axis,
+        Source::Recording,
+    ),
+    (
+        "overshoot_percent",
+        Metric::Overshoot,
+        "%",
+        Per::Axis,
+        Source::Recording,
+    ),
+    (
+        "undershoot_percent",
+        Metric::Undershoot,
+        "%",
+        Per::Axis,
+        Source::Recording,
+    ),
     ("peak_m", Metric::Peak, "m", Per::Axis, Source::Recording),
-    ("peak_time_s", Metric::PeakTime, "s", Per::Axis, Source::Recording),
-    ("steady_state_error_m", Metric::SteadyStateError, "m", Per::Axis, Source::Recording),
-    ("peak_voltage_v", Metric::PeakVoltage, "V", Per::Drive, Source::Recording),
-    ("peak_current_a", Metric::PeakCurrent, "A", Per::Drive, Source::Recording),
+    (
+        "peak_time_s",
+        Metric::PeakTime,
+        "s",
+        Per::Axis,
+        Source::Recording,
+    ),
+    (
+        "steady_state_error_m",
+        Metric::SteadyStateError,
+        "m",
+        Per::Axis,
+        Source::Recording,
+    ),
+    (
+        "peak_voltage_v",
+        Metric::PeakVoltage,
+        "V",
+        Per::Drive,
+        Source::Recording,
+    ),
+    (
+        "peak_current_a",
+        Metric::PeakCurrent,
+        "A",
+        Per::Drive,
+        Source::Recording,
+    ),
 ];
 
 /// The name of the fault "metric": `metric = "fault"` with `contains = "..."`.
@@ -396,7 +540,9 @@ pub fn parse_expectations(
 }
 
 fn number(value: &toml::Value) -> Option<f64> {
-    value.as_float().or_else(|| value.as_integer().map(|i| i as f64))
+    value
+        .as_float()
+        .or_else(|| value.as_integer().map(|i| i as f64))
 }
 
 fn pair(value: &toml::Value) -> Option<(f64, f64)> {
@@ -422,7 +568,10 @@ fn parse_one(
     if let Some(unknown) = table.keys().find(|k| !FIELDS.contains(&k.as_str())) {
         return Err(error(
             unknown,
-            format!("is not a field of an expectation (fields: {})", FIELDS.join(", ")),
+            format!(
+                "is not a field of an expectation (fields: {})",
+                FIELDS.join(", ")
+            ),
         ));
     }
     let text = |field: &str| -> Result<Option<&str>, ExpectError> {
@@ -473,7 +622,10 @@ fn parse_one(
         ));
     };
     if table.contains_key("contains") {
-        return Err(error("contains", "is for metric = \"fault\" only".to_string()));
+        return Err(error(
+            "contains",
+            "is for metric = \"fault\" only".to_string(),
+        ));
     }
     let target = match per {
         Per::Axis => {
@@ -488,8 +640,9 @@ fn parse_one(
                 Some(axis) => {
                     let found = (0..channels.axes.len())
                         .find(|&i| channels.axes[i] == axis || channels.short_axis(i) == axis);
-                    let names: Vec<&str> =
-                        (0..channels.axes.len()).map(|i| channels.short_axis(i)).collect();
+                    let names: Vec<&str> = (0..channels.axes.len())
+                        .map(|i| channels.short_axis(i))
+                        .collect();
                     Some(found.ok_or_else(|| {
                         error(
                             "axis",
@@ -609,9 +762,12 @@ fn parse_one(
     let mut step = StepOptions::default();
     step_only("settling_band")?;
     if let Some(v) = table.get("settling_band") {
-        step.settling_band = number(v)
-            .filter(|b| *b > 0.0 && *b < 1.0)
-            .ok_or_else(|| error("settling_band", format!("must be a fraction in (0, 1) (got {v})")))?;
+        step.settling_band = number(v).filter(|b| *b > 0.0 && *b < 1.0).ok_or_else(|| {
+            error(
+                "settling_band",
+                format!("must be a fraction in (0, 1) (got {v})"),
+            )
+        })?;
     }
     step_only("rise_limits")?;
     if let Some(v) = table.get("rise_limits") {
@@ -680,7 +836,10 @@ pub fn format_number(value: f64) -> String {
         // 1.200e-4 -> 1.2e-4
         match text.split_once('e') {
             Some((mantissa, exp)) if mantissa.contains('.') => {
-                format!("{}e{exp}", mantissa.trim_end_matches('0').trim_end_matches('.'))
+                format!(
+                    "{}e{exp}",
+                    mantissa.trim_end_matches('0').trim_end_matches('.')
+                )
             }
             _ => text,
         }
@@ -726,7 +885,13 @@ mod tests {
         assert_eq!(n.metric, Metric::SettlingTime);
         assert_eq!(n.target, Some(1));
         assert_eq!(n.op, Op::Lt);
-        assert_eq!(n.window, Some(Window { start_s: 1.0, end_s: 2.0 }));
+        assert_eq!(
+            n.window,
+            Some(Window {
+                start_s: 1.0,
+                end_s: 2.0
+            })
+        );
         assert_eq!(n.step.settling_band, 0.05);
         assert_eq!(n.final_value, FinalValue::Reference);
         assert_eq!(e[0].label, "settling_time_s[y2] < 0.3 in [1, 2) s");
@@ -736,21 +901,71 @@ mod tests {
     #[test]
     fn bad_metric_axis_window_or_op_is_an_error_naming_the_field() {
         let cases = [
-            ("metric = \"overshot_percent\"\nop = \"<\"\nlimit = 1", "expect[0].metric", "overshoot_percent"),
-            ("metric = \"rise_time_s\"\naxis = \"x\"\nop = \"<\"\nlimit = 1", "expect[0].axis", "axes: y1, y2"),
-            ("metric = \"rise_time_s\"\nop = \"<\"\nlimit = 1\nwindow_s = [2, 1]", "expect[0].window_s", "start < end"),
-            ("metric = \"rise_time_s\"\nop = \"<\"\nlimit = 1\nwindow_s = [0, 9]", "expect[0].window_s", "ends after the run"),
-            ("metric = \"rejected_commands\"\nop = \"==\"\nlimit = 0\nwindow_s = [0, 1]", "expect[0].window_s", "whole-run"),
-            ("metric = \"rise_time_s\"\nop = \"=<\"\nlimit = 1", "expect[0].op", "<="),
-            ("metric = \"rise_time_s\"\nop = \"<\"", "expect[0].limit", "missing"),
-            ("metric = \"deadline_misses\"\naxis = \"y1\"\nop = \"==\"\nlimit = 0", "expect[0].axis", "whole run"),
-            ("metric = \"peak_voltage_v\"\ndrive = 2\nop = \"<\"\nlimit = 1", "expect[0].drive", "0..2"),
-            ("metric = \"max_tracking_error_m\"\nop = \"<\"\nlimit = 1\nsettling_band = 0.1", "expect[0].settling_band", "step-response"),
-            ("metric = \"fault\"\nop = \"==\"", "expect[0].op", "contains"),
-            ("metric = \"cycles\"\nop = \"==\"\nlimit = 1\nlimt = 2", "expect[0].limt", "not a field"),
+            (
+                "metric = \"overshot_percent\"\nop = \"<\"\nlimit = 1",
+                "expect[0].metric",
+                "overshoot_percent",
+            ),
+            (
+                "metric = \"rise_time_s\"\naxis = \"x\"\nop = \"<\"\nlimit = 1",
+                "expect[0].axis",
+                "axes: y1, y2",
+            ),
+            (
+                "metric = \"rise_time_s\"\nop = \"<\"\nlimit = 1\nwindow_s = [2, 1]",
+                "expect[0].window_s",
+                "start < end",
+            ),
+            (
+                "metric = \"rise_time_s\"\nop = \"<\"\nlimit = 1\nwindow_s = [0, 9]",
+                "expect[0].window_s",
+                "ends after the run",
+            ),
+            (
+                "metric = \"rejected_commands\"\nop = \"==\"\nlimit = 0\nwindow_s = [0, 1]",
+                "expect[0].window_s",
+                "whole-run",
+            ),
+            (
+                "metric = \"rise_time_s\"\nop = \"=<\"\nlimit = 1",
+                "expect[0].op",
+                "<=",
+            ),
+            (
+                "metric = \"rise_time_s\"\nop = \"<\"",
+                "expect[0].limit",
+                "missing",
+            ),
+            (
+                "metric = \"deadline_misses\"\naxis = \"y1\"\nop = \"==\"\nlimit = 0",
+                "expect[0].axis",
+                "whole run",
+            ),
+            (
+                "metric = \"peak_voltage_v\"\ndrive = 2\nop = \"<\"\nlimit = 1",
+                "expect[0].drive",
+                "0..2",
+            ),
+            (
+                "metric = \"max_tracking_error_m\"\nop = \"<\"\nlimit = 1\nsettling_band = 0.1",
+                "expect[0].settling_band",
+                "step-response",
+            ),
+            (
+                "metric = \"fault\"\nop = \"==\"",
+                "expect[0].op",
+                "contains",
+            ),
+            (
+                "metric = \"cycles\"\nop = \"==\"\nlimit = 1\nlimt = 2",
+                "expect[0].limt",
+                "not a field",
+            ),
         ];
         for (entry, field, hint) in cases {
-            let err = parse(&format!("[[expect]]\n{entry}\n")).unwrap_err().to_string();
+            let err = parse(&format!("[[expect]]\n{entry}\n"))
+                .unwrap_err()
+                .to_string();
             assert!(err.starts_with("t.toml: "), "{err}");
             assert!(err.contains(field), "{field} not in: {err}");
             assert!(err.contains(hint), "{hint} not in: {err}");

@@ -77,9 +77,20 @@ pub fn step_of_axis(
     let (Some(&first), Some(&last)) = (cycles.first(), cycles.last()) else {
         return Err("no recorded cycle in the window".to_string());
     };
-    let position = |i: usize| trace.telemetry[i].position_m.get(axis).copied().unwrap_or(f64::NAN);
-    let reference =
-        |i: usize| trace.telemetry[i].reference_m.get(axis).copied().unwrap_or(f64::NAN);
+    let position = |i: usize| {
+        trace.telemetry[i]
+            .position_m
+            .get(axis)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    let reference = |i: usize| {
+        trace.telemetry[i]
+            .reference_m
+            .get(axis)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
     let mut before = if first == 0 {
         position(0)
     } else {
@@ -106,7 +117,12 @@ pub fn step_of_axis(
     let t0 = trace.telemetry[step_idx].sim_time_ns as f64 * 1e-9;
     let y_init = position(step_idx);
     let (t, y): (Vec<f64>, Vec<f64>) = (step_idx..=last)
-        .map(|i| (trace.telemetry[i].sim_time_ns as f64 * 1e-9 - t0, position(i) - y_init))
+        .map(|i| {
+            (
+                trace.telemetry[i].sim_time_ns as f64 * 1e-9 - t0,
+                position(i) - y_init,
+            )
+        })
         .unzip();
     let reference_final = reference(last);
     let final_value = match check.final_value {
@@ -274,7 +290,10 @@ fn measure_recording(
                 Ok(hypot_max(currents))
             }
         }
-        other => Err(format!("{} is a whole-run value of the report", other.name())),
+        other => Err(format!(
+            "{} is a whole-run value of the report",
+            other.name()
+        )),
     }
 }
 
@@ -301,7 +320,13 @@ mod tests {
     use super::*;
     use crate::expect::Op;
 
-    fn record(seq: u64, dt_ns: u64, position: [f64; 2], reference: [f64; 2], flags: u32) -> TelemetryRecord {
+    fn record(
+        seq: u64,
+        dt_ns: u64,
+        position: [f64; 2],
+        reference: [f64; 2],
+        flags: u32,
+    ) -> TelemetryRecord {
         TelemetryRecord {
             seq,
             sim_time_ns: seq * dt_ns,
@@ -368,29 +393,57 @@ mod tests {
     #[test]
     fn a_step_at_the_first_cycle_counts_against_the_initial_position() {
         let mut t = trace();
-        t.telemetry.iter_mut().for_each(|r| r.reference_m = vec![1.0, 1.0]);
+        t.telemetry
+            .iter_mut()
+            .for_each(|r| r.reference_m = vec![1.0, 1.0]);
         let (_, w) = step_of_axis(&t, 0, None, &check(Metric::RiseTime, None)).unwrap();
         assert_eq!(w.t_step_s, 0.0);
         // A window after the step has none.
-        let late = Some(Window { start_s: 0.005, end_s: 0.01 });
-        assert!(step_of_axis(&trace(), 0, late, &check(Metric::RiseTime, late))
-            .unwrap_err()
-            .contains("does not change"));
+        let late = Some(Window {
+            start_s: 0.005,
+            end_s: 0.01,
+        });
+        assert!(
+            step_of_axis(&trace(), 0, late, &check(Metric::RiseTime, late))
+                .unwrap_err()
+                .contains("does not change")
+        );
     }
 
     #[test]
     fn windows_count_flags_and_errors_of_their_cycles_only() {
         let t = trace();
         let c = channels();
-        let whole = check(Metric::DeadlineMisses, Some(Window { start_s: 0.0, end_s: 0.01 }));
+        let whole = check(
+            Metric::DeadlineMisses,
+            Some(Window {
+                start_s: 0.0,
+                end_s: 0.01,
+            }),
+        );
         assert_eq!(measure_recording(&whole, 0, &t, &c), Ok(1.0));
-        let after = check(Metric::DeadlineMisses, Some(Window { start_s: 0.005, end_s: 0.01 }));
+        let after = check(
+            Metric::DeadlineMisses,
+            Some(Window {
+                start_s: 0.005,
+                end_s: 0.01,
+            }),
+        );
         assert_eq!(measure_recording(&after, 0, &t, &c), Ok(0.0));
-        let settled = Some(Window { start_s: 0.006, end_s: 0.01 });
-        assert_eq!(measure_recording(&check(Metric::MaxTrackingError, settled), 0, &t, &c), Ok(0.0));
+        let settled = Some(Window {
+            start_s: 0.006,
+            end_s: 0.01,
+        });
+        assert_eq!(
+            measure_recording(&check(Metric::MaxTrackingError, settled), 0, &t, &c),
+            Ok(0.0)
+        );
         let sync = measure_recording(&check(Metric::MaxSyncError, None), 0, &t, &c).unwrap();
         assert!((sync - 0.12e3).abs() < 1e-9, "{sync}");
-        assert_eq!(measure_recording(&check(Metric::PeakVoltage, None), 0, &t, &c), Ok(5.0));
+        assert_eq!(
+            measure_recording(&check(Metric::PeakVoltage, None), 0, &t, &c),
+            Ok(5.0)
+        );
     }
 
     #[test]

@@ -28,7 +28,12 @@ impl TestSummary {
                 first = false;
             };
             if let Some(error) = &case.error {
-                row("run", "-".into(), "completes", &format!("ERROR: {}", cell(error)));
+                row(
+                    "run",
+                    "-".into(),
+                    "completes",
+                    &format!("ERROR: {}", cell(error)),
+                );
             }
             for check in &case.checks {
                 let measured = match (check.measured, &check.target) {
@@ -42,10 +47,20 @@ impl TestSummary {
                         .map_or_else(|| "-".to_string(), |e| cell(&e)),
                 };
                 let result = if check.passed { "pass" } else { "FAIL" };
-                row(&check.expectation, measured.trim_end().to_string(), &cell(&check.limit), result);
+                row(
+                    &check.expectation,
+                    measured.trim_end().to_string(),
+                    &cell(&check.limit),
+                    result,
+                );
             }
             if case.error.is_none() && case.checks.is_empty() {
-                row("(none: the run completes without a fault)", "-".into(), "-", "pass");
+                row(
+                    "(none: the run completes without a fault)",
+                    "-".into(),
+                    "-",
+                    "pass",
+                );
             }
         }
         out.push('\n');
@@ -56,7 +71,12 @@ impl TestSummary {
                 let _ = writeln!(out, "FAILED {}: {line}", case.name);
             }
             if let Some(kept) = &case.kept {
-                let _ = writeln!(out, "FAILED {}: recording and plots kept in {}", case.name, kept.display());
+                let _ = writeln!(
+                    out,
+                    "FAILED {}: recording and plots kept in {}",
+                    case.name,
+                    kept.display()
+                );
             }
         }
         out
@@ -118,7 +138,10 @@ impl TestSummary {
 
 fn junit_case(out: &mut String, case: &CaseResult) {
     let (classname, name) = match case.name.rsplit_once('/') {
-        Some((dir, stem)) => (format!("hil test.{}", dir.replace('/', ".")), stem.to_string()),
+        Some((dir, stem)) => (
+            format!("hil test.{}", dir.replace('/', ".")),
+            stem.to_string(),
+        ),
         None => ("hil test".to_string(), case.name.clone()),
     };
     let _ = writeln!(
@@ -198,6 +221,9 @@ mod tests {
 
     #[test]
     fn xml_escapes_what_would_break_the_document() {
-        assert_eq!(xml("a < b & \"c\"\u{1}"), "a &lt; b &amp; &quot;c&quot;\u{fffd}");
+        assert_eq!(
+            xml("a < b & \"c\"\u{1}"),
+            "a &lt; b &amp; &quot;c&quot;\u{fffd}"
+        );
     }
 }

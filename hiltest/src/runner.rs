@@ -68,8 +68,9 @@ impl TestCase {
             .map_err(|e| LoadError::Scenario(runtime::describe_error(&e)))?;
         launch::validate_scenario(&scenario, &origin)
             .map_err(|e| LoadError::Scenario(runtime::describe_error(e.as_ref())))?;
-        let plant = plant_server::server::build_plant(&scenario)
-            .map_err(|e| LoadError::Scenario(format!("{origin}: {}", runtime::describe_error(&e))))?;
+        let plant = plant_server::server::build_plant(&scenario).map_err(|e| {
+            LoadError::Scenario(format!("{origin}: {}", runtime::describe_error(&e)))
+        })?;
         let info = plant.info();
         let channels = Channels {
             axes: info.encoder_names.iter().map(|n| n.to_string()).collect(),
@@ -94,7 +95,10 @@ impl TestCase {
 
 /// Every `*.toml` below `paths` (a file is taken as it is), sorted within each path, with
 /// its name; only those whose name contains one of `filters` if any are given.
-pub fn discover(paths: &[PathBuf], filters: &[String]) -> Result<Vec<(PathBuf, String)>, LoadError> {
+pub fn discover(
+    paths: &[PathBuf],
+    filters: &[String],
+) -> Result<Vec<(PathBuf, String)>, LoadError> {
     let mut found = Vec::new();
     for root in paths {
         let meta = std::fs::metadata(root).map_err(|source| LoadError::Read {
@@ -117,7 +121,9 @@ pub fn discover(paths: &[PathBuf], filters: &[String]) -> Result<Vec<(PathBuf, S
             found.push((file.clone(), relative.to_string_lossy().into_owned()));
         }
     }
-    found.retain(|(_, name)| filters.is_empty() || filters.iter().any(|f| name.contains(f.as_str())));
+    found.retain(|(_, name)| {
+        filters.is_empty() || filters.iter().any(|f| name.contains(f.as_str()))
+    });
     if found.is_empty() {
         let paths: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
         let filtered = if filters.is_empty() {
@@ -125,7 +131,10 @@ pub fn discover(paths: &[PathBuf], filters: &[String]) -> Result<Vec<(PathBuf, S
         } else {
             format!(" matching --filter {}", filters.join(", "))
         };
-        return Err(LoadError::NoScenarios(format!("{}{filtered}", paths.join(", "))));
+        return Err(LoadError::NoScenarios(format!(
+            "{}{filtered}",
+            paths.join(", ")
+        )));
     }
     Ok(found)
 }
@@ -250,8 +259,17 @@ impl CaseResult {
 
     /// One line per broken expectation (and the run's error).
     pub fn failure_lines(&self) -> Vec<String> {
-        let mut lines: Vec<String> = self.error.iter().map(|e| format!("run failed: {e}")).collect();
-        lines.extend(self.checks.iter().filter(|c| !c.passed).map(|c| c.message.clone()));
+        let mut lines: Vec<String> = self
+            .error
+            .iter()
+            .map(|e| format!("run failed: {e}"))
+            .collect();
+        lines.extend(
+            self.checks
+                .iter()
+                .filter(|c| !c.passed)
+                .map(|c| c.message.clone()),
+        );
         lines
     }
 }
@@ -285,9 +303,17 @@ impl TestSummary {
             let text: Vec<String> = self
                 .failed()
                 .map(|case| {
-                    let lines: Vec<String> =
-                        case.failure_lines().iter().map(|l| format!("  {l}\n")).collect();
-                    format!("scenario {} ({}) failed:\n{}", case.name, case.file.display(), lines.concat())
+                    let lines: Vec<String> = case
+                        .failure_lines()
+                        .iter()
+                        .map(|l| format!("  {l}\n"))
+                        .collect();
+                    format!(
+                        "scenario {} ({}) failed:\n{}",
+                        case.name,
+                        case.file.display(),
+                        lines.concat()
+                    )
                 })
                 .collect();
             panic!("{}", text.concat());
@@ -326,9 +352,14 @@ pub fn run_cases(cases: &[TestCase], options: &TestOptions) -> Result<TestSummar
     // The lock keeps other runs from taking the scratch directory for a dead run's leftover.
     let _lock = runtime::private::InstanceLock::acquire(&scratch_instance, "hil test")
         .map_err(RunError::Scratch)?;
-    let scratch = runtime::private::WorkDir::create(&scratch_instance).map_err(RunError::Scratch)?;
+    let scratch =
+        runtime::private::WorkDir::create(&scratch_instance).map_err(RunError::Scratch)?;
     let n_cpus = runtime::clock::online_cpus().max(1);
-    let jobs = if options.jobs == 0 { n_cpus } else { options.jobs };
+    let jobs = if options.jobs == 0 {
+        n_cpus
+    } else {
+        options.jobs
+    };
     let stop = runtime::signals::install_stop_flag();
     let bar = if options.progress {
         indicatif::ProgressBar::new(cases.len() as u64)
@@ -472,7 +503,10 @@ fn run_case(
                 Ok(recording) => Some(Trace::from_recording(recording)),
                 Err(e) => {
                     result.error.get_or_insert_with(|| {
-                        format!("cannot read the recording: {}", runtime::describe_error(e.as_ref()))
+                        format!(
+                            "cannot read the recording: {}",
+                            runtime::describe_error(e.as_ref())
+                        )
                     });
                     None
                 }
@@ -528,7 +562,10 @@ pub fn evaluate(case: &TestCase, report: &RunReport, trace: Option<&Trace>) -> V
 }
 
 fn fault(e: &Expectation, contains: &str, report: &RunReport) -> CheckResult {
-    let passed = report.fault.as_deref().is_some_and(|f| f.contains(contains));
+    let passed = report
+        .fault
+        .as_deref()
+        .is_some_and(|f| f.contains(contains));
     let message = match &report.fault {
         Some(f) if passed => format!("{}: the run ended with the fault {f:?}", e.label),
         Some(f) => format!("{}: the run ended with another fault: {f:?}", e.label),
@@ -595,16 +632,13 @@ fn numeric(
     }
     let passed = !values.is_empty() && values.iter().all(|v| v.passed);
     // Show the failing target (one without a value first), else the one closest to failing.
-    let shown = values
-        .iter()
-        .find(|v| v.value.is_none())
-        .or_else(|| {
-            values
-                .iter()
-                .filter_map(|v| v.value.map(|x| (v, n.op.margin(x, n.limit))))
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|(v, _)| v)
-        });
+    let shown = values.iter().find(|v| v.value.is_none()).or_else(|| {
+        values
+            .iter()
+            .filter_map(|v| v.value.map(|x| (v, n.op.margin(x, n.limit))))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(v, _)| v)
+    });
     let subject = |t: &TargetResult| {
         if t.target.is_empty() || n.target.is_some() {
             e.label.clone()
@@ -662,6 +696,9 @@ fn keep_failure(
             let _ = std::fs::write(out.join("report.json"), json);
         }
     }
-    let _ = std::fs::write(out.join("failures.txt"), result.failure_lines().join("\n") + "\n");
+    let _ = std::fs::write(
+        out.join("failures.txt"),
+        result.failure_lines().join("\n") + "\n",
+    );
     Some(out)
 }

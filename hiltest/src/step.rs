@@ -64,7 +64,9 @@ pub struct StepInfo {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum StepError {
     /// Times and values differ in length, or there are none.
-    #[error("a step response needs as many times as values, at least one (got {times} and {values})")]
+    #[error(
+        "a step response needs as many times as values, at least one (got {times} and {values})"
+    )]
     Shape {
         /// Number of times.
         times: usize,
@@ -168,8 +170,14 @@ mod tests {
             .collect();
         let info = step_info(&t, &y, Some(1.0), &StepOptions::default()).unwrap();
         let expected_os = 100.0 * (-std::f64::consts::PI * zeta / (1.0 - zeta * zeta).sqrt()).exp();
-        assert!((info.overshoot_percent - expected_os).abs() < 0.01, "{info:?}");
-        assert!((info.peak_time_s - std::f64::consts::PI / wd).abs() < 2e-4, "{info:?}");
+        assert!(
+            (info.overshoot_percent - expected_os).abs() < 0.01,
+            "{info:?}"
+        );
+        assert!(
+            (info.peak_time_s - std::f64::consts::PI / wd).abs() < 2e-4,
+            "{info:?}"
+        );
         let ts = info.settling_time_s.unwrap();
         assert!((0.7..0.85).contains(&ts), "{info:?}");
         assert_eq!(info.undershoot_percent, 0.0);
@@ -178,7 +186,10 @@ mod tests {
     #[test]
     fn a_response_that_never_reaches_the_reference_has_no_rise_or_settling_time() {
         let t = grid(100, 0.01);
-        let y: Vec<f64> = t.iter().map(|t| 0.5 * (1.0 - (-t / 0.05f64).exp())).collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|t| 0.5 * (1.0 - (-t / 0.05f64).exp()))
+            .collect();
         let info = step_info(&t, &y, Some(1.0), &StepOptions::default()).unwrap();
         assert_eq!(info.rise_time_s, None);
         assert_eq!(info.settling_time_s, None);

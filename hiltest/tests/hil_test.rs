@@ -26,7 +26,11 @@ print(json.dumps({"tests": xml.tests, "failures": xml.failures, "errors": xml.er
 
 fn read_junit(path: &std::path::Path) -> serde_json::Value {
     let (ok, stdout, stderr) = run_python(READ_JUNIT, &path.display().to_string());
-    assert!(ok, "junitparser could not read {}: {stderr}", path.display());
+    assert!(
+        ok,
+        "junitparser could not read {}: {stderr}",
+        path.display()
+    );
     serde_json::from_str(&stdout).expect("the reader prints JSON")
 }
 
@@ -36,7 +40,11 @@ fn scenario_files(dir: &std::path::Path) -> Vec<String> {
         let path = entry.unwrap().path();
         if path.is_dir() {
             let sub = path.file_name().unwrap().to_string_lossy().into_owned();
-            names.extend(scenario_files(&path).into_iter().map(|n| format!("{sub}/{n}")));
+            names.extend(
+                scenario_files(&path)
+                    .into_iter()
+                    .map(|n| format!("{sub}/{n}")),
+            );
         } else if path.extension().is_some_and(|e| e == "toml") {
             names.push(path.file_stem().unwrap().to_string_lossy().into_owned());
         }
@@ -49,8 +57,16 @@ fn the_shipped_scenarios_pass_and_their_junit_file_reads_in_junitparser() {
     let _machine = serial();
     let dir = tempfile::tempdir().unwrap();
     let junit = dir.path().join("reports/junit.xml");
-    let (code, stdout, stderr) = hil(&["test", "scenarios/tests", "--junit", junit.to_str().unwrap()]);
-    assert_eq!(code, 0, "hil test scenarios/tests failed:\n{stdout}\n{stderr}");
+    let (code, stdout, stderr) = hil(&[
+        "test",
+        "scenarios/tests",
+        "--junit",
+        junit.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        code, 0,
+        "hil test scenarios/tests failed:\n{stdout}\n{stderr}"
+    );
     assert!(stdout.contains("every expectation held"), "{stdout}");
     let expected = scenario_files(&repo().join("scenarios/tests"));
     assert!(expected.len() >= 8, "{expected:?}");
@@ -103,7 +119,10 @@ fn a_broken_controller_parameter_fails_the_right_expectation_with_measured_and_l
         "--record-failures",
         kept.to_str().unwrap(),
     ]);
-    assert_eq!(code, 1, "a broken expectation must fail hil test:\n{stdout}\n{stderr}");
+    assert_eq!(
+        code, 1,
+        "a broken expectation must fail hil test:\n{stdout}\n{stderr}"
+    );
     let summary: serde_json::Value = serde_json::from_str(&stdout).expect("--json prints JSON");
     let cases = summary["cases"].as_array().unwrap();
     let slow = cases.iter().find(|c| c["name"] == "gslqr-slow").unwrap();
@@ -119,10 +138,23 @@ fn a_broken_controller_parameter_fails_the_right_expectation_with_measured_and_l
         .collect();
     // Slower tracking: the tracking error, the rise and the settling break; the
     // synchronization (which the weights on the sync states hold) and the counts do not.
-    for metric in ["rms_tracking_error_m", "rise_time_s", "settling_time_s", "steady_state_error_m"] {
-        assert!(failed.contains(&metric), "{metric} did not fail: {failed:?}");
+    for metric in [
+        "rms_tracking_error_m",
+        "rise_time_s",
+        "settling_time_s",
+        "steady_state_error_m",
+    ] {
+        assert!(
+            failed.contains(&metric),
+            "{metric} did not fail: {failed:?}"
+        );
     }
-    for metric in ["max_sync_error_mm", "deadline_misses", "saturated_cycles", "rejected_commands"] {
+    for metric in [
+        "max_sync_error_mm",
+        "deadline_misses",
+        "saturated_cycles",
+        "rejected_commands",
+    ] {
         assert!(!failed.contains(&metric), "{metric} failed: {failed:?}");
     }
     let rms = slow["checks"]
@@ -156,19 +188,43 @@ fn a_broken_controller_parameter_fails_the_right_expectation_with_measured_and_l
         .unwrap_or_else(|| panic!("{messages:?}"));
     assert!(rms_message.contains("measured 0.0"), "{rms_message}");
     assert!(rms_message.contains(", limit <= 0.044 m"), "{rms_message}");
-    let rise_message = messages.iter().find(|m| m.starts_with("rise_time_s")).unwrap();
-    assert!(rise_message.contains("never reaches the upper rise limit"), "{rise_message}");
+    let rise_message = messages
+        .iter()
+        .find(|m| m.starts_with("rise_time_s"))
+        .unwrap();
+    assert!(
+        rise_message.contains("never reaches the upper rise limit"),
+        "{rise_message}"
+    );
     // --record-failures kept the failed run only: its recording, figures, scenario, report.
     let out = kept.join("gslqr-slow");
-    for file in ["recording.mcap", "scenario.toml", "report.json", "failures.txt"] {
-        assert!(out.join(file).is_file(), "{file} not kept in {}", out.display());
+    for file in [
+        "recording.mcap",
+        "scenario.toml",
+        "report.json",
+        "failures.txt",
+    ] {
+        assert!(
+            out.join(file).is_file(),
+            "{file} not kept in {}",
+            out.display()
+        );
     }
     let n_png = std::fs::read_dir(out.join("plots"))
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png"))
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "png")
+        })
         .count();
     assert!(n_png >= 3, "{n_png} figures kept");
-    assert!(!kept.join("gslqr").exists(), "a passing scenario's recording was kept");
+    assert!(
+        !kept.join("gslqr").exists(),
+        "a passing scenario's recording was kept"
+    );
 }
 
 #[test]
@@ -177,9 +233,21 @@ fn a_bad_expectation_is_an_error_naming_the_file_and_field_before_anything_runs(
     let dir = tempfile::tempdir().unwrap();
     let base = std::fs::read_to_string(repo().join("scenarios/tests/seed000/gslqr.toml")).unwrap();
     let cases = [
-        ("metric", "metric = \"overshot_percent\"\nop = \"<\"\nlimit = 1\n", "expect[11].metric"),
-        ("axis", "metric = \"rise_time_s\"\naxis = \"y3\"\nop = \"<\"\nlimit = 1\n", "expect[11].axis"),
-        ("window", "metric = \"rise_time_s\"\nwindow_s = [1.0, 9.0]\nop = \"<\"\nlimit = 1\n", "expect[11].window_s"),
+        (
+            "metric",
+            "metric = \"overshot_percent\"\nop = \"<\"\nlimit = 1\n",
+            "expect[11].metric",
+        ),
+        (
+            "axis",
+            "metric = \"rise_time_s\"\naxis = \"y3\"\nop = \"<\"\nlimit = 1\n",
+            "expect[11].axis",
+        ),
+        (
+            "window",
+            "metric = \"rise_time_s\"\nwindow_s = [1.0, 9.0]\nop = \"<\"\nlimit = 1\n",
+            "expect[11].window_s",
+        ),
     ];
     hil_bin();
     for (what, entry, field) in cases {
@@ -187,10 +255,17 @@ fn a_bad_expectation_is_an_error_naming_the_file_and_field_before_anything_runs(
         std::fs::write(&path, format!("{base}\n[[expect]]\n{entry}")).unwrap();
         let junit = dir.path().join(format!("{what}.xml"));
         let started = std::time::Instant::now();
-        let (code, stdout, stderr) =
-            hil(&["test", path.to_str().unwrap(), "--junit", junit.to_str().unwrap()]);
+        let (code, stdout, stderr) = hil(&[
+            "test",
+            path.to_str().unwrap(),
+            "--junit",
+            junit.to_str().unwrap(),
+        ]);
         assert_eq!(code, 1, "{stdout}{stderr}");
-        let line = stderr.lines().find(|l| l.starts_with("hil test: error:")).unwrap_or("");
+        let line = stderr
+            .lines()
+            .find(|l| l.starts_with("hil test: error:"))
+            .unwrap_or("");
         assert!(line.contains(path.to_str().unwrap()), "{stderr}");
         assert!(line.contains(field), "{field} not in {stderr}");
         assert!(!stderr.contains("panicked"), "{stderr}");
@@ -216,9 +291,21 @@ fn filter_selects_scenarios_by_name_and_an_empty_selection_is_an_error() {
     assert_eq!(names, ["faults/late-controller"]);
     // The late controller: deadline misses and the fault stop, both expected.
     let case = &summary["cases"][0];
-    assert!(case["report"]["deadline_misses"].as_u64().unwrap() >= 20, "{case}");
-    assert!(case["report"]["fault"].as_str().unwrap().contains("deadline misses"), "{case}");
+    assert!(
+        case["report"]["deadline_misses"].as_u64().unwrap() >= 20,
+        "{case}"
+    );
+    assert!(
+        case["report"]["fault"]
+            .as_str()
+            .unwrap()
+            .contains("deadline misses"),
+        "{case}"
+    );
     let (code, _, stderr) = hil(&["test", "scenarios/tests", "--filter", "no-such-scenario"]);
     assert_eq!(code, 1);
-    assert!(stderr.contains("no scenario files") && stderr.contains("--filter no-such-scenario"), "{stderr}");
+    assert!(
+        stderr.contains("no scenario files") && stderr.contains("--filter no-such-scenario"),
+        "{stderr}"
+    );
 }

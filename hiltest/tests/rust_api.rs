@@ -6,8 +6,8 @@ use std::path::Path;
 
 #[test]
 fn the_k1_decoupling_steps_z_without_cross_talk() {
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../scenarios/tests/seed003/decoupled-k1.toml");
+    let scenario =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tests/seed003/decoupled-k1.toml");
     let result = hiltest::run_file(&scenario, &hiltest::TestOptions::default()).unwrap();
     result.assert_passed();
     // Every expectation's measured value is there to look at, too.
@@ -30,7 +30,8 @@ fn a_limit_the_run_does_not_meet_fails_the_test_with_measured_and_limit() {
     let panic = std::panic::catch_unwind(|| result.assert_passed()).unwrap_err();
     let message = panic.downcast_ref::<String>().unwrap();
     assert!(
-        message.contains("overshoot_percent[z] <= 10: measured 42.") && message.contains("limit <= 10 %"),
+        message.contains("overshoot_percent[z] <= 10: measured 42.")
+            && message.contains("limit <= 10 %"),
         "{message}"
     );
 }

@@ -59,18 +59,34 @@ fn compare(cases: &[Case]) {
         let pairs = [
             ("RiseTime", ours.rise_time_s, value("RiseTime")),
             ("SettlingTime", ours.settling_time_s, value("SettlingTime")),
-            ("Overshoot", Some(ours.overshoot_percent), value("Overshoot")),
-            ("Undershoot", Some(ours.undershoot_percent), value("Undershoot")),
+            (
+                "Overshoot",
+                Some(ours.overshoot_percent),
+                value("Overshoot"),
+            ),
+            (
+                "Undershoot",
+                Some(ours.undershoot_percent),
+                value("Undershoot"),
+            ),
             ("Peak", Some(ours.peak), value("Peak")),
             ("PeakTime", Some(ours.peak_time_s), value("PeakTime")),
-            ("SteadyStateValue", Some(ours.final_value), value("SteadyStateValue")),
+            (
+                "SteadyStateValue",
+                Some(ours.final_value),
+                value("SteadyStateValue"),
+            ),
         ];
         for (key, ours, theirs) in pairs {
             let same = match (ours, theirs) {
                 (Some(a), Some(b)) => close(a, b),
                 (a, b) => a == b,
             };
-            assert!(same, "{}: {key}: ours {ours:?}, python-control {theirs:?}", case.what);
+            assert!(
+                same,
+                "{}: {key}: ours {ours:?}, python-control {theirs:?}",
+                case.what
+            );
         }
     }
 }
@@ -89,7 +105,11 @@ fn record(scenario: &str, dir: &std::path::Path) -> Trace {
     Trace::from_recording(recording::reader::load(&file).unwrap())
 }
 
-fn check(final_value: FinalValue, step: StepOptions, window: Option<hiltest::expect::Window>) -> NumericCheck {
+fn check(
+    final_value: FinalValue,
+    step: StepOptions,
+    window: Option<hiltest::expect::Window>,
+) -> NumericCheck {
     NumericCheck {
         metric: Metric::RiseTime,
         target: None,
@@ -141,7 +161,12 @@ fn step_metrics_of_recorded_runs_agree_with_python_control() {
                     .unwrap();
                 let (t, y): (Vec<f64>, Vec<f64>) = trace.telemetry[start..start + found.n_samples]
                     .iter()
-                    .map(|r| (r.sim_time_ns as f64 * 1e-9 - found.t_step_s, r.position_m[axis] - found.y_init))
+                    .map(|r| {
+                        (
+                            r.sim_time_ns as f64 * 1e-9 - found.t_step_s,
+                            r.position_m[axis] - found.y_init,
+                        )
+                    })
                     .unzip();
                 let yfinal = match final_value {
                     FinalValue::Response => None,
@@ -175,11 +200,19 @@ fn step_metrics_of_synthetic_responses_agree_with_python_control() {
     let t: Vec<f64> = (0..3000).map(|k| k as f64 * 1e-3).collect();
     // Underdamped, negative, and non-minimum-phase (undershoot) second-order responses.
     let shapes: [(&str, Box<dyn Fn(f64) -> f64>); 3] = [
-        ("underdamped", Box::new(|t: f64| 1.0 - (-3.0 * t).exp() * (8.0 * t).cos())),
-        ("negative", Box::new(|t: f64| -2.0 * (1.0 - (-2.0 * t).exp() * (1.0 + 2.0 * t)))),
+        (
+            "underdamped",
+            Box::new(|t: f64| 1.0 - (-3.0 * t).exp() * (8.0 * t).cos()),
+        ),
+        (
+            "negative",
+            Box::new(|t: f64| -2.0 * (1.0 - (-2.0 * t).exp() * (1.0 + 2.0 * t))),
+        ),
         (
             "undershoot",
-            Box::new(|t: f64| 1.0 - (-4.0 * t).exp() * (1.0 + 4.0 * t) - 1.5 * t * (-6.0 * t).exp()),
+            Box::new(|t: f64| {
+                1.0 - (-4.0 * t).exp() * (1.0 + 4.0 * t) - 1.5 * t * (-6.0 * t).exp()
+            }),
         ),
     ];
     let mut cases = Vec::new();
