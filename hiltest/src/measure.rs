@@ -218,7 +218,7 @@ fn measure_recording(
         })
     };
     let not_tracked = || "the axis is not tracked in the window (no reference)".to_string();
-    let step = || step_of_axis(trace, idx, window, check).map(|(info, w)| (info, w));
+    let step = || step_of_axis(trace, idx, window, check);
     let hypot_max = |values: Vec<f64>| values.into_iter().fold(0.0_f64, f64::max);
     match check.metric {
         Metric::MaxTrackingError => tracked()

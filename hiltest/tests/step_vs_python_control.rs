@@ -195,11 +195,14 @@ fn step_metrics_of_recorded_runs_agree_with_python_control() {
     compare(&cases);
 }
 
+/// A response as a function of time.
+type Shape = Box<dyn Fn(f64) -> f64>;
+
 #[test]
 fn step_metrics_of_synthetic_responses_agree_with_python_control() {
     let t: Vec<f64> = (0..3000).map(|k| k as f64 * 1e-3).collect();
     // Underdamped, negative, and non-minimum-phase (undershoot) second-order responses.
-    let shapes: [(&str, Box<dyn Fn(f64) -> f64>); 3] = [
+    let shapes: [(&str, Shape); 3] = [
         (
             "underdamped",
             Box::new(|t: f64| 1.0 - (-3.0 * t).exp() * (8.0 * t).cos()),

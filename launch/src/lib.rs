@@ -184,15 +184,17 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
     let error = supervise(
         scenario,
         &instance,
-        &scenario_path,
-        &report_path,
+        RunFiles {
+            scenario: &scenario_path,
+            report: &report_path,
+            hil_exe: &hil_exe,
+        },
         Duration::from_secs_f64(timeout_s),
         stop,
         Observers {
             record: record.as_deref(),
             display: options.display,
         },
-        &hil_exe,
     )
     .err();
     // Whatever happened, remove what dead processes of this instance left in shared memory.
@@ -235,6 +237,18 @@ fn read_report(path: &Path) -> anyhow::Result<RunReport> {
 /// The plant-server's report is a few kB; anything beyond this is not a report.
 const MAX_REPORT_BYTES: u64 = 16 << 20;
 
+/// The files of a run: the resolved scenario the children read, the report the plant
+/// writes, and the executable started as the children.
+#[derive(Debug, Clone, Copy)]
+struct RunFiles<'a> {
+    /// The resolved scenario in the working directory.
+    scenario: &'a Path,
+    /// Where the plant writes its JSON report.
+    report: &'a Path,
+    /// The `hil` executable.
+    hil_exe: &'a Path,
+}
+
 /// What watches a run besides the plant and the controllers.
 #[derive(Debug, Clone, Copy)]
 struct Observers<'a> {
@@ -262,13 +276,16 @@ const RECORDER_DRAIN: Duration = Duration::from_secs(10);
 fn supervise(
     scenario: &Scenario,
     instance: &str,
-    scenario_path: &Path,
-    report_path: &Path,
+    files: RunFiles<'_>,
     timeout: Duration,
     stop: &std::sync::atomic::AtomicBool,
     observers: Observers<'_>,
-    hil_exe: &Path,
 ) -> anyhow::Result<()> {
+    let RunFiles {
+        scenario: scenario_path,
+        report: report_path,
+        hil_exe,
+    } = files;
     let Observers { record, display } = observers;
     // The recorder and the controllers start first and wait for the plant's services; the
     // plant is told their pids (only those may command), then waits for all of them.
