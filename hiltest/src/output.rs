@@ -219,6 +219,117 @@ fn xml(text: &str) -> String {
 mod tests {
     use super::*;
 
+    use crate::runner::CheckResult;
+
+    fn check(metric: &str, passed: bool, message: &str) -> CheckResult {
+        CheckResult {
+            expectation: format!("{metric} <= 1"),
+            metric: metric.to_string(),
+            target: None,
+            measured: Some(if passed { 0.5 } else { 2.0 }),
+            unit: "m".to_string(),
+            limit: "<= 1 m".to_string(),
+            passed,
+            message: message.to_string(),
+            values: Vec::new(),
+            steps: Vec::new(),
+        }
+    }
+
+    fn case(name: &str, error: Option<&str>, checks: Vec<CheckResult>) -> CaseResult {
+        CaseResult {
+            name: name.to_string(),
+            file: format!("scenarios/tests/{name}.toml").into(),
+            mode: "lockstep".to_string(),
+            duration_s: 1.25,
+            passed: error.is_none() && checks.iter().all(|c| c.passed),
+            error: error.map(str::to_string),
+            checks,
+            report: None,
+            kept: None,
+        }
+    }
+
+    fn summary() -> TestSummary {
+        TestSummary {
+            cases: vec![
+                case(
+                    "seed000/good",
+                    None,
+                    vec![check("a", true, "a: measured 0.5 m")],
+                ),
+                case(
+                    "seed000/bad",
+                    None,
+                    vec![
+                        check("a", false, "a <= 1: measured 2 m, limit <= 1 m: FAILED"),
+                        check("b", true, "b: fine"),
+                        check("c", false, "c <= 1: measured 2 m & <more>, limit <= 1 m"),
+                    ],
+                ),
+                case("crashed", Some("controller 1 exited"), vec![]),
+            ],
+            wall_s: 3.0,
+            jobs: 2,
+        }
+    }
+
+    #[test]
+    fn junit_has_a_testcase_per_scenario_and_a_failure_per_broken_expectation() {
+        let xml = summary().to_junit();
+        assert!(
+            xml.contains(r#"<testsuite name="hil test" tests="3" failures="1" errors="1""#),
+            "{xml}"
+        );
+        assert_eq!(xml.matches("<testcase ").count(), 3);
+        assert_eq!(xml.matches("<failure ").count(), 2);
+        assert_eq!(xml.matches("<error ").count(), 1);
+        assert!(
+            xml.contains(r#"<testcase name="bad" classname="hil test.seed000""#),
+            "{xml}"
+        );
+        assert!(
+            xml.contains(r#"<failure message="a &lt;= 1: measured 2 m, limit &lt;= 1 m: FAILED""#),
+            "{xml}"
+        );
+        assert!(xml.contains("&amp; &lt;more&gt;"), "{xml}");
+        assert!(
+            xml.contains(r#"<error message="run failed: controller 1 exited" type="run">"#),
+            "{xml}"
+        );
+    }
+
+    #[test]
+    fn the_table_has_a_row_per_expectation_and_a_failed_line_per_broken_one() {
+        let summary = summary();
+        let table = summary.render_table();
+        assert!(
+            table.contains("| seed000/good | a <= 1 | 0.5 m | <= 1 m | pass | 1.2 |"),
+            "{table}"
+        );
+        assert!(
+            table.contains(
+                "| seed000/bad | a <= 1 | 2 m | <= 1 m | FAIL | 1.2 |\n|  | b <= 1 | 0.5 m"
+            ),
+            "{table}"
+        );
+        assert!(
+            table.contains("| crashed | run | - | completes | ERROR: controller 1 exited |"),
+            "{table}"
+        );
+        assert!(
+            table.contains("FAILED seed000/bad: a <= 1: measured 2 m, limit <= 1 m: FAILED"),
+            "{table}"
+        );
+        assert!(
+            table.contains("FAILED crashed: run failed: controller 1 exited"),
+            "{table}"
+        );
+        assert!(!table.contains("FAILED seed000/good"), "{table}");
+        assert!(table.contains("3 scenarios, 4 expectations: 2 scenario(s) FAILED, 2 expectation(s) broken, 1 run(s) failed"), "{table}");
+        assert!(!summary.passed());
+    }
+
     #[test]
     fn xml_escapes_what_would_break_the_document() {
         assert_eq!(
