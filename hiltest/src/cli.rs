@@ -27,13 +27,13 @@ pub struct TestArgs {
     #[arg(long, value_delimiter = ',')]
     pub filter: Vec<String>,
     /// Keep the MCAP recording, plots, scenario and report of each failed scenario in
-    /// DIR/<scenario>/ (every run is recorded then).
+    /// `DIR/<scenario>/` (every run is recorded then).
     #[arg(long, value_name = "DIR")]
     pub record_failures: Option<PathBuf>,
     /// Lockstep scenarios run at once; 0: one per CPU.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
-    /// Supervision timeout of each run [s]; the scenario's own otherwise.
+    /// Supervision timeout of each run \[s\]; the scenario's own otherwise.
     #[arg(long)]
     pub timeout_s: Option<f64>,
 }

@@ -46,13 +46,13 @@ pub enum Per {
 /// A metric `hil test` can check.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Metric {
-    /// Max |position - reference| [m or rad].
+    /// Max |position - reference| \[m or rad\].
     MaxTrackingError,
-    /// RMS of position - reference [m or rad].
+    /// RMS of position - reference \[m or rad\].
     RmsTrackingError,
-    /// Max |y1 - y2| of the synchronized pair [mm].
+    /// Max |y1 - y2| of the synchronized pair \[mm\].
     MaxSyncError,
-    /// True position at the end (of the window) [m or rad].
+    /// True position at the end (of the window) \[m or rad\].
     FinalPosition,
     /// Cycles whose command missed its deadline.
     DeadlineMisses,
@@ -68,25 +68,25 @@ pub enum Metric {
     ForeignCommands,
     /// Cycles run.
     Cycles,
-    /// A statistic of the round trip [ns].
+    /// A statistic of the round trip \[ns\].
     RoundTrip(RoundTripStat),
-    /// 10-90 % rise time [s].
+    /// 10-90 % rise time \[s\].
     RiseTime,
-    /// Settling time into the band [s].
+    /// Settling time into the band \[s\].
     SettlingTime,
-    /// Overshoot [% of the step].
+    /// Overshoot \[% of the step\].
     Overshoot,
-    /// Undershoot [% of the step].
+    /// Undershoot \[% of the step\].
     Undershoot,
-    /// Largest |y - y_init| [m or rad].
+    /// Largest |y - y_init| \[m or rad\].
     Peak,
-    /// Time of the peak from the step [s].
+    /// Time of the peak from the step \[s\].
     PeakTime,
-    /// |reference - position| at the end of the window [m or rad].
+    /// |reference - position| at the end of the window \[m or rad\].
     SteadyStateError,
-    /// Largest |u_dq| applied to a drive [V].
+    /// Largest |u_dq| applied to a drive \[V\].
     PeakVoltage,
-    /// Largest measured |i_dq| of a drive [A].
+    /// Largest measured |i_dq| of a drive \[A\].
     PeakCurrent,
 }
 
@@ -390,9 +390,9 @@ impl Op {
 /// Which part of the run an expectation looks at.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Window {
-    /// First simulated time included [s].
+    /// First simulated time included \[s\].
     pub start_s: f64,
-    /// First simulated time excluded [s].
+    /// First simulated time excluded \[s\].
     pub end_s: f64,
 }
 

@@ -38,13 +38,13 @@ impl Trace {
 /// How the step of an axis was found in a window.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct StepWindow {
-    /// Simulated time of the first cycle with the new reference [s].
+    /// Simulated time of the first cycle with the new reference \[s\].
     pub t_step_s: f64,
-    /// True position at that cycle (`yinit`) [m or rad].
+    /// True position at that cycle (`yinit`) \[m or rad\].
     pub y_init: f64,
-    /// Reference at the end of the window [m or rad].
+    /// Reference at the end of the window \[m or rad\].
     pub reference_final: f64,
-    /// True position at the end of the window [m or rad].
+    /// True position at the end of the window \[m or rad\].
     pub position_final: f64,
     /// Cycles from the step to the end of the window.
     pub n_samples: usize,

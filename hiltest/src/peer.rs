@@ -21,15 +21,15 @@ pub enum PeerKind {
     /// A PD controller on every drive it owns (1 mm setpoint) that sleeps before each
     /// answer.
     LateController {
-        /// How long to sleep before answering a sample [us].
+        /// How long to sleep before answering a sample \[us\].
         #[arg(long)]
         delay_us: u64,
     },
 }
 
-/// Setpoint of every owned drive [m].
+/// Setpoint of every owned drive \[m\].
 const SETPOINT_M: f64 = 1e-3;
-/// Proportional gain [V/m].
+/// Proportional gain \[V/m\].
 const KP_V_PER_M: f64 = 1500.0;
 
 /// Runs the peer with the `GANTRY_HIL_*` configuration `hil run` gives an external

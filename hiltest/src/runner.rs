@@ -171,7 +171,7 @@ pub struct TestOptions {
     pub record_failures: Option<PathBuf>,
     /// Show a progress bar on a terminal.
     pub progress: bool,
-    /// Supervision timeout of each run [s]; from its scenario if `None`.
+    /// Supervision timeout of each run \[s\]; from its scenario if `None`.
     pub timeout_s: Option<f64>,
 }
 
@@ -224,7 +224,7 @@ pub struct CaseResult {
     pub file: PathBuf,
     /// Realtime or lockstep.
     pub mode: String,
-    /// Wall time of the run and the checks [s].
+    /// Wall time of the run and the checks \[s\].
     pub duration_s: f64,
     /// Whether the run completed and every expectation held.
     pub passed: bool,
@@ -279,7 +279,7 @@ impl CaseResult {
 pub struct TestSummary {
     /// Every scenario, in the order found.
     pub cases: Vec<CaseResult>,
-    /// Wall time [s].
+    /// Wall time \[s\].
     pub wall_s: f64,
     /// Lockstep scenarios run at once.
     pub jobs: usize,

@@ -42,11 +42,11 @@ impl Default for StepOptions {
 /// (a level never reached, a response that never settles).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepInfo {
-    /// Time from the first sample at the lower rise limit to the first at the upper one [s]
+    /// Time from the first sample at the lower rise limit to the first at the upper one \[s\]
     /// (`RiseTime`).
     pub rise_time_s: Option<f64>,
     /// Time of the first sample after which the response stays inside the settling band
-    /// around the final value [s] (`SettlingTime`).
+    /// around the final value \[s\] (`SettlingTime`).
     pub settling_time_s: Option<f64>,
     /// How far the response goes beyond the final value, in percent of it (`Overshoot`).
     pub overshoot_percent: f64,
@@ -54,7 +54,7 @@ pub struct StepInfo {
     pub undershoot_percent: f64,
     /// Largest |y| (`Peak`).
     pub peak: f64,
-    /// Time of the first sample at the peak [s] (`PeakTime`).
+    /// Time of the first sample at the peak \[s\] (`PeakTime`).
     pub peak_time_s: f64,
     /// The final value the characteristics refer to (`SteadyStateValue`).
     pub final_value: f64,
