@@ -33,7 +33,7 @@ pub struct TestArgs {
     /// Lockstep scenarios run at once; 0: one per CPU.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
-    /// Supervision timeout of each run \[s\]; the scenario's own otherwise.
+    /// Supervision timeout of each run in seconds; the scenario's own otherwise.
     #[arg(long)]
     pub timeout_s: Option<f64>,
 }

@@ -21,7 +21,7 @@ pub enum PeerKind {
     /// A PD controller on every drive it owns (1 mm setpoint) that sleeps before each
     /// answer.
     LateController {
-        /// How long to sleep before answering a sample \[us\].
+        /// How long to sleep before answering a sample, in microseconds.
         #[arg(long)]
         delay_us: u64,
     },
