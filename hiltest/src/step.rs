@@ -5,8 +5,8 @@
 //!
 //! Like `step_info` on response data, everything is read off the samples (no interpolation
 //! between them), the response is taken relative to its start (`y - y_init`, MATLAB's
-//! `yinit`) and time from the step (`t - t_step`). `tests/tests/hil_test.rs` computes these on
-//! recorded trajectories with the python `control` package and compares.
+//! `yinit`) and time from the step (`t - t_step`). `hiltest/tests/step_vs_python_control.rs`
+//! computes these on recorded trajectories with the python `control` package and compares.
 //!
 //! ```
 //! use hiltest::step::{step_info, StepOptions};
