@@ -8,7 +8,7 @@
 //! `yinit`) and time from the step (`t - t_step`). `hiltest/tests/step_vs_python_control.rs`
 //! computes these on recorded trajectories with the python `control` package and compares.
 //!
-//! ```
+//! ```no_run
 //! use hiltest::step::{step_info, StepOptions};
 //! // A first-order response sampled every 10 ms: y = 1 - exp(-t / 0.1).
 //! let t: Vec<f64> = (0..200).map(|k| k as f64 * 0.01).collect();
@@ -18,6 +18,9 @@
 //! assert!((info.rise_time_s.unwrap() - 0.22).abs() < 0.011);
 //! assert_eq!(info.overshoot_percent, 0.0);
 //! ```
+//!
+//! (The crate has no doctests, see its Cargo.toml; this example is the unit test
+//! `the_module_example_holds`.)
 
 /// Settings of the characteristics, as `step_info`'s keyword arguments.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -152,6 +155,15 @@ mod tests {
 
     fn grid(n: usize, dt: f64) -> Vec<f64> {
         (0..n).map(|k| k as f64 * dt).collect()
+    }
+
+    #[test]
+    fn the_module_example_holds() {
+        let t: Vec<f64> = (0..200).map(|k| k as f64 * 0.01).collect();
+        let y: Vec<f64> = t.iter().map(|t| 1.0 - (-t / 0.1f64).exp()).collect();
+        let info = step_info(&t, &y, None, &StepOptions::default()).unwrap();
+        assert!((info.rise_time_s.unwrap() - 0.22).abs() < 0.011);
+        assert_eq!(info.overshoot_percent, 0.0);
     }
 
     #[test]
