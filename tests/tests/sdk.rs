@@ -181,7 +181,11 @@ fn the_python_structures_have_the_rust_wire_layout() {
     );
     let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let types = rust.as_array().unwrap();
-    assert_eq!(types.len(), 2);
+    assert_eq!(
+        types.len(),
+        4,
+        "Sample, Command, PostedSample, PostedCommand"
+    );
     for t in types {
         let name = t["type_name"].as_str().unwrap();
         let mirror = &py[name];
@@ -241,10 +245,12 @@ fn attached_with(tag: &str, change: &[(&str, &str)]) -> (String, String) {
 
 #[test]
 fn a_wrong_controller_id_or_drive_or_layout_gives_one_clear_line() {
-    let (plant, _) = attached_with("unknown-id", &[("GANTRY_HIL_CONTROLLER_ID", "9")]);
+    // An id the run did not plan has no command board: the controller cannot connect.
+    let (_, controller) = attached_with("unknown-id", &[("GANTRY_HIL_CONTROLLER_ID", "9")]);
     assert!(
-        plant.contains("controller 9 is not a controller of this run's scenario"),
-        "{plant}"
+        controller.contains("no command board for controller 9")
+            && controller.contains("did not plan that controller id"),
+        "{controller}"
     );
     let (plant, _) = attached_with("foreign-drive", &[("GANTRY_HIL_DRIVES", "0,1,2")]);
     assert!(plant.contains("drive 2"), "{plant}");

@@ -16,6 +16,7 @@ from .wire import (
     Command,
     PostedCommand,
     PostedSample,
+    Sample,
 )
 
 # The key of the one entry of a board (runtime::ipc's BOARD_KEY).
