@@ -181,18 +181,32 @@ pub fn online_cpus() -> usize {
     usize::try_from(online).unwrap_or(1).max(1)
 }
 
-/// The CPU a role is pinned to, if any.
+/// The CPU a role is pinned to, if any. Isolated CPUs (see [`isolated_cpus`]) come first:
+/// the plant gets the first of them, controllers the next ones, then the other CPUs.
 pub fn role_cpu(config: &RtConfig, role: Role) -> Option<usize> {
+    role_cpu_among(config, role, online_cpus(), &isolated_cpus())
+}
+
+/// [`role_cpu`] on a machine of `n_cpus` CPUs (numbered `0..n_cpus`) of which `isolated` are
+/// kept free of other tasks by the kernel.
+pub fn role_cpu_among(
+    config: &RtConfig,
+    role: Role,
+    n_cpus: usize,
+    isolated: &[usize],
+) -> Option<usize> {
     if config.cpu.is_some() {
         return config.cpu;
     }
-    let n_cpus = online_cpus();
     if !config.pin || n_cpus < 2 {
         return None;
     }
+    // Isolated CPUs first, then the rest in order: without isolated CPUs this is 0, 1, 2...
+    let mut order: Vec<usize> = isolated.iter().copied().filter(|&c| c < n_cpus).collect();
+    order.extend((0..n_cpus).filter(|c| !isolated.contains(c)));
     match role {
-        Role::Plant => Some(0),
-        Role::Controller(i) => Some(1 + i % (n_cpus - 1)),
+        Role::Plant => Some(order[0]),
+        Role::Controller(i) => Some(order[1 + i % (n_cpus - 1)]),
         Role::Other => None,
     }
 }
@@ -237,6 +251,304 @@ pub fn apply_rt(config: &RtConfig, role: Role) -> Vec<String> {
     warnings
 }
 
+/// A CPU list in the kernel's format could not be read.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CpuListError {
+    /// A part of the list is not a CPU number, a range `a-b` or a strided range `a-b:used/group`.
+    Invalid {
+        /// The part that was not understood.
+        part: String,
+    },
+    /// A range ends before it starts (`5-2`) or a stride group is empty.
+    BadRange {
+        /// The part that was not understood.
+        part: String,
+    },
+}
+
+impl std::fmt::Display for CpuListError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Invalid { part } => write!(f, "`{part}` is not a CPU number or range"),
+            Self::BadRange { part } => write!(f, "`{part}` is an empty or reversed CPU range"),
+        }
+    }
+}
+
+impl std::error::Error for CpuListError {}
+
+/// Parses a CPU list in the kernel's format (`/sys/devices/system/cpu/isolated`, `isolcpus=`,
+/// `nohz_full=`; Documentation/admin-guide/kernel-parameters.rst): `2-3,5`, an empty line for
+/// none, and strided ranges `0-7:2/4` (2 CPUs of every group of 4: 0, 1, 4, 5). Sorted, no
+/// duplicates.
+pub fn parse_cpu_list(text: &str) -> Result<Vec<usize>, CpuListError> {
+    let mut cpus = Vec::new();
+    for part in text
+        .trim()
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+    {
+        let invalid = || CpuListError::Invalid {
+            part: part.to_string(),
+        };
+        let bad_range = || CpuListError::BadRange {
+            part: part.to_string(),
+        };
+        let number = |t: &str| t.trim().parse::<usize>().map_err(|_| invalid());
+        let (range, stride) = match part.split_once(':') {
+            Some((range, stride)) => {
+                let (used, group) = stride.split_once('/').ok_or_else(invalid)?;
+                (range, Some((number(used)?, number(group)?)))
+            }
+            None => (part, None),
+        };
+        let (first, last) = match range.split_once('-') {
+            Some((a, b)) => (number(a)?, number(b)?),
+            None if stride.is_none() => (number(range)?, number(range)?),
+            None => return Err(invalid()),
+        };
+        if last < first {
+            return Err(bad_range());
+        }
+        match stride {
+            Some((used, group)) => {
+                if used == 0 || group == 0 || used > group {
+                    return Err(bad_range());
+                }
+                cpus.extend((first..=last).filter(|c| (c - first) % group < used));
+            }
+            None => cpus.extend(first..=last),
+        }
+    }
+    cpus.sort_unstable();
+    cpus.dedup();
+    Ok(cpus)
+}
+
+/// What the kernel command line asks for CPU isolation.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CmdlineIsolation {
+    /// CPUs of `isolcpus=` (its flags such as `nohz,domain,managed_irq` left out).
+    pub isolcpus: Vec<usize>,
+    /// CPUs of `nohz_full=` (no scheduler tick while one task runs).
+    pub nohz_full: Vec<usize>,
+}
+
+/// Reads `isolcpus=` and `nohz_full=` from a kernel command line (`/proc/cmdline`). Words
+/// after a lone `--` go to init, not the kernel, and are ignored.
+pub fn parse_cmdline_isolation(cmdline: &str) -> Result<CmdlineIsolation, String> {
+    let mut isolation = CmdlineIsolation::default();
+    for word in cmdline.split_whitespace().take_while(|w| *w != "--") {
+        if let Some(value) = word.strip_prefix("isolcpus=") {
+            // isolcpus=[flag,...,]<cpu-list>: flags are words, the list starts at a digit.
+            let list_start = value
+                .split(',')
+                .position(|p| p.starts_with(|c: char| c.is_ascii_digit()))
+                .unwrap_or(usize::MAX);
+            let list: Vec<&str> = value.split(',').skip(list_start).collect();
+            isolation.isolcpus = parse_cpu_list(&list.join(","))
+                .map_err(|e| format!("/proc/cmdline: isolcpus={value}: {e}"))?;
+        } else if let Some(value) = word.strip_prefix("nohz_full=") {
+            isolation.nohz_full = parse_cpu_list(value)
+                .map_err(|e| format!("/proc/cmdline: nohz_full={value}: {e}"))?;
+        }
+    }
+    Ok(isolation)
+}
+
+const ISOLATED_CPUS_PATH: &str = "/sys/devices/system/cpu/isolated";
+
+/// CPUs the kernel keeps free of other tasks: `/sys/devices/system/cpu/isolated` and the
+/// `isolcpus=` of `/proc/cmdline` (an unreadable or malformed file counts as none; the
+/// [`check_rt`] report says why).
+pub fn isolated_cpus() -> Vec<usize> {
+    let mut cpus = std::fs::read_to_string(ISOLATED_CPUS_PATH)
+        .ok()
+        .and_then(|t| parse_cpu_list(&t).ok())
+        .unwrap_or_default();
+    if let Some(isolation) = std::fs::read_to_string("/proc/cmdline")
+        .ok()
+        .and_then(|t| parse_cmdline_isolation(&t).ok())
+    {
+        cpus.extend(isolation.isolcpus);
+    }
+    cpus.sort_unstable();
+    cpus.dedup();
+    cpus
+}
+
+/// What this machine offers a real-time run, found by trying each setting ([`check_rt`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RtAvailability {
+    /// A thread could switch to SCHED_FIFO.
+    pub sched_fifo: bool,
+    /// A thread could pin itself to one CPU.
+    pub affinity: bool,
+    /// The process could lock its memory (mlockall).
+    pub mlockall: bool,
+    /// CPUs kept free of other tasks (see [`isolated_cpus`]).
+    pub isolated_cpus: Vec<usize>,
+    /// CPUs of `nohz_full=`.
+    pub nohz_full_cpus: Vec<usize>,
+    /// One phrase per missing piece, saying why (empty when everything is there).
+    pub missing: Vec<String>,
+}
+
+impl RtAvailability {
+    /// One line of what is available, e.g.
+    /// `SCHED_FIFO yes, CPU affinity yes, mlockall no, isolated CPUs none, nohz_full none`.
+    pub fn summary_line(&self) -> String {
+        let yes_no = |b: bool| if b { "yes" } else { "no" };
+        let list = |cpus: &[usize]| {
+            if cpus.is_empty() {
+                "none".to_string()
+            } else {
+                cpus.iter()
+                    .map(usize::to_string)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            }
+        };
+        format!(
+            "SCHED_FIFO {}, CPU affinity {}, mlockall {}, isolated CPUs {}, nohz_full {}",
+            yes_no(self.sched_fifo),
+            yes_no(self.affinity),
+            yes_no(self.mlockall),
+            list(&self.isolated_cpus),
+            list(&self.nohz_full_cpus)
+        )
+    }
+
+    /// The one warning line to print when something is missing, naming what.
+    pub fn warning(&self) -> Option<String> {
+        if self.missing.is_empty() {
+            return None;
+        }
+        Some(format!(
+            "real-time setup incomplete, missing: {}; deadlines measured here include what the \
+             missing pieces let the kernel do to the loop",
+            self.missing.join("; ")
+        ))
+    }
+}
+
+/// Tries each real-time setting without keeping it: SCHED_FIFO and CPU pinning on a
+/// short-lived thread (both are per thread on Linux), `mlockall(MCL_CURRENT | MCL_ONFAULT)`
+/// undone at once, and reads the isolated CPUs from `/sys` and `/proc/cmdline`. Call it at
+/// start, not in the cycle (it spawns a thread).
+pub fn check_rt() -> RtAvailability {
+    let mut missing = Vec::new();
+    let probe = std::thread::spawn(|| {
+        let param = libc::sched_param { sched_priority: 1 };
+        // SAFETY: `param` is a valid sched_param for the calling thread (pid 0); the thread
+        // ends right after, so the policy dies with it.
+        let fifo = if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error().to_string())
+        };
+        let affinity = pin_to_cpu(current_cpu()).map_err(|e| e.to_string());
+        (fifo, affinity)
+    })
+    .join();
+    let (fifo, affinity) = probe.unwrap_or_else(|_| {
+        let panicked = Err("the probe thread panicked".to_string());
+        (panicked.clone(), panicked)
+    });
+    if let Err(e) = &fifo {
+        missing.push(format!(
+            "SCHED_FIFO ({e}; RLIMIT_RTPRIO {}, needs root or CAP_SYS_NICE)",
+            rlimit_text(libc::RLIMIT_RTPRIO)
+        ));
+    }
+    if let Err(e) = &affinity {
+        missing.push(format!("CPU affinity ({e})"));
+    }
+    // SAFETY: mlockall/munlockall take flags only; MCL_ONFAULT locks pages as they fault in,
+    // so the probe does not touch the whole address space.
+    let mlockall = if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_ONFAULT) } == 0 {
+        // SAFETY: as above.
+        unsafe { libc::munlockall() };
+        true
+    } else {
+        missing.push(format!(
+            "mlockall ({}; RLIMIT_MEMLOCK {})",
+            std::io::Error::last_os_error(),
+            rlimit_text(libc::RLIMIT_MEMLOCK)
+        ));
+        false
+    };
+    let (sys_isolated, sys_error) = match std::fs::read_to_string(ISOLATED_CPUS_PATH) {
+        Ok(text) => match parse_cpu_list(&text) {
+            Ok(cpus) => (cpus, None),
+            Err(e) => (Vec::new(), Some(format!("{ISOLATED_CPUS_PATH}: {e}"))),
+        },
+        Err(e) => (Vec::new(), Some(format!("{ISOLATED_CPUS_PATH}: {e}"))),
+    };
+    let (cmdline, cmdline_error) = match std::fs::read_to_string("/proc/cmdline") {
+        Ok(text) => match parse_cmdline_isolation(&text) {
+            Ok(isolation) => (isolation, None),
+            Err(e) => (CmdlineIsolation::default(), Some(e)),
+        },
+        Err(e) => (
+            CmdlineIsolation::default(),
+            Some(format!("/proc/cmdline: {e}")),
+        ),
+    };
+    let mut isolated = sys_isolated;
+    isolated.extend(cmdline.isolcpus.iter().copied());
+    isolated.sort_unstable();
+    isolated.dedup();
+    if isolated.is_empty() {
+        let why = [sys_error, cmdline_error]
+            .into_iter()
+            .flatten()
+            .collect::<Vec<_>>();
+        missing.push(if why.is_empty() {
+            "isolated CPUs (no isolcpus= or nohz_full= on the kernel command line, \
+             /sys/devices/system/cpu/isolated empty)"
+                .to_string()
+        } else {
+            format!("isolated CPUs ({})", why.join("; "))
+        });
+    }
+    RtAvailability {
+        sched_fifo: fifo.is_ok(),
+        affinity: affinity.is_ok(),
+        mlockall,
+        isolated_cpus: isolated,
+        nohz_full_cpus: cmdline.nohz_full,
+        missing,
+    }
+}
+
+/// The CPU the calling thread runs on (0 if the kernel does not say).
+fn current_cpu() -> usize {
+    // SAFETY: sched_getcpu takes no arguments.
+    usize::try_from(unsafe { libc::sched_getcpu() }).unwrap_or(0)
+}
+
+/// A resource limit as `soft/hard` (`unlimited` for RLIM_INFINITY).
+fn rlimit_text(resource: libc::__rlimit_resource_t) -> String {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: `limit` is a valid, writable rlimit.
+    if unsafe { libc::getrlimit(resource, &mut limit) } != 0 {
+        return "unknown".to_string();
+    }
+    let text = |v: libc::rlim_t| {
+        if v == libc::RLIM_INFINITY {
+            "unlimited".to_string()
+        } else {
+            v.to_string()
+        }
+    };
+    format!("{}/{}", text(limit.rlim_cur), text(limit.rlim_max))
+}
+
 /// Converts a rate in Hz to a period in ns.
 pub fn period_ns(rate_hz: f64) -> u64 {
     (1e9 / rate_hz).round() as u64
@@ -267,22 +579,132 @@ mod tests {
     fn roles_are_pinned_to_separate_cpus_unless_overridden() {
         let config = RtConfig::default();
         assert!(config.pin);
-        if online_cpus() >= 2 {
-            assert_eq!(role_cpu(&config, Role::Plant), Some(0));
-            assert_eq!(role_cpu(&config, Role::Controller(0)), Some(1));
-            assert_ne!(role_cpu(&config, Role::Controller(5)), Some(0));
-        }
-        assert_eq!(role_cpu(&config, Role::Other), None);
+        assert_eq!(role_cpu_among(&config, Role::Plant, 2, &[]), Some(0));
+        assert_eq!(
+            role_cpu_among(&config, Role::Controller(0), 2, &[]),
+            Some(1)
+        );
+        assert_eq!(
+            role_cpu_among(&config, Role::Controller(5), 4, &[]),
+            Some(3)
+        );
+        assert_ne!(
+            role_cpu_among(&config, Role::Controller(5), 2, &[]),
+            Some(0)
+        );
+        assert_eq!(role_cpu_among(&config, Role::Other, 2, &[]), None);
+        assert_eq!(role_cpu_among(&config, Role::Plant, 1, &[]), None);
         let fixed = RtConfig {
             cpu: Some(1),
             ..RtConfig::default()
         };
-        assert_eq!(role_cpu(&fixed, Role::Plant), Some(1));
+        assert_eq!(role_cpu_among(&fixed, Role::Plant, 4, &[2, 3]), Some(1));
         let off = RtConfig {
             pin: false,
             ..RtConfig::default()
         };
-        assert_eq!(role_cpu(&off, Role::Controller(0)), None);
+        assert_eq!(role_cpu_among(&off, Role::Controller(0), 4, &[]), None);
+    }
+
+    #[test]
+    fn plant_and_controllers_take_the_isolated_cpus_first() {
+        let config = RtConfig::default();
+        // isolcpus=2-3 on 4 CPUs: plant on 2, controller 0 on 3, the next ones on 0 and 1.
+        let isolated = parse_cpu_list("2-3\n").unwrap();
+        let cpu = |role| role_cpu_among(&config, role, 4, &isolated);
+        assert_eq!(cpu(Role::Plant), Some(2));
+        assert_eq!(cpu(Role::Controller(0)), Some(3));
+        assert_eq!(cpu(Role::Controller(1)), Some(0));
+        assert_eq!(cpu(Role::Controller(2)), Some(1));
+        assert_eq!(cpu(Role::Controller(3)), Some(3));
+        // An isolated CPU that is not online is not used.
+        assert_eq!(role_cpu_among(&config, Role::Plant, 2, &[7]), Some(0));
+    }
+
+    #[test]
+    fn cpu_lists_in_the_kernel_format_parse() {
+        // /sys/devices/system/cpu/isolated on a machine without isolation: one empty line.
+        assert_eq!(parse_cpu_list("\n"), Ok(vec![]));
+        assert_eq!(parse_cpu_list("2-3,5\n"), Ok(vec![2, 3, 5]));
+        assert_eq!(parse_cpu_list("5,1-2,2"), Ok(vec![1, 2, 5]));
+        assert_eq!(parse_cpu_list("7"), Ok(vec![7]));
+        // Strided range from kernel-parameters.rst: 2 of every 4 CPUs of 0-7... here 0-9:2/5.
+        assert_eq!(parse_cpu_list("0-9:2/5"), Ok(vec![0, 1, 5, 6]));
+        assert_eq!(
+            parse_cpu_list("2-x"),
+            Err(CpuListError::Invalid {
+                part: "2-x".to_string()
+            })
+        );
+        assert_eq!(
+            parse_cpu_list("5-2"),
+            Err(CpuListError::BadRange {
+                part: "5-2".to_string()
+            })
+        );
+        assert!(parse_cpu_list("0-7:0/4").is_err());
+        assert!(parse_cpu_list("domain").is_err());
+    }
+
+    #[test]
+    fn kernel_command_line_isolation_is_read_with_flags_and_without_init_arguments() {
+        let tuned = "BOOT_IMAGE=/vmlinuz-6.8.0-rt root=UUID=3f1c ro quiet \
+                     isolcpus=nohz,domain,managed_irq,2-3,6 nohz_full=2-3 rcu_nocbs=2-3 \
+                     irqaffinity=0-1";
+        assert_eq!(
+            parse_cmdline_isolation(tuned),
+            Ok(CmdlineIsolation {
+                isolcpus: vec![2, 3, 6],
+                nohz_full: vec![2, 3],
+            })
+        );
+        assert_eq!(
+            parse_cmdline_isolation("root=/dev/sda1 isolcpus=1").map(|i| i.isolcpus),
+            Ok(vec![1])
+        );
+        // This VM's command line: nothing isolated; `isolcpus=` after `--` belongs to init.
+        let vm = "mitigations=auto console=ttyS0 quiet reboot=k panic=1 sched_vcpu_pack=15 \
+                  rdinit=/process_api -- --firecracker-init isolcpus=1";
+        assert_eq!(parse_cmdline_isolation(vm), Ok(CmdlineIsolation::default()));
+        let bad = parse_cmdline_isolation("ro nohz_full=3-1").unwrap_err();
+        assert!(bad.contains("nohz_full=3-1"), "{bad}");
+    }
+
+    #[test]
+    fn rt_warning_names_every_missing_piece_and_is_silent_when_nothing_is() {
+        let complete = RtAvailability {
+            sched_fifo: true,
+            affinity: true,
+            mlockall: true,
+            isolated_cpus: vec![1],
+            nohz_full_cpus: vec![1],
+            missing: Vec::new(),
+        };
+        assert_eq!(complete.warning(), None);
+        assert_eq!(
+            complete.summary_line(),
+            "SCHED_FIFO yes, CPU affinity yes, mlockall yes, isolated CPUs 1, nohz_full 1"
+        );
+        let bare = RtAvailability {
+            missing: vec!["SCHED_FIFO (EPERM)".into(), "isolated CPUs (none)".into()],
+            ..RtAvailability::default()
+        };
+        let warning = bare.warning().unwrap();
+        assert!(warning.contains("SCHED_FIFO (EPERM)") && warning.contains("isolated CPUs"));
+        // What check_rt finds must agree with its own list of missing pieces.
+        let found = check_rt();
+        assert_eq!(
+            found.sched_fifo,
+            !found.missing.iter().any(|m| m.starts_with("SCHED_FIFO"))
+        );
+        assert_eq!(
+            found.mlockall,
+            !found.missing.iter().any(|m| m.starts_with("mlockall"))
+        );
+        assert_eq!(
+            found.isolated_cpus.is_empty(),
+            found.missing.iter().any(|m| m.starts_with("isolated CPUs"))
+        );
     }
 
     #[test]
