@@ -1,20 +1,27 @@
 //! `hil bench loop`: the full closed loop (plant-server and controller processes, as
 //! `hil run` starts them) in realtime mode at several rates, plus lockstep throughput.
 //!
-//! Per rate it prints, in the style of cyclictest, how many cycles were answered
-//! (`samples N/N, lost L`), the deadline-miss rate, tick lateness and round-trip
-//! percentiles, and finally the highest rate whose miss rate stayed below 1e-4.
+//! Per rate it first paces the same number of ticks with the plant's pacing alone (the
+//! baseline, `baseline.rs`: no IPC, no plant, like cyclictest), then runs the loop, so both
+//! see the same machine. It prints, in the style of cyclictest, how many cycles were
+//! answered (`samples N/N, lost L`), the deadline-miss rate, tick lateness and round-trip
+//! percentiles, the loop's miss rate and lateness next to the baseline's with their ratio,
+//! and finally the highest rate whose miss rate stayed below 1e-4. It starts with
+//! `runtime::clock::check_rt`: what the machine offers for real-time runs.
 
 use anyhow::Context;
 use runtime::report::RunReport;
 use runtime::scenario::Mode;
 use serde::Serialize;
 
+use crate::baseline::{run_baseline, BaselineConfig, BaselineRow};
 use crate::harness::table::{us, MarkdownTable};
 use launch::{resolve_scenario, run_scenario, RunArgs, RunOptions};
 
 /// A miss rate below this counts as holding the rate.
 const MAX_MISS_RATE: f64 = 1e-4;
+/// The loop meets its target when its miss rate is at most this many times the baseline's.
+const MAX_MISS_RATIO: f64 = 1.2;
 
 /// `hil bench loop` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -25,7 +32,8 @@ pub struct LoopArgs {
     /// Simulated (and wall-clock) duration of each realtime run [s].
     #[arg(long, default_value_t = 2.0)]
     pub duration_s: f64,
-    /// Print JSON (`rows` per realtime rate, `lockstep_cycles_per_s`, `max_rate_hz`).
+    /// Print JSON (`rows` per realtime rate with its `baseline` and `miss_rate_ratio`,
+    /// `rt_check`, `lockstep_cycles_per_s`, `max_rate_hz`).
     #[arg(long)]
     pub json: bool,
 }
@@ -51,11 +59,29 @@ struct LoopRow {
     round_trip_p999_ns: u64,
     round_trip_max_ns: u64,
     fault: Option<String>,
+    /// The plant's pacing alone at this rate, measured just before the loop.
+    baseline: BaselineRow,
+    /// Loop miss rate / baseline miss rate; `None` when the baseline missed nothing.
+    miss_rate_ratio: Option<f64>,
+    /// Loop miss rate at most [`MAX_MISS_RATIO`] times the baseline's.
+    meets_miss_ratio: bool,
+    /// Loop tick lateness p99.9 / baseline p99.9.
+    tick_lateness_p999_ratio: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
 struct LoopTable {
     duration_s: f64,
+    /// What the machine offers for real-time runs.
+    rt_check: runtime::clock::RtAvailability,
+    /// `/proc/loadavg` before the first and after the last run.
+    load_average_start: String,
+    load_average_end: String,
+    /// CPU the plant (and the baseline) is pinned to.
+    plant_cpu: Option<usize>,
+    /// `run.rt.fifo_priority` of the plant and the baseline.
+    fifo_priority: Option<i32>,
+    max_miss_ratio: f64,
     rows: Vec<LoopRow>,
     /// Highest measured rate with a miss rate below 1e-4 and no fault.
     max_rate_hz: Option<f64>,
@@ -64,7 +90,11 @@ struct LoopTable {
     lockstep_cycles_per_s: f64,
 }
 
-fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result<RunReport> {
+fn scenario_for(
+    mode: Mode,
+    rate_hz: Option<f64>,
+    duration_s: f64,
+) -> anyhow::Result<runtime::scenario::Scenario> {
     let args = RunArgs {
         scenario: None,
         plant: None,
@@ -79,23 +109,94 @@ fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result
         keep_workdir: false,
         attach: Vec::new(),
     };
-    let scenario = resolve_scenario(&args)?;
-    run_scenario(&scenario, &RunOptions::benchmark())?.into_report()
+    resolve_scenario(&args)
+}
+
+fn run_once(scenario: &runtime::scenario::Scenario) -> anyhow::Result<RunReport> {
+    run_scenario(scenario, &RunOptions::benchmark())?.into_report()
+}
+
+/// Checks the flags before anything runs.
+fn validate(args: &LoopArgs) -> anyhow::Result<()> {
+    if args.rates_hz.is_empty() {
+        anyhow::bail!("--rates-hz: give at least one rate");
+    }
+    if let Some(bad) = args
+        .rates_hz
+        .iter()
+        .find(|r| !(r.is_finite() && **r > 0.0 && **r <= 1e6))
+    {
+        anyhow::bail!("--rates-hz: every rate must be in (0, 1000000] Hz (got {bad})");
+    }
+    if !(args.duration_s.is_finite() && args.duration_s > 0.0) {
+        anyhow::bail!(
+            "--duration-s: must be a positive number of seconds (got {})",
+            args.duration_s
+        );
+    }
+    Ok(())
+}
+
+/// Loop / baseline miss rates: `None` when the baseline missed nothing (then the loop meets
+/// the target only by missing nothing either).
+fn miss_ratio(loop_rate: f64, baseline_rate: f64) -> (Option<f64>, bool) {
+    let ratio = (baseline_rate > 0.0).then(|| loop_rate / baseline_rate);
+    (ratio, loop_rate <= MAX_MISS_RATIO * baseline_rate)
+}
+
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|e| format!("unknown ({e})"))
 }
 
 /// `hil bench loop`.
 pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
+    validate(args)?;
+    let rt_check = runtime::clock::check_rt();
+    let load_average_start = load_average();
+    if !args.json {
+        eprintln!("hil bench loop: rt check: {}", rt_check.summary_line());
+        if let Some(warning) = rt_check.warning() {
+            eprintln!("hil bench loop: warning: {warning}");
+        }
+        eprintln!("hil bench loop: load average {load_average_start}");
+    }
     let mut rows = Vec::new();
+    let mut plant_rt = None;
     for &rate_hz in &args.rates_hz {
+        let scenario = scenario_for(Mode::Realtime, Some(rate_hz), args.duration_s)
+            .with_context(|| format!("scenario at {rate_hz} Hz"))?;
+        let run = &scenario.run;
+        plant_rt.get_or_insert_with(|| run.rt.clone());
         if !args.json {
+            eprintln!(
+                "hil bench loop: baseline (pacing alone) {rate_hz} Hz for {} s",
+                args.duration_s
+            );
+        }
+        let baseline = run_baseline(&BaselineConfig {
+            rate_hz,
+            n_cycles: scenario.n_cycles(),
+            spin_tail_us: run.spin_tail_us,
+            deadline_fraction: run.deadline_fraction,
+            rt: run.rt.clone(),
+        })
+        .with_context(|| format!("baseline at {rate_hz} Hz"))?;
+        if !args.json {
+            for warning in &baseline.rt_warnings {
+                eprintln!("hil bench loop: baseline: warning: {warning}");
+            }
             eprintln!(
                 "hil bench loop: realtime {rate_hz} Hz for {} s",
                 args.duration_s
             );
         }
-        let report = run_once(Mode::Realtime, Some(rate_hz), args.duration_s)
-            .with_context(|| format!("realtime run at {rate_hz} Hz"))?;
+        let report =
+            run_once(&scenario).with_context(|| format!("realtime run at {rate_hz} Hz"))?;
         let (rtt, late) = (report.round_trip_ns, report.tick_lateness_ns);
+        let miss_rate = report.deadline_misses as f64 / report.cycles.max(1) as f64;
+        let (miss_rate_ratio, meets_miss_ratio) = miss_ratio(miss_rate, baseline.miss_rate);
         rows.push(LoopRow {
             rate_hz,
             cycles: report.cycles,
@@ -103,7 +204,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             lost: report.cycles.saturating_sub(rtt.count),
             deadline_misses: report.deadline_misses,
             late_commands: report.late_commands,
-            miss_rate: report.deadline_misses as f64 / report.cycles.max(1) as f64,
+            miss_rate,
             tick_lateness_p50_ns: late.p50,
             tick_lateness_p99_ns: late.p99,
             tick_lateness_p999_ns: late.p999,
@@ -113,6 +214,11 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             round_trip_p999_ns: rtt.p999,
             round_trip_max_ns: rtt.max,
             fault: report.fault.clone(),
+            miss_rate_ratio,
+            meets_miss_ratio,
+            tick_lateness_p999_ratio: late.p999 as f64
+                / baseline.tick_lateness_p999_ns.max(1) as f64,
+            baseline,
         });
     }
     if !args.json {
@@ -121,7 +227,10 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             args.duration_s
         );
     }
-    let lockstep = run_once(Mode::Lockstep, None, args.duration_s).context("lockstep run")?;
+    let lockstep = scenario_for(Mode::Lockstep, None, args.duration_s)
+        .and_then(|scenario| run_once(&scenario))
+        .context("lockstep run")?;
+    let plant_rt = plant_rt.unwrap_or_default();
     let max_rate_hz = rows
         .iter()
         .filter(|r| r.fault.is_none() && r.cycles > 0 && r.miss_rate < MAX_MISS_RATE)
@@ -129,6 +238,12 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         .reduce(f64::max);
     let table = LoopTable {
         duration_s: args.duration_s,
+        rt_check,
+        load_average_start,
+        load_average_end: load_average(),
+        plant_cpu: runtime::clock::role_cpu(&plant_rt, runtime::clock::Role::Plant),
+        fifo_priority: plant_rt.fifo_priority,
+        max_miss_ratio: MAX_MISS_RATIO,
         rows,
         max_rate_hz,
         lockstep_rate_hz: lockstep.rate_hz,
@@ -144,6 +259,20 @@ fn render(table: &LoopTable) -> String {
         "Closed loop (default scenario, realtime, {} s per rate; us)\n\n",
         table.duration_s
     );
+    out.push_str(&format!(
+        "rt check: {}\nplant and baseline: CPU {}, {}; load average {} at start, {} at end\n\n",
+        table.rt_check.summary_line(),
+        table
+            .plant_cpu
+            .map_or("not pinned".to_string(), |c| c.to_string()),
+        table
+            .fifo_priority
+            .map_or("normal scheduler".to_string(), |p| format!(
+                "SCHED_FIFO {p}"
+            )),
+        table.load_average_start,
+        table.load_average_end
+    ));
     for row in &table.rows {
         out.push_str(&format!(
             "{:>6.0} Hz: samples {}/{}, lost {}, deadline misses {} (rate {:.1e}){}\n",
@@ -189,6 +318,44 @@ fn render(table: &LoopTable) -> String {
     out.push('\n');
     out.push_str(&rates.into_text());
     out.push_str(&format!(
+        "\nLoop against the baseline (the plant's pacing alone, same run; loop / baseline; \
+         target: miss rate at most {}x the baseline's)\n\n",
+        table.max_miss_ratio
+    ));
+    let mut against = MarkdownTable::new(&[
+        "rate Hz",
+        "miss rate loop",
+        "baseline",
+        "ratio",
+        "meets",
+        "lateness p50",
+        "p99",
+        "p99.9",
+        "max",
+        "p99.9 ratio",
+    ]);
+    for row in &table.rows {
+        let base = &row.baseline;
+        let pair = |a: u64, b: u64| format!("{} / {}", us(a), us(b));
+        against.row([
+            format!("{:.0}", row.rate_hz),
+            format!("{:.1e}", row.miss_rate),
+            format!("{:.1e}", base.miss_rate),
+            match row.miss_rate_ratio {
+                Some(r) => format!("{r:.2}"),
+                None if row.miss_rate == 0.0 => "- (both 0)".to_string(),
+                None => "inf (baseline 0)".to_string(),
+            },
+            if row.meets_miss_ratio { "yes" } else { "no" }.to_string(),
+            pair(row.tick_lateness_p50_ns, base.tick_lateness_p50_ns),
+            pair(row.tick_lateness_p99_ns, base.tick_lateness_p99_ns),
+            pair(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
+            pair(row.tick_lateness_max_ns, base.tick_lateness_max_ns),
+            format!("{:.2}", row.tick_lateness_p999_ratio),
+        ]);
+    }
+    out.push_str(&against.into_text());
+    out.push_str(&format!(
         "\nhighest rate with miss rate < {MAX_MISS_RATE:.0e}: {}\n",
         table
             .max_rate_hz
@@ -199,4 +366,39 @@ fn render(table: &LoopTable) -> String {
         table.lockstep_rate_hz, table.lockstep_cycles, table.lockstep_cycles_per_s
     ));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(rates_hz: Vec<f64>, duration_s: f64) -> LoopArgs {
+        LoopArgs {
+            rates_hz,
+            duration_s,
+            json: false,
+        }
+    }
+
+    #[test]
+    fn bad_rates_and_durations_are_refused_naming_the_flag() {
+        for bad in [vec![], vec![1000.0, 0.0], vec![f64::NAN], vec![-5.0]] {
+            let error = validate(&args(bad, 2.0)).unwrap_err().to_string();
+            assert!(error.starts_with("--rates-hz"), "{error}");
+        }
+        let error = validate(&args(vec![1000.0], 0.0)).unwrap_err().to_string();
+        assert!(error.starts_with("--duration-s"), "{error}");
+        assert!(validate(&args(vec![1000.0, 20000.0], 2.0)).is_ok());
+    }
+
+    #[test]
+    fn loop_meets_the_target_only_within_1_2_times_the_baseline_miss_rate() {
+        assert!(miss_ratio(0.0119, 0.01).1);
+        assert!(!miss_ratio(0.0121, 0.01).1);
+        let (ratio, meets) = miss_ratio(0.05, 0.01);
+        assert!(!meets && (ratio.unwrap() - 5.0).abs() < 1e-9);
+        // The baseline missed nothing: only a loop that missed nothing meets the target.
+        assert_eq!(miss_ratio(0.0, 0.0), (None, true));
+        assert_eq!(miss_ratio(1e-4, 0.0), (None, false));
+    }
 }

@@ -26,7 +26,8 @@
 //! transport   -> seqlock, harness
 //! seqlock     -> harness
 //! can         -> harness
-//! closed_loop -> harness
+//! closed_loop -> baseline, harness
+//! baseline    -> (no module of this crate)
 //! model       -> (no module of this crate)
 //! harness     -> (no module of this crate; inside it round_trip -> endpoint, peer and
 //!                 raw -> endpoint)
@@ -41,6 +42,7 @@
 //! baseline. `model` uses only the `models` crate.
 #![deny(missing_docs)]
 
+mod baseline;
 mod breakdown;
 mod can;
 mod closed_loop;
