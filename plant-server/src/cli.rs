@@ -68,6 +68,12 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     for warning in runtime::clock::apply_rt(&scenario.run.rt, runtime::clock::Role::Plant) {
         eprintln!("plant-server: warning: {warning}");
     }
+    if scenario.run.mode == runtime::scenario::Mode::Realtime {
+        // What a realtime loop needs from the machine, once, in one line.
+        if let Some(warning) = runtime::clock::check_rt().warning() {
+            eprintln!("plant-server: warning: {warning}");
+        }
+    }
     let options = ServerOptions {
         instance,
         expect_recorders: args.expect_recorders,
