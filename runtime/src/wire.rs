@@ -178,8 +178,6 @@ pub trait Posted: Copy + Default + core::fmt::Debug + ZeroCopySend + Pod + 'stat
     fn new(value: Self::Value, n_posted: u64) -> Self;
     /// The value.
     fn value(&self) -> &Self::Value;
-    /// The value, to write in place.
-    fn value_mut(&mut self) -> &mut Self::Value;
     /// Posts so far, this one included (0: nothing posted yet).
     fn n_posted(&self) -> u64;
 }
@@ -191,9 +189,6 @@ impl Posted for PostedSample {
     }
     fn value(&self) -> &Sample {
         &self.sample
-    }
-    fn value_mut(&mut self) -> &mut Sample {
-        &mut self.sample
     }
     fn n_posted(&self) -> u64 {
         self.n_posted
@@ -207,9 +202,6 @@ impl Posted for PostedCommand {
     }
     fn value(&self) -> &Command {
         &self.command
-    }
-    fn value_mut(&mut self) -> &mut Command {
-        &mut self.command
     }
     fn n_posted(&self) -> u64 {
         self.n_posted

@@ -7,7 +7,8 @@ use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::prelude::*;
 use runtime::iceoryx2::service::ipc;
 use runtime::ipc::{
-    create_node, BoardReader, CommandBoards, CommandPoster, HilServices, IpcError, SamplePoster,
+    create_node, BoardReader, CommandBoards, CommandPoster, HilServices, Inbox, IpcError,
+    SamplePoster,
 };
 use runtime::wait::{receive_next, WaitStrategy};
 use runtime::wire::{Command, PostedSample, Sample};
@@ -35,6 +36,21 @@ pub(crate) fn default_controller_wait() -> WaitStrategy {
 
 /// How long a peer waits for the measuring side's services.
 const PEER_STARTUP: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// The next value of `inbox` with `strategy`, or an error naming `what` after
+/// [`RECEIVE_TIMEOUT_NS`].
+fn receive_within<I: Inbox>(
+    inbox: &mut I,
+    strategy: WaitStrategy,
+    what: &str,
+) -> anyhow::Result<I::Item> {
+    receive_next(inbox, strategy, None, monotonic_ns() + RECEIVE_TIMEOUT_NS)?.ok_or_else(|| {
+        anyhow!(
+            "{what}: nothing received within {} s",
+            RECEIVE_TIMEOUT_NS / 1_000_000_000
+        )
+    })
+}
 
 /// Our runtime's path on the measuring side, standing in for the plant: the sample board
 /// (`SamplePoster::post`), every command board (`CommandBoards`), `wait::receive_next`.
@@ -76,18 +92,7 @@ impl Endpoint<Sample, Command> for HilParent {
     }
 
     fn receive(&mut self) -> anyhow::Result<Command> {
-        let command = receive_next(
-            &mut self.reader,
-            self.strategy,
-            None,
-            monotonic_ns() + RECEIVE_TIMEOUT_NS,
-        )?
-        .ok_or_else(|| {
-            anyhow!(
-                "command boards: no command within {} s",
-                RECEIVE_TIMEOUT_NS / 1_000_000_000
-            )
-        })?;
+        let command = receive_within(&mut self.reader, self.strategy, "command boards")?;
         let overwritten = self.reader.n_overwritten();
         if overwritten > 0 {
             bail!("command boards: {overwritten} commands were overwritten before they were read");
@@ -142,19 +147,8 @@ impl Endpoint<Command, Sample> for HilPeer {
     }
 
     fn receive(&mut self) -> anyhow::Result<Sample> {
-        let sample = receive_next(
-            &mut self.reader,
-            self.strategy,
-            None,
-            monotonic_ns() + RECEIVE_TIMEOUT_NS,
-        )?
-        .ok_or_else(|| {
-            anyhow!(
-                "{}: no sample within {} s",
-                self.reader.service(),
-                RECEIVE_TIMEOUT_NS / 1_000_000_000
-            )
-        })?;
+        let service = self.reader.service().to_string();
+        let sample = receive_within(&mut self.reader, self.strategy, &service)?;
         if self.reader.n_skipped > 0 {
             bail!(
                 "{}: {} samples were replaced before they were read",

@@ -73,6 +73,15 @@ impl<S: Service, P: Posted> BoardWriter<S, P> {
     }
 }
 
+/// How a value a reader took was posted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Posting {
+    /// Values posted since the last one taken that this reader never saw.
+    pub skipped: u64,
+    /// The post count went back: another writer posts on the board now.
+    pub new_writer: bool,
+}
+
 /// A reader of a board with the last value it took.
 pub struct BoardReader<S: Service, P: Posted> {
     // The entry handle borrows the reader's shared state: it drops first.
@@ -123,9 +132,9 @@ impl<S: Service, P: Posted> BoardReader<S, P> {
         })
     }
 
-    /// The newest value, if it is one this reader has not taken yet; with how many posts
-    /// came in between. One atomic load when nothing changed.
-    pub fn try_take_posted(&mut self) -> Option<(P::Value, u64)> {
+    /// The newest value, if it is one this reader has not taken yet, and how it was
+    /// posted. One atomic load when nothing changed.
+    pub fn try_take_posted(&mut self) -> Option<(P::Value, Posting)> {
         if self.entry.is_up_to_date(&self.latest) {
             return None;
         }
@@ -135,14 +144,22 @@ impl<S: Service, P: Posted> BoardReader<S, P> {
             // Nothing posted yet, or a spurious generation change.
             return None;
         }
-        let skipped = match self.last_taken {
-            Some(last) if n > last => n - last - 1,
-            // The first value, or a new writer whose count started again.
-            _ => 0,
+        let posting = match self.last_taken {
+            Some(last) if n > last => Posting {
+                skipped: n - last - 1,
+                new_writer: false,
+            },
+            // A new writer whose count started again.
+            Some(_) => Posting {
+                skipped: 0,
+                new_writer: true,
+            },
+            // The first value.
+            None => Posting::default(),
         };
         self.last_taken = Some(n);
-        self.n_skipped += skipped;
-        Some((*self.latest.value(), skipped))
+        self.n_skipped += posting.skipped;
+        Some((*self.latest.value(), posting))
     }
 
     /// The newest value, if not taken yet.
@@ -200,17 +217,9 @@ impl<S: Service, P: Posted> Inbox for BoardReader<S, P> {
 
     /// The origin of a sample-board value is not looked up (one writer: the owner).
     fn try_take(&mut self) -> Result<Option<(P::Value, Origin)>, IpcError> {
-        Ok(self.try_receive().map(|value| {
-            (
-                value,
-                Origin {
-                    publisher_id: 0,
-                    node_id: 0,
-                    pid: None,
-                    board: None,
-                },
-            )
-        }))
+        Ok(self
+            .try_receive()
+            .map(|value| (value, Origin::unknown(None))))
     }
 
     fn block(&self, timeout: Duration) -> Result<(), IpcError> {
@@ -232,9 +241,6 @@ pub struct SamplePoster<S: Service> {
     pub(super) board: BoardWriter<S, PostedSample>,
     pub(super) notifier: Notifier<S>,
     pub(super) stream: Sender<S, Sample>,
-    /// Samples that did not reach every connected stream subscriber (a full recorder
-    /// buffer).
-    pub(super) n_streamed_short: u64,
 }
 
 impl<S: Service> SamplePoster<S> {
@@ -249,17 +255,14 @@ impl<S: Service> SamplePoster<S> {
             source: Box::new(e),
         })?;
         if stream_subscribers > 0 {
-            let delivered = self.stream.send(sample, stream_subscribers)?;
-            if delivered < stream_subscribers {
-                self.n_streamed_short += 1;
-            }
+            self.stream.send(sample, stream_subscribers)?;
         }
         Ok(())
     }
 
     /// Samples the stream did not deliver to every subscriber it had to reach.
     pub fn n_undelivered(&self) -> u64 {
-        self.n_streamed_short
+        self.stream.n_undelivered
     }
 
     /// Samples posted so far.
@@ -306,11 +309,6 @@ impl<S: Service> CommandPoster<S> {
         self.controller_id
     }
 
-    /// Commands posted so far.
-    pub fn n_posted(&self) -> u64 {
-        self.writer.n_posted
-    }
-
     /// Service name.
     pub fn service(&self) -> &str {
         self.writer.service()
@@ -324,7 +322,6 @@ struct CommandBoard<S: Service> {
     /// The board's writer when last looked up; refreshed on its first value and whenever
     /// the post count goes back (a new writer).
     origin: Option<Origin>,
-    last_n: u64,
     board: blackboard::PortFactory<S, u64>,
 }
 
@@ -349,7 +346,6 @@ impl<S: Service> CommandBoards<S> {
                     id,
                     reader: BoardReader::new(&board, &names.command_board(id), None)?,
                     origin: None,
-                    last_n: 0,
                     board,
                 })
             })
@@ -379,11 +375,10 @@ impl<S: Service> Inbox for CommandBoards<S> {
         for k in 0..n {
             let i = (self.next + k) % n;
             let board = &mut self.boards[i];
-            let Some((command, _)) = board.reader.try_take_posted() else {
+            let Some((command, posting)) = board.reader.try_take_posted() else {
                 continue;
             };
-            let n_posted = board.reader.last_taken.unwrap_or(0);
-            if board.origin.is_none() || n_posted <= board.last_n {
+            if board.origin.is_none() || posting.new_writer {
                 board.origin = board_writers::<S>(&board.board)
                     .first()
                     .map(|&(publisher_id, pid)| Origin {
@@ -395,14 +390,8 @@ impl<S: Service> Inbox for CommandBoards<S> {
                     // The writer left after posting: keep the one seen last.
                     .or(board.origin);
             }
-            board.last_n = n_posted;
             self.next = (i + 1) % n;
-            let origin = board.origin.unwrap_or(Origin {
-                publisher_id: 0,
-                node_id: 0,
-                pid: None,
-                board: Some(board.id),
-            });
+            let origin = board.origin.unwrap_or(Origin::unknown(Some(board.id)));
             return Ok(Some((command, origin)));
         }
         Ok(None)
@@ -451,8 +440,10 @@ mod tests {
             poster.post(&sample(seq), 0).unwrap();
         }
         assert_eq!(
-            reader.try_take_posted().map(|(s, k)| (s.seq, k)),
-            Some((3, 2))
+            reader
+                .try_take_posted()
+                .map(|(s, p)| (s.seq, p.skipped, p.new_writer)),
+            Some((3, 2, false))
         );
         assert_eq!(reader.n_skipped, 2);
         assert_eq!(reader.try_receive(), None);

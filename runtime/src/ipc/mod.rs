@@ -27,7 +27,7 @@ use crate::wire::{
 mod board;
 mod stream;
 
-pub use board::{BoardReader, BoardWriter, CommandBoards, CommandPoster, SamplePoster};
+pub use board::{BoardReader, BoardWriter, CommandBoards, CommandPoster, Posting, SamplePoster};
 pub use stream::{Receiver, Sender};
 
 /// Most processes that may attach to one instance (plant, controllers, bridges, recorder, bench).
@@ -632,7 +632,6 @@ impl<S: Service> HilServices<S> {
             board: BoardWriter::new(&self.sample_board, &self.names.sample_board)?,
             notifier: notifier(&self.sample_ready, &self.names.sample_ready)?,
             stream: Sender::new(&self.sample, &self.names.sample)?,
-            n_streamed_short: 0,
         })
     }
 
@@ -655,19 +654,29 @@ impl<S: Service> HilServices<S> {
         controller_id: u32,
     ) -> Result<CommandPoster<S>, IpcError> {
         let name = self.names.command_board(controller_id);
-        // The owner opens its own board like everyone else: the port must own its service.
-        let board = board_service::<S, PostedCommand>(node, &name, None).map_err(|e| match e {
-            Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
-                instance: self.names.instance.clone(),
-                controller_id,
-            },
-            Attempt::Failed(e) => e,
-        })?;
+        let board = self.open_command_board(node, controller_id)?;
         Ok(CommandPoster {
             writer: BoardWriter::new(&board, &name)?,
             notifier: notifier(&self.command_ready, &self.names.command_ready)?,
             controller_id,
             _board: board,
+        })
+    }
+
+    /// Opens the command board of `controller_id` for a port of its own (the owner too: a
+    /// port must own its service); an id the run did not plan has none.
+    fn open_command_board(
+        &self,
+        node: &Node<S>,
+        controller_id: u32,
+    ) -> Result<blackboard::PortFactory<S, u64>, IpcError> {
+        let name = self.names.command_board(controller_id);
+        board_service::<S, PostedCommand>(node, &name, None).map_err(|e| match e {
+            Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
+                instance: self.names.instance.clone(),
+                controller_id,
+            },
+            Attempt::Failed(e) => e,
         })
     }
 
@@ -677,18 +686,7 @@ impl<S: Service> HilServices<S> {
         let boards = self
             .command_boards
             .iter()
-            .map(|(id, _)| {
-                let name = self.names.command_board(*id);
-                board_service::<S, PostedCommand>(node, &name, None)
-                    .map(|board| (*id, board))
-                    .map_err(|e| match e {
-                        Attempt::Failed(e) => e,
-                        Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
-                            instance: self.names.instance.clone(),
-                            controller_id: *id,
-                        },
-                    })
-            })
+            .map(|(id, _)| Ok((*id, self.open_command_board(node, *id)?)))
             .collect::<Result<Vec<_>, IpcError>>()?;
         CommandBoards::new(
             boards,
@@ -856,6 +854,19 @@ pub struct Origin {
     pub pid: Option<u32>,
     /// The controller id of the command board the value was read from; `None` on a stream.
     pub board: Option<u32>,
+}
+
+impl Origin {
+    /// A value whose writer is not known (the sample board's, or a writer that left before
+    /// it was looked up), read from `board`.
+    pub fn unknown(board: Option<u32>) -> Self {
+        Self {
+            publisher_id: 0,
+            node_id: 0,
+            pid: None,
+            board,
+        }
+    }
 }
 
 /// A publisher or board writer connected to a service.
