@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::baseline::{run_baseline, BaselineConfig, BaselineRow};
 use crate::harness::table::{us, MarkdownTable};
-use launch::{resolve_scenario, run_scenario, RunArgs, RunOptions};
+use launch::{resolve_scenario, run_scenario, Display, RunArgs, RunOptions};
 
 /// A miss rate below this counts as holding the rate.
 const MAX_MISS_RATE: f64 = 1e-4;
@@ -32,10 +32,90 @@ pub struct LoopArgs {
     /// Simulated (and wall-clock) duration of each realtime run [s].
     #[arg(long, default_value_t = 2.0)]
     pub duration_s: f64,
+    /// Pairs of lockstep runs without and with the progress display, alternating, that
+    /// measure what the display costs (0: not measured).
+    #[arg(long, default_value_t = 5)]
+    pub display_pairs: usize,
+    /// Simulated duration of each of those lockstep runs [s] (60 s is 600 000 cycles at the
+    /// default 10 kHz, about 2 s of wall time here).
+    #[arg(long, default_value_t = 60.0)]
+    pub display_duration_s: f64,
     /// Print JSON (`rows` per realtime rate with its `baseline` and `miss_rate_ratio`,
-    /// `rt_check`, `lockstep_cycles_per_s`, `max_rate_hz`).
+    /// `rt_check`, `lockstep_cycles_per_s`, `max_rate_hz`, `display`).
     #[arg(long)]
     pub json: bool,
+}
+
+/// What the progress display costs the lockstep rate, from pairs of runs without and with
+/// it, alternating (so a drift of the machine's load hits both alike).
+#[derive(Debug, Clone, Serialize)]
+struct DisplayCost {
+    /// Cycles per run.
+    cycles: u64,
+    /// Lockstep cycles/s of each run without the display.
+    without_cycles_per_s: Vec<f64>,
+    /// Lockstep cycles/s of each run with the display (drawn into a discarding terminal).
+    with_cycles_per_s: Vec<f64>,
+    /// Median over the pairs of 1 - with / without [%].
+    median_cost_percent: f64,
+    /// The goal: a cost below this [%].
+    goal_percent: f64,
+}
+
+/// The display may cost at most this much of the lockstep rate [%].
+const DISPLAY_COST_GOAL_PERCENT: f64 = 2.0;
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+/// Runs `pairs` pairs of lockstep runs, without then with the progress display.
+fn measure_display_cost(pairs: usize, duration_s: f64, quiet: bool) -> anyhow::Result<DisplayCost> {
+    let scenario = scenario_for(Mode::Lockstep, None, duration_s)?;
+    let mut without = Vec::with_capacity(pairs);
+    let mut with = Vec::with_capacity(pairs);
+    for pair in 0..pairs {
+        if !quiet {
+            eprintln!(
+                "hil bench loop: progress display cost, pair {} of {pairs}",
+                pair + 1
+            );
+        }
+        for (display, into) in [
+            (Display::Never, &mut without),
+            (Display::Discarded, &mut with),
+        ] {
+            let options = RunOptions {
+                display,
+                ..RunOptions::benchmark()
+            };
+            let report = run_scenario(&scenario, &options)?.into_report()?;
+            if let Some(fault) = &report.fault {
+                anyhow::bail!("lockstep run (display {display:?}) ended with a fault: {fault}");
+            }
+            into.push(report.cycles_per_s);
+        }
+    }
+    let mut costs: Vec<f64> = without
+        .iter()
+        .zip(&with)
+        .map(|(off, on)| 100.0 * (1.0 - on / off))
+        .collect();
+    Ok(DisplayCost {
+        cycles: scenario.n_cycles(),
+        median_cost_percent: median(&mut costs),
+        without_cycles_per_s: without,
+        with_cycles_per_s: with,
+        goal_percent: DISPLAY_COST_GOAL_PERCENT,
+    })
 }
 
 /// One realtime rate.
@@ -88,6 +168,8 @@ struct LoopTable {
     lockstep_rate_hz: f64,
     lockstep_cycles: u64,
     lockstep_cycles_per_s: f64,
+    /// What the progress display costs the lockstep rate (`--display-pairs 0`: `None`).
+    display: Option<DisplayCost>,
 }
 
 fn scenario_for(
@@ -127,6 +209,12 @@ fn validate(args: &LoopArgs) -> anyhow::Result<()> {
         .find(|r| !(r.is_finite() && **r > 0.0 && **r <= 1e6))
     {
         anyhow::bail!("--rates-hz: every rate must be in (0, 1000000] Hz (got {bad})");
+    }
+    if !(args.display_duration_s.is_finite() && args.display_duration_s > 0.0) {
+        anyhow::bail!(
+            "--display-duration-s: must be a positive number of seconds (got {})",
+            args.display_duration_s
+        );
     }
     if !(args.duration_s.is_finite() && args.duration_s > 0.0) {
         anyhow::bail!(
@@ -230,6 +318,10 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
     let lockstep = scenario_for(Mode::Lockstep, None, args.duration_s)
         .and_then(|scenario| run_once(&scenario))
         .context("lockstep run")?;
+    let display = (args.display_pairs > 0)
+        .then(|| measure_display_cost(args.display_pairs, args.display_duration_s, args.json))
+        .transpose()
+        .context("progress display cost")?;
     let plant_rt = plant_rt.unwrap_or_default();
     let max_rate_hz = rows
         .iter()
@@ -249,6 +341,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         lockstep_rate_hz: lockstep.rate_hz,
         lockstep_cycles: lockstep.cycles,
         lockstep_cycles_per_s: lockstep.cycles_per_s,
+        display,
     };
     runtime::report::print_table(&table, args.json, render)?;
     Ok(0)
@@ -365,6 +458,30 @@ fn render(table: &LoopTable) -> String {
         "lockstep at {:.0} Hz: {} cycles, {:.0} cycles/s\n",
         table.lockstep_rate_hz, table.lockstep_cycles, table.lockstep_cycles_per_s
     ));
+    if let Some(d) = &table.display {
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|r| format!("{r:.0}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        out.push_str(&format!(
+            "progress display: {} pairs of lockstep runs ({} cycles each, alternating), \
+             cycles/s without [{}], with [{}]; cost {:.1} % (median of the pairs; goal below \
+             {} %: {})\n",
+            d.with_cycles_per_s.len(),
+            d.cycles,
+            list(&d.without_cycles_per_s),
+            list(&d.with_cycles_per_s),
+            d.median_cost_percent,
+            d.goal_percent,
+            if d.median_cost_percent < d.goal_percent {
+                "met"
+            } else {
+                "NOT met"
+            }
+        ));
+    }
     out
 }
 
@@ -376,6 +493,8 @@ mod tests {
         LoopArgs {
             rates_hz,
             duration_s,
+            display_pairs: 0,
+            display_duration_s: 1.0,
             json: false,
         }
     }
@@ -389,6 +508,17 @@ mod tests {
         let error = validate(&args(vec![1000.0], 0.0)).unwrap_err().to_string();
         assert!(error.starts_with("--duration-s"), "{error}");
         assert!(validate(&args(vec![1000.0, 20000.0], 2.0)).is_ok());
+        let mut bad_display = args(vec![1000.0], 2.0);
+        bad_display.display_duration_s = f64::INFINITY;
+        let error = validate(&bad_display).unwrap_err().to_string();
+        assert!(error.starts_with("--display-duration-s"), "{error}");
+    }
+
+    #[test]
+    fn the_median_of_an_even_count_is_the_mean_of_the_middle_two() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(median(&mut []).is_nan());
     }
 
     #[test]

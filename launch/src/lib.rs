@@ -356,7 +356,7 @@ fn supervise(
                     report_json: Some(report_path.to_path_buf()),
                     json: false,
                     expect_recorders: usize::from(record.is_some()),
-                    expect_monitors: usize::from(Progress::wanted(display)),
+                    expect_monitors: 0,
                     expect_pids,
                 }),
             )?,
@@ -368,18 +368,16 @@ fn supervise(
         stop_all(&mut children);
         return Err(e);
     }
-    // On a terminal, a progress bar with live round-trip figures (one more telemetry
-    // subscriber; the plant waits for it too). Dropped, and so cleared, when this returns.
+    // On a terminal, a progress bar with live round-trip figures (read from the plant's
+    // progress board). Dropped, and so cleared, when this returns.
     let startup = Duration::from_secs_f64(scenario.run.startup_timeout_s);
-    let progress = match display {
-        Display::OnTerminal => Progress::start_on_terminal(
-            instance,
-            scenario.n_cycles(),
-            scenario.run.mode == Mode::Realtime,
-            startup,
-        ),
-        Display::Never => None,
-    };
+    let progress = Progress::start(
+        display,
+        instance,
+        scenario.n_cycles(),
+        scenario.run.mode == Mode::Realtime,
+        startup,
+    );
 
     let started = Instant::now();
     let mut clean_exit_at: Option<Instant> = None;

@@ -4,122 +4,63 @@
 //! lateness.
 //! When stderr is not a terminal nothing is created and nothing is printed.
 //!
-//! The figures come from the plant's Telemetry topic, read by one more subscriber in a
-//! thread of the launcher. It gets the deepest buffer (`runtime::ipc::MAX_SUBSCRIBER_BUFFER`:
-//! 24 ms at 335 000 lockstep cycles/s, the fastest run measured here) and the thread drains
-//! it every [`DRAIN_PERIOD`], ten times more often than the buffer needs. A launcher kept
-//! off the CPU for longer loses display updates, nothing else: the plant does not count a
-//! monitor among the subscribers a Telemetry publish must reach (`--expect-monitors`), so
-//! the report's undelivered messages stay about data consumers. It has no event listener, so the plant's send costs one more slot write and no wake-up.
-//! The plant waits for it before cycle 0 (`plant-server --expect-monitors 1`), so the
-//! counts start at the first cycle.
+//! The figures are the plant's: it keeps them over every cycle (`wire::RunProgress`) and
+//! posts them on the instance's progress board every 5 ms of wall time. A thread of the
+//! launcher reads that board at each redraw (ten times a second). So the display costs the
+//! run one board update per 5 ms, no per-cycle message and no subscriber: the plant does not
+//! wait for it and cannot be slowed by it, and a launcher kept off the CPU only redraws
+//! later.
 
 use std::io::IsTerminal;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle, TermLike};
+use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::service::ipc;
 use runtime::ipc::{create_node, HilServices};
-use runtime::wire::{Telemetry, TELEMETRY_DEADLINE_MISS};
+use runtime::wire::{LiveStats, RunProgress};
 
-/// How often the thread empties the telemetry buffer.
-pub const DRAIN_PERIOD: Duration = Duration::from_millis(2);
-/// How often the bar and the lines are redrawn.
+/// How often the bar and the lines are redrawn (and the progress board read).
 const REDRAW_PERIOD: Duration = Duration::from_millis(100);
+/// How often the thread looks whether it should stop.
+const STOP_POLL: Duration = Duration::from_millis(10);
 
-/// Running figures of one quantity, as cyclictest prints them: count, minimum, the latest
-/// value ("Act"), average and maximum.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct LiveStats {
-    /// Values recorded.
-    pub count: u64,
-    min_ns: u64,
-    act_ns: u64,
-    max_ns: u64,
-    sum_ns: u128,
+/// One line in the style of cyclictest:
+/// `round trip    C:   123456 Min    1.2 Act    2.3 Avg    2.0 Max    40.1 us`
+/// (at most 79 columns while Min, Act and Avg stay below 100 ms and Max below 10 s, so it
+/// fits an 80-column terminal).
+pub fn stats_line(stats: &LiveStats, label: &str) -> String {
+    let us = |v: f64| v / 1000.0;
+    format!(
+        "{label:<13} C: {:>8} Min {:>6.1} Act {:>6.1} Avg {:>6.1} Max {:>10.1} us",
+        stats.count,
+        us(stats.min_ns as f64),
+        us(stats.act_ns as f64),
+        us(stats.avg_ns()),
+        us(stats.max_ns as f64)
+    )
 }
 
-impl LiveStats {
-    /// Records one value [ns]; negative values (a tick that started early) count as 0.
-    pub fn record(&mut self, value_ns: i64) {
-        let v = value_ns.max(0) as u64;
-        self.min_ns = if self.count == 0 {
-            v
-        } else {
-            self.min_ns.min(v)
-        };
-        self.max_ns = self.max_ns.max(v);
-        self.act_ns = v;
-        self.sum_ns += u128::from(v);
-        self.count += 1;
+/// The lines under the bar.
+pub fn figures_lines(figures: &RunProgress, realtime: bool) -> String {
+    let mut text = stats_line(&figures.round_trip, "round trip");
+    if realtime {
+        text.push('\n');
+        text.push_str(&stats_line(&figures.tick_lateness, "tick lateness"));
     }
-
-    /// Average [ns], 0 before the first value.
-    pub fn avg_ns(&self) -> f64 {
-        if self.count == 0 {
-            0.0
-        } else {
-            self.sum_ns as f64 / self.count as f64
-        }
-    }
-
-    /// One line in the style of cyclictest:
-    /// `round trip    C:   123456 Min    1.2 Act    2.3 Avg    2.0 Max    40.1 us`
-    /// (at most 79 columns while Min, Act and Avg stay below 100 ms and Max below 10 s, so
-    /// it fits an 80-column terminal).
-    pub fn line(&self, label: &str) -> String {
-        let us = |v: f64| v / 1000.0;
-        format!(
-            "{label:<13} C: {:>8} Min {:>6.1} Act {:>6.1} Avg {:>6.1} Max {:>10.1} us",
-            self.count,
-            us(self.min_ns as f64),
-            us(self.act_ns as f64),
-            us(self.avg_ns()),
-            us(self.max_ns as f64)
-        )
-    }
+    text
 }
 
-/// What the display accumulates from the telemetry.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct LiveFigures {
-    /// Cycles done: the last telemetry sequence number seen, plus one.
-    pub cycles_done: u64,
-    /// Sample publish -> the plant has the command that answers it.
-    pub round_trip: LiveStats,
-    /// How late each cycle started (realtime mode).
-    pub tick_lateness: LiveStats,
-}
-
-impl LiveFigures {
-    /// Takes one cycle's telemetry record into account. Like the run report, the round
-    /// trip counts only cycles whose commands all arrived before the deadline.
-    pub fn record(&mut self, telemetry: &Telemetry, realtime: bool) {
-        self.cycles_done = telemetry.seq + 1;
-        let missed = telemetry.flags & TELEMETRY_DEADLINE_MISS != 0;
-        if !missed && telemetry.command_arrival_ns != 0 {
-            self.round_trip
-                .record(telemetry.command_arrival_ns as i64 - telemetry.sample_publish_ns as i64);
-        }
-        if realtime {
-            self.tick_lateness.record(telemetry.tick_lateness_ns);
-        }
-    }
-
-    /// The lines under the bar.
-    pub fn lines(&self, realtime: bool) -> String {
-        let mut text = self.round_trip.line("round trip");
-        if realtime {
-            text.push('\n');
-            text.push_str(&self.tick_lateness.line("tick lateness"));
-        }
-        text
-    }
+/// The cycle rate since the first cycle [cycles/s], if a cycle has started.
+fn cycle_rate(figures: &RunProgress) -> Option<f64> {
+    (figures.started_ns != 0 && figures.posted_ns > figures.started_ns).then(|| {
+        figures.cycles_done as f64 / ((figures.posted_ns - figures.started_ns) as f64 * 1e-9)
+    })
 }
 
 /// Whether a run shows the progress display.
@@ -128,8 +69,47 @@ pub enum Display {
     /// When stderr is a terminal (`hil run`, `hil reproduce`).
     #[default]
     OnTerminal,
-    /// Never: benchmarks, whose figures one more subscriber and thread would change.
+    /// Never: benchmarks, whose figures a display would change.
     Never,
+    /// Always, drawn into a terminal that discards what it is given: everything the display
+    /// does except the terminal's own rendering (`hil bench loop` measures its cost so).
+    Discarded,
+}
+
+/// A terminal that takes what the bar draws and throws it away (80 columns).
+#[derive(Debug)]
+struct DiscardingTerminal;
+
+impl TermLike for DiscardingTerminal {
+    fn width(&self) -> u16 {
+        80
+    }
+    fn move_cursor_up(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_down(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_right(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_left(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn write_line(&self, s: &str) -> std::io::Result<()> {
+        std::hint::black_box(s);
+        Ok(())
+    }
+    fn write_str(&self, s: &str) -> std::io::Result<()> {
+        std::hint::black_box(s);
+        Ok(())
+    }
+    fn clear_line(&self) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn flush(&self) -> std::io::Result<()> {
+        Ok(())
+    }
 }
 
 /// The running display; dropping it stops the thread and clears the bar.
@@ -139,19 +119,23 @@ pub struct Progress {
 }
 
 impl Progress {
-    /// Starts the display for a run of `n_cycles` cycles of `instance` if stderr is a
-    /// terminal; `None` otherwise, or if the telemetry subscriber cannot be created (with a
+    /// Starts the display for a run of `instance` if `display` wants one (on a terminal:
+    /// if stderr is one); `None` otherwise, or if the progress board cannot be read (with a
     /// warning: the run itself does not depend on it).
-    pub fn start_on_terminal(
+    pub fn start(
+        display: Display,
         instance: &str,
         n_cycles: u64,
         realtime: bool,
         startup: Duration,
     ) -> Option<Self> {
-        if !Self::wanted(Display::OnTerminal) {
-            return None;
-        }
-        match Self::start(instance, n_cycles, realtime, startup) {
+        let target = match display {
+            Display::Never => return None,
+            Display::OnTerminal if !std::io::stderr().is_terminal() => return None,
+            Display::OnTerminal => ProgressDrawTarget::stderr(),
+            Display::Discarded => ProgressDrawTarget::term_like(Box::new(DiscardingTerminal)),
+        };
+        match Self::spawn(instance, (n_cycles, realtime, startup), target) {
             Ok(progress) => Some(progress),
             Err(e) => {
                 eprintln!(
@@ -163,16 +147,10 @@ impl Progress {
         }
     }
 
-    /// Whether a display with this setting would be shown (stderr is a terminal).
-    pub fn wanted(display: Display) -> bool {
-        display == Display::OnTerminal && std::io::stderr().is_terminal()
-    }
-
-    fn start(
+    fn spawn(
         instance: &str,
-        n_cycles: u64,
-        realtime: bool,
-        startup: Duration,
+        run: (u64, bool, Duration),
+        target: ProgressDrawTarget,
     ) -> anyhow::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = mpsc::channel::<anyhow::Result<()>>();
@@ -180,17 +158,10 @@ impl Progress {
         let instance = instance.to_string();
         let thread = std::thread::Builder::new()
             .name("progress".into())
-            .spawn(move || {
-                display(
-                    &instance,
-                    (n_cycles, realtime, startup),
-                    &thread_stop,
-                    ready_tx,
-                )
-            })
+            .spawn(move || display(&instance, run, target, &thread_stop, ready_tx))
             .context("cannot start the progress thread")?;
-        // iceoryx2 ports stay in the thread that created them; wait until it has subscribed,
-        // since the plant will wait for this subscriber before its first cycle.
+        // iceoryx2 ports stay in the thread that created them; wait until it has its reader,
+        // so that a failure to open the board is reported here.
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(Self {
                 stop,
@@ -205,7 +176,7 @@ impl Progress {
                 match result {
                     Ok(Err(e)) => Err(e),
                     _ => Err(anyhow::anyhow!(
-                        "the progress thread ended before subscribing"
+                        "the progress thread ended before it read the progress board"
                     )),
                 }
             }
@@ -229,20 +200,21 @@ impl Drop for Progress {
     }
 }
 
-/// The thread: subscribe, then drain and redraw until stopped.
+/// The thread: open the progress board, then read it and redraw until stopped.
 fn display(
     instance: &str,
     (n_cycles, realtime, startup): (u64, bool, Duration),
+    target: ProgressDrawTarget,
     stop: &AtomicBool,
     ready: mpsc::Sender<anyhow::Result<()>>,
 ) -> anyhow::Result<()> {
-    let subscribed = (|| -> anyhow::Result<_> {
+    let opened = (|| -> anyhow::Result<_> {
         let node = create_node::<ipc::Service>(instance, "progress")?;
         let services = HilServices::open(&node, instance, startup)?;
-        let receiver = services.telemetry_monitor()?;
-        Ok((receiver, services, node))
+        let reader = services.run_progress_reader()?;
+        Ok((reader, services, node))
     })();
-    let (receiver, _services, _node) = match subscribed {
+    let (mut reader, _services, _node) = match opened {
         Ok(ports) => {
             let _ = ready.send(Ok(()));
             ports
@@ -252,7 +224,7 @@ fn display(
             return Ok(());
         }
     };
-    let bar = ProgressBar::with_draw_target(Some(n_cycles), ProgressDrawTarget::stderr());
+    let bar = ProgressBar::with_draw_target(Some(n_cycles), target);
     bar.set_style(
         ProgressStyle::with_template(
             "{bar:30.cyan/blue} {pos}/{len} cycles {prefix} eta {eta}\n{msg}",
@@ -260,32 +232,22 @@ fn display(
         .expect("the progress template is valid")
         .progress_chars("=> "),
     );
-    let mut figures = LiveFigures::default();
-    let mut first_record_at: Option<Instant> = None;
-    let mut last_draw = Instant::now();
-    bar.set_message(figures.lines(realtime));
-    loop {
-        let stopping = stop.load(Ordering::Relaxed);
-        let mut n_drained = 0u64;
-        // After the plant has gone the topic may report errors; what was shown stays shown.
-        while let Ok(Some(telemetry)) = receiver.try_receive() {
-            first_record_at.get_or_insert_with(Instant::now);
-            figures.record(&telemetry, realtime);
-            n_drained += 1;
-        }
-        if last_draw.elapsed() >= REDRAW_PERIOD {
-            bar.set_position(figures.cycles_done);
-            if let Some(first) = first_record_at {
-                let elapsed_s = first.elapsed().as_secs_f64().max(1e-3);
-                bar.set_prefix(format!("{:.0}/s", figures.cycles_done as f64 / elapsed_s));
+    let mut figures = RunProgress::default();
+    bar.set_message(figures_lines(&figures, realtime));
+    let mut next_draw_ns = monotonic_ns();
+    while !stop.load(Ordering::Relaxed) {
+        if monotonic_ns() >= next_draw_ns {
+            if let Some(latest) = reader.try_receive() {
+                figures = latest;
+                bar.set_position(figures.cycles_done);
+                if let Some(rate) = cycle_rate(&figures) {
+                    bar.set_prefix(format!("{rate:.0}/s"));
+                }
+                bar.set_message(figures_lines(&figures, realtime));
             }
-            bar.set_message(figures.lines(realtime));
-            last_draw = Instant::now();
+            next_draw_ns = monotonic_ns() + REDRAW_PERIOD.as_nanos() as u64;
         }
-        if stopping && n_drained == 0 {
-            break;
-        }
-        std::thread::sleep(DRAIN_PERIOD);
+        std::thread::sleep(STOP_POLL);
     }
     bar.finish_and_clear();
     Ok(())
@@ -294,6 +256,8 @@ fn display(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    use runtime::wire::{Telemetry, TELEMETRY_DEADLINE_MISS};
 
     fn telemetry(seq: u64, publish_ns: u64, arrival_ns: u64, lateness_ns: i64) -> Telemetry {
         Telemetry {
@@ -314,7 +278,7 @@ mod tests {
     fn live_stats_keep_min_act_avg_max_like_cyclictest() {
         let mut stats = LiveStats::default();
         assert_eq!(
-            stats.line("round trip"),
+            stats_line(&stats, "round trip"),
             "round trip    C:        0 Min    0.0 Act    0.0 Avg    0.0 Max        0.0 us"
         );
         for v in [2_000, 1_200, 40_100, 2_300] {
@@ -323,11 +287,11 @@ mod tests {
         assert_eq!(stats.count, 4);
         assert_eq!(stats.avg_ns(), 11_400.0);
         assert_eq!(
-            stats.line("round trip"),
+            stats_line(&stats, "round trip"),
             "round trip    C:        4 Min    1.2 Act    2.3 Avg   11.4 Max       40.1 us"
         );
         stats.record(-500);
-        assert!(stats.line("x").contains("Min    0.0 Act    0.0"));
+        assert!(stats_line(&stats, "x").contains("Min    0.0 Act    0.0"));
         // Up to 100 ms for Min, Act and Avg and 10 s for Max, a line fits 80 columns.
         let widest = LiveStats {
             count: 99_999_999,
@@ -336,13 +300,13 @@ mod tests {
             max_ns: 9_999_999_000,
             sum_ns: 99_999_000 * 99_999_999,
         };
-        let line = widest.line("tick lateness");
+        let line = stats_line(&widest, "tick lateness");
         assert_eq!(line.len(), 79, "{line}");
     }
 
     #[test]
     fn figures_count_cycles_and_leave_missed_ones_out_of_the_round_trip() {
-        let mut figures = LiveFigures::default();
+        let mut figures = RunProgress::default();
         figures.record(&telemetry(0, 1_000, 3_000, 500), true);
         // Cycle 1 missed its deadline although one of two controllers answered in time.
         figures.record(&missed(telemetry(1, 11_000, 95_000, 700)), true);
@@ -354,16 +318,20 @@ mod tests {
         assert_eq!(figures.round_trip.max_ns, 2_000);
         assert_eq!(figures.tick_lateness.count, 4);
         assert_eq!(figures.tick_lateness.max_ns, 700);
-        let lines = figures.lines(true);
+        assert_eq!(cycle_rate(&figures), None, "no cycle started");
+        figures.started_ns = 1_000_000_000;
+        figures.posted_ns = 1_002_000_000;
+        assert_eq!(cycle_rate(&figures), Some(2_000.0), "4 cycles in 2 ms");
+        let lines = figures_lines(&figures, true);
         assert!(lines.starts_with("round trip    C:        2"), "{lines}");
         assert!(
             lines.contains("\ntick lateness C:        4 Min    0.0"),
             "{lines}"
         );
         // Lockstep shows the round trip only and keeps no tick lateness.
-        let mut lockstep = LiveFigures::default();
+        let mut lockstep = RunProgress::default();
         lockstep.record(&telemetry(0, 1_000, 3_000, 0), false);
-        assert_eq!(lockstep.lines(false).lines().count(), 1);
+        assert_eq!(figures_lines(&lockstep, false).lines().count(), 1);
         assert_eq!(lockstep.tick_lateness.count, 0);
     }
 }

@@ -16,14 +16,16 @@ use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
 use runtime::iceoryx2::prelude::Service;
 use runtime::ipc::{
-    CommandBoards, HilServices, IpcError, Origin, Receiver, Role, SamplePoster, Sender,
-    ServiceLimits,
+    BoardWriter, CommandBoards, HilServices, IpcError, Origin, Receiver, Role, SamplePoster,
+    Sender, ServiceLimits,
 };
 use runtime::report::RunReport;
 use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, Scenario};
 use runtime::stats::CycleStats;
 use runtime::wait::receive_next_from;
-use runtime::wire::{self, Command, RecorderProgress, Sample, Telemetry};
+use runtime::wire::{
+    self, Command, PostedProgress, RecorderProgress, RunProgress, Sample, Telemetry,
+};
 
 use crate::authority::{Authority, Foreign};
 pub use crate::cycle::MAX_CONTROLLERS;
@@ -215,6 +217,38 @@ struct Loop<'a, S: Service> {
     /// In lockstep, no cycle is published more than this many cycles ahead of the slowest
     /// recorder, so its shared-memory buffers never overflow.
     recorder_window: u64,
+}
+
+/// How often the plant posts its running figures on the progress board [ns]: a display
+/// redraws ten times a second, so 5 ms keeps it current at the cost of one board update
+/// per 5 ms (never one per cycle).
+const RUN_PROGRESS_PERIOD_NS: u64 = 5_000_000;
+
+/// The run's running figures, posted on the progress board for displays.
+struct ProgressBoard<S: Service> {
+    board: BoardWriter<S, PostedProgress>,
+    figures: RunProgress,
+    realtime: bool,
+    next_post_ns: u64,
+}
+
+impl<S: Service> ProgressBoard<S> {
+    /// Takes a finished cycle into account; posts when the last post is old enough.
+    fn record(&mut self, telemetry: &Telemetry) {
+        if telemetry.seq == 0 {
+            self.figures.started_ns = telemetry.sample_publish_ns;
+        }
+        self.figures.record(telemetry, self.realtime);
+        if telemetry.sample_publish_ns >= self.next_post_ns {
+            self.post(telemetry.sample_publish_ns);
+        }
+    }
+
+    fn post(&mut self, now_ns: u64) {
+        self.figures.posted_ns = now_ns;
+        self.board.post(&self.figures);
+        self.next_post_ns = now_ns + RUN_PROGRESS_PERIOD_NS;
+    }
 }
 
 /// How the collection of a cycle's commands ended.
@@ -430,7 +464,17 @@ impl<S: Service> Loop<'_, S> {
         }
     }
 
-    fn publish_telemetry(&mut self, telemetry: &Telemetry) -> Result<(), ServerError> {
+    /// Streams the cycle's telemetry to its subscribers (none: nothing to send) and takes
+    /// it into the running figures of the progress board.
+    fn publish_telemetry(
+        &mut self,
+        telemetry: &Telemetry,
+        progress: &mut ProgressBoard<S>,
+    ) -> Result<(), ServerError> {
+        progress.record(telemetry);
+        if self.services.telemetry_subscriber_count() == 0 {
+            return Ok(());
+        }
         let expected = telemetry_expected(&self.services, self.options);
         self.telemetry_tx.send(telemetry, expected)?;
         Ok(())
@@ -505,6 +549,16 @@ pub fn run<S: Service>(
     let mut sample_status = 0u32;
     let lockstep_recorders = run.mode == Mode::Lockstep && options.expect_recorders > 0;
 
+    let mut progress = ProgressBoard {
+        board: lp.services.run_progress_poster()?,
+        figures: RunProgress {
+            n_cycles: scenario.n_cycles(),
+            ..RunProgress::default()
+        },
+        realtime: run.mode == Mode::Realtime,
+        next_post_ns: 0,
+    };
+
     let wall_start = monotonic_ns();
     let mut pacer = Pacer::new(wall_start + 2_000_000, period, run.spin_tail_us * 1000);
     let mut cycles_done = 0u64;
@@ -571,7 +625,7 @@ pub fn run<S: Service>(
         if fault.is_some() {
             // Fault reaction: zero voltage (recorded as applied), then the run ends.
             telemetry.flags = collected.flags | wire::TELEMETRY_FAULT;
-            lp.publish_telemetry(&telemetry)?;
+            lp.publish_telemetry(&telemetry, &mut progress)?;
             cycles_done = seq + 1;
             break;
         }
@@ -586,7 +640,7 @@ pub fn run<S: Service>(
         telemetry.applied_ud_v = done.voltages.ud_v;
         telemetry.applied_uq_v = done.voltages.uq_v;
         telemetry.flags = collected.flags;
-        lp.publish_telemetry(&telemetry)?;
+        lp.publish_telemetry(&telemetry, &mut progress)?;
         track(&mut tracking, &telemetry, info.n_encoders, info.sync_pair);
 
         sample_status = next_sample_status(collected.flags);
@@ -597,6 +651,7 @@ pub fn run<S: Service>(
         }
     }
     let wall_s = (monotonic_ns() - wall_start) as f64 * 1e-9;
+    progress.post(monotonic_ns());
 
     // Tell the controllers the run is over.
     let mut last = Sample {

@@ -306,3 +306,65 @@ fn a_stalled_progress_monitor_does_not_count_as_undelivered() {
     assert_eq!(report.cycles, OVERFLOW_CYCLES as u64);
     assert_eq!(report.undelivered_messages, 0);
 }
+
+#[test]
+fn the_progress_board_ends_with_every_cycle_and_every_round_trip() {
+    let n_cycles = 400;
+    let s = scenario(n_cycles, 0.0);
+    let options = ServerOptions {
+        instance: "local-progress".to_string(),
+        expect_recorders: 0,
+        expect_monitors: 0,
+        expect_pids: Vec::new(),
+    };
+    let stop = AtomicBool::new(false);
+    let (report, seen) = thread::scope(|scope| {
+        let controller = scope.spawn(|| {
+            let inst = &options.instance;
+            let node = runtime::ipc::create_node::<local::Service>(inst, "fake").unwrap();
+            let services = HilServices::<local::Service>::open(&node, inst, STARTUP).unwrap();
+            let mut rx = services.sample_reader().unwrap();
+            let mut tx = services.command_poster(&node, 1).unwrap();
+            let mut progress = services.run_progress_reader().unwrap();
+            let mut seen = Vec::new();
+            loop {
+                let sample = receive_next(&mut rx, WaitStrategy::Spin, None, u64::MAX)
+                    .unwrap()
+                    .unwrap();
+                if let Some(p) = progress.try_receive() {
+                    seen.push(p);
+                }
+                if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
+                    // The plant posts its final figures before the end-of-run sample.
+                    seen.extend(progress.try_receive());
+                    return seen;
+                }
+                let mut cmd = constant(1.0);
+                cmd.sample_seq = sample.seq;
+                tx.post(&cmd).unwrap();
+            }
+        });
+        let report = server::run::<local::Service>(&s, &options, &stop).unwrap();
+        (report, controller.join().unwrap())
+    });
+    let last = seen.last().expect("no progress was posted");
+    assert_eq!(last.cycles_done, n_cycles as u64);
+    assert_eq!(last.n_cycles, n_cycles as u64);
+    assert_eq!(last.round_trip.count, report.round_trip_ns.count);
+    // The report's maximum comes from an HDR histogram (3 significant digits).
+    let (max, hdr_max) = (
+        last.round_trip.max_ns as f64,
+        report.round_trip_ns.max as f64,
+    );
+    assert!(
+        (max - hdr_max).abs() <= 1e-3 * hdr_max,
+        "{max} vs {hdr_max}"
+    );
+    assert_eq!(last.tick_lateness.count, 0, "lockstep has no tick lateness");
+    assert!(last.started_ns > 0 && last.posted_ns > last.started_ns);
+    assert!(
+        seen.windows(2)
+            .all(|w| w[0].cycles_done <= w[1].cycles_done),
+        "progress went back: {seen:?}"
+    );
+}

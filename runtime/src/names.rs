@@ -19,6 +19,8 @@ pub struct InstanceNames {
     pub command_ready: String,
     /// Recorders to the lockstep plant: how far each has taken the recording.
     pub recorder_progress: String,
+    /// The progress board, plant to displays: the run's running figures (blackboard).
+    pub run_progress: String,
 }
 
 impl InstanceNames {
@@ -34,6 +36,7 @@ impl InstanceNames {
             sample_ready: format!("{base}/sample_ready"),
             command_ready: format!("{base}/command_ready"),
             recorder_progress: format!("{base}/recorder_progress"),
+            run_progress: format!("{base}/run_progress"),
         }
     }
 }

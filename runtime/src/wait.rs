@@ -163,23 +163,12 @@ pub fn receive_next_from<I: Inbox>(
         }
     }
     .min(deadline_ns);
-    while monotonic_ns() < spin_until {
-        if let Some(msg) = rx.try_take()? {
-            return Ok(Some(msg));
-        }
-        std::hint::spin_loop();
+    if let Some(msg) = spin(rx, spin_until)? {
+        return Ok(Some(msg));
     }
     if matches!(strategy, WaitStrategy::Spin) || !rx.has_listener() {
         // Spin to the deadline (a receiver without listener cannot block).
-        loop {
-            if let Some(msg) = rx.try_take()? {
-                return Ok(Some(msg));
-            }
-            if monotonic_ns() >= deadline_ns {
-                return Ok(None);
-            }
-            std::hint::spin_loop();
-        }
+        return spin(rx, deadline_ns);
     }
     loop {
         if let Some(msg) = rx.try_take()? {
@@ -191,6 +180,31 @@ pub fn receive_next_from<I: Inbox>(
         }
         let remaining = Duration::from_nanos(deadline_ns - now).min(MAX_BLOCK);
         rx.block(remaining)?;
+    }
+}
+
+/// Polls between two clock reads while spinning: a poll is one atomic load when nothing
+/// moved, a clock read costs several of them (more in a VM), so reading it on every poll
+/// would delay noticing a message; 32 polls overshoot a spin end by well under a microsecond.
+const POLLS_PER_CLOCK_READ: u32 = 32;
+
+/// Busy-polls `rx` until a message arrives or `until_ns` passes (then `None`).
+fn spin<I: Inbox>(rx: &mut I, until_ns: u64) -> Result<Option<(I::Item, Origin)>, IpcError> {
+    if monotonic_ns() >= until_ns {
+        // No spin (`block`, or a spin that ended already): the caller has just looked.
+        return Ok(None);
+    }
+    loop {
+        for _ in 0..POLLS_PER_CLOCK_READ {
+            if let Some(msg) = rx.try_take()? {
+                return Ok(Some(msg));
+            }
+            std::hint::spin_loop();
+        }
+        if monotonic_ns() >= until_ns {
+            // A last look: the message may have come during the clock read.
+            return rx.try_take();
+        }
     }
 }
 

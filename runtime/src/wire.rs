@@ -143,6 +143,111 @@ pub struct RecorderProgress {
     pub reserved: u32,
 }
 
+/// Running figures of one quantity, as cyclictest prints them: count, minimum, the latest
+/// value ("Act"), sum (for the average) and maximum [ns].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
+#[repr(C)]
+#[type_name("gantry_hil::LiveStats")]
+pub struct LiveStats {
+    /// Values recorded.
+    pub count: u64,
+    /// Smallest value [ns].
+    pub min_ns: u64,
+    /// The latest value [ns].
+    pub act_ns: u64,
+    /// Largest value [ns].
+    pub max_ns: u64,
+    /// Sum of the values [ns] (saturating: 584 years of nanoseconds).
+    pub sum_ns: u64,
+}
+
+impl LiveStats {
+    /// Records one value [ns]; negative values (a tick that started early) count as 0.
+    pub fn record(&mut self, value_ns: i64) {
+        let v = value_ns.max(0) as u64;
+        self.min_ns = if self.count == 0 {
+            v
+        } else {
+            self.min_ns.min(v)
+        };
+        self.max_ns = self.max_ns.max(v);
+        self.act_ns = v;
+        self.sum_ns = self.sum_ns.saturating_add(v);
+        self.count += 1;
+    }
+
+    /// Average [ns], 0 before the first value.
+    pub fn avg_ns(&self) -> f64 {
+        if self.count == 0 {
+            0.0
+        } else {
+            self.sum_ns as f64 / self.count as f64
+        }
+    }
+}
+
+/// How far a run is, as the plant posts it on the progress board for displays (a few
+/// hundred times per second at most, never per cycle): what `hil run`'s progress bar and
+/// its cyclictest-style lines show, computed by the plant from every cycle, so that a
+/// display costs the run nothing but an occasional board update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
+#[repr(C)]
+#[type_name("gantry_hil::RunProgress")]
+pub struct RunProgress {
+    /// Cycles done.
+    pub cycles_done: u64,
+    /// Cycles the run will have if it goes to its end.
+    pub n_cycles: u64,
+    /// CLOCK_MONOTONIC when the first cycle started [ns]; 0 before.
+    pub started_ns: u64,
+    /// CLOCK_MONOTONIC when these figures were posted [ns].
+    pub posted_ns: u64,
+    /// Sample publish -> the plant has the command that answers it, over the cycles whose
+    /// commands all arrived before the deadline (as the report counts it).
+    pub round_trip: LiveStats,
+    /// How late each cycle started (realtime mode; nothing recorded in lockstep).
+    pub tick_lateness: LiveStats,
+}
+
+impl RunProgress {
+    /// Takes one finished cycle's telemetry record into account.
+    pub fn record(&mut self, telemetry: &Telemetry, realtime: bool) {
+        self.cycles_done = telemetry.seq + 1;
+        let missed = telemetry.flags & TELEMETRY_DEADLINE_MISS != 0;
+        if !missed && telemetry.command_arrival_ns != 0 {
+            self.round_trip
+                .record(telemetry.command_arrival_ns as i64 - telemetry.sample_publish_ns as i64);
+        }
+        if realtime {
+            self.tick_lateness.record(telemetry.tick_lateness_ns);
+        }
+    }
+}
+
+/// [`RunProgress`] as it lies on the progress board, with the plant's post count.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
+#[repr(C)]
+#[type_name("gantry_hil::PostedProgress")]
+pub struct PostedProgress {
+    /// The figures.
+    pub progress: RunProgress,
+    /// Posts on this board so far, this one included; 0: nothing posted yet.
+    pub n_posted: u64,
+}
+
+impl Posted for PostedProgress {
+    type Value = RunProgress;
+    fn new(progress: RunProgress, n_posted: u64) -> Self {
+        Self { progress, n_posted }
+    }
+    fn value(&self) -> &RunProgress {
+        &self.progress
+    }
+    fn n_posted(&self) -> u64 {
+        self.n_posted
+    }
+}
+
 /// A Sample as it lies on the plant's sample board (the control path, iceoryx2's blackboard:
 /// the latest value only): the Sample and how many the plant has posted so far. A reader
 /// takes a value as new when `n_posted` changed (a generation change alone can be
@@ -218,6 +323,9 @@ const _: () = assert!(core::mem::align_of::<Telemetry>() == 8);
 const _: () = assert!(core::mem::size_of::<RecorderProgress>() == 16);
 const _: () = assert!(core::mem::size_of::<PostedSample>() == 136);
 const _: () = assert!(core::mem::size_of::<PostedCommand>() == 136);
+const _: () = assert!(core::mem::size_of::<LiveStats>() == 40);
+const _: () = assert!(core::mem::size_of::<RunProgress>() == 112);
+const _: () = assert!(core::mem::size_of::<PostedProgress>() == 120);
 
 /// Size, alignment and field offsets of a wire type, as another language must mirror them
 /// (`hil wire-layout --json`; the Python SDK's ctypes structures are checked against it).

@@ -21,7 +21,8 @@ use iceoryx2::service::port_factory::{blackboard, event, publish_subscribe};
 
 use crate::names::InstanceNames;
 use crate::wire::{
-    Command, Posted, PostedCommand, PostedSample, RecorderProgress, Sample, Telemetry,
+    Command, Posted, PostedCommand, PostedProgress, PostedSample, RecorderProgress, Sample,
+    Telemetry,
 };
 
 mod board;
@@ -303,7 +304,11 @@ pub struct HilServices<S: Service> {
     progress: publish_subscribe::PortFactory<S, RecorderProgress, ()>,
     sample_ready: event::PortFactory<S>,
     command_ready: event::PortFactory<S>,
+    run_progress: blackboard::PortFactory<S, u64>,
 }
+
+/// Readers the progress board allows: the launcher's display and a few tools.
+pub const RUN_PROGRESS_READERS: usize = 4;
 
 /// How many ports of each kind the owner of an instance allows when it creates the services:
 /// exactly what the run needs, so that a process the run did not plan for cannot post
@@ -600,6 +605,11 @@ impl<S: Service> HilServices<S> {
                 &names.command_ready,
                 limits.map(|l| l.controller_ids.len().max(1)),
             )?,
+            run_progress: board_service::<S, PostedProgress>(
+                node,
+                &names.run_progress,
+                limits.map(|_| RUN_PROGRESS_READERS),
+            )?,
             names,
         })
     }
@@ -693,6 +703,16 @@ impl<S: Service> HilServices<S> {
             &self.names,
             listener(&self.command_ready, &self.names.command_ready)?,
         )
+    }
+
+    /// The writer of the progress board (the plant-server): the run's figures for displays.
+    pub fn run_progress_poster(&self) -> Result<BoardWriter<S, PostedProgress>, IpcError> {
+        BoardWriter::new(&self.run_progress, &self.names.run_progress)
+    }
+
+    /// A reader of the progress board (a display), polled: it has no event.
+    pub fn run_progress_reader(&self) -> Result<BoardReader<S, PostedProgress>, IpcError> {
+        BoardReader::new(&self.run_progress, &self.names.run_progress, None)
     }
 
     /// The publisher of the stream of Commands the plant received (the plant-server).
