@@ -54,10 +54,11 @@ pub struct ScalingArgs {
     #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
     pub controllers: Vec<usize>,
     /// Wait strategy of the publisher and the controllers: one of the `hil-*` transports of
-    /// `hil bench transport` (`hil-predictive` is what `run.controller_wait = "auto"` picks
-    /// when every process has a CPU, `hil-block` what it picks otherwise).
-    #[arg(long, default_value = "hil-predictive")]
-    pub wait: Transport,
+    /// `hil bench transport`. Default: for each number of controllers, what the default
+    /// `run.controller_wait = "auto"` picks on this machine (`hil-predictive` when the plant
+    /// and every controller have a CPU, `hil-block` otherwise).
+    #[arg(long)]
+    pub wait: Option<Transport>,
     /// Payload sizes [bytes], comma-separated, each one of 128, 1024, 8192, 65536, 524288.
     #[arg(
         long,
@@ -462,10 +463,28 @@ struct ControllerRow {
     n_controllers: usize,
     /// Processes: the publisher plus the controllers.
     n_processes: usize,
+    /// The `hil-*` transport (wait strategy) of this row.
+    wait: &'static str,
+    /// A one-controller row measured only as the reference of rows with its wait strategy
+    /// (not one of `--controllers`).
+    reference: bool,
     #[serde(flatten)]
     figures: Figures,
-    /// p50 divided by the p50 of the first row (usually one controller).
-    p50_over_first: f64,
+    /// p50 divided by the p50 of one controller with the same wait strategy.
+    p50_over_one: f64,
+    /// p50 at most N times the one-controller p50 with the same wait: linear growth or less.
+    at_most_linear: bool,
+}
+
+/// The wait strategy (as a `hil-*` transport) for `n_controllers` controllers: `--wait`, or
+/// what `run.controller_wait = "auto"` picks on `n_cpus` CPUs.
+fn wait_for(wait: Option<Transport>, n_controllers: usize, n_cpus: usize) -> Transport {
+    wait.unwrap_or(
+        match runtime::scenario::ControllerWait::Auto.resolve(n_controllers, n_cpus) {
+            runtime::wait::WaitStrategy::Block => Transport::HilBlock,
+            _ => Transport::HilPredictive,
+        },
+    )
 }
 
 /// One row of the payload table.
@@ -507,10 +526,10 @@ fn validate(args: &ScalingArgs) -> anyhow::Result<()> {
     {
         bail!("--controllers: {n} is outside 1..={MAX_CONTROLLERS}");
     }
-    if args.wait.wait_strategy().is_none() {
+    if let Some(wait) = args.wait.filter(|w| w.wait_strategy().is_none()) {
         bail!(
             "--wait: {} is not one of hil-spin, hil-spin-then-block, hil-block, hil-predictive",
-            args.wait.name()
+            wait.name()
         );
     }
     if let Some(n) = args.bytes.iter().find(|n| !PAYLOAD_SIZES.contains(n)) {
@@ -530,23 +549,48 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
     };
     let load_average = load_average();
 
-    let mut controllers = Vec::new();
+    let n_cpus = runtime::clock::online_cpus();
+    // Every wait strategy a row uses needs a one-controller row with it, the reference of
+    // its growth: measured first (marked as reference) unless `--controllers` has it.
+    let mut plan: Vec<(usize, Transport, bool)> = Vec::new();
     for &n in &args.controllers {
-        progress(format!("{n} controller processes"));
-        let measured = measure_fan_out(args.wait, n, warmup, iterations)
-            .with_context(|| format!("{n} controller processes"))?;
+        let wait = wait_for(args.wait, n, n_cpus);
+        let has_reference = args
+            .controllers
+            .iter()
+            .any(|&m| m == 1 && wait_for(args.wait, 1, n_cpus) == wait);
+        if !has_reference && !plan.iter().any(|&(m, w, _)| m == 1 && w == wait) {
+            plan.push((1, wait, true));
+        }
+        plan.push((n, wait, false));
+    }
+    let mut controllers: Vec<ControllerRow> = Vec::new();
+    for (n, wait, reference) in plan {
+        progress(format!("{n} controller processes, {}", wait.name()));
+        let measured = measure_fan_out(wait, n, warmup, iterations)
+            .with_context(|| format!("{n} controller processes, {}", wait.name()))?;
         controllers.push(ControllerRow {
             n_controllers: n,
             n_processes: n + 1,
+            wait: wait.name(),
+            reference,
             figures: Figures::new(&measured),
-            p50_over_first: 0.0,
+            p50_over_one: 0.0,
+            at_most_linear: false,
         });
     }
-    let first_p50 = controllers
-        .first()
-        .map_or(1, |r| r.figures.latency.p50_ns.max(1));
+    let one_p50: Vec<(&'static str, u64)> = controllers
+        .iter()
+        .filter(|r| r.n_controllers == 1)
+        .map(|r| (r.wait, r.figures.latency.p50_ns.max(1)))
+        .collect();
     for row in &mut controllers {
-        row.p50_over_first = row.figures.latency.p50_ns as f64 / first_p50 as f64;
+        let one = one_p50
+            .iter()
+            .find(|(wait, _)| *wait == row.wait)
+            .map_or(1, |&(_, p50)| p50);
+        row.p50_over_one = row.figures.latency.p50_ns as f64 / one as f64;
+        row.at_most_linear = row.p50_over_one <= row.n_controllers as f64;
     }
 
     let mut payload = Vec::new();
@@ -588,11 +632,10 @@ pub fn run_scaling(args: &ScalingArgs) -> anyhow::Result<i32> {
     let table = ScalingTable {
         iterations,
         warmup,
-        wait: args
-            .wait
-            .wait_strategy()
-            .map(|w| w.to_string())
-            .unwrap_or_default(),
+        wait: match args.wait {
+            Some(wait) => wait.name().to_string(),
+            None => format!("auto (what run.controller_wait = \"auto\" picks on {n_cpus} CPUs)"),
+        },
         load_average,
         controllers,
         payload,
@@ -615,20 +658,32 @@ fn render(table: &ScalingTable) -> String {
             table.wait
         ));
         let columns = [
-            &["controllers", "processes"][..],
+            &["controllers", "processes", "wait"][..],
             &FIGURE_COLUMNS,
-            &["p50 / first"],
+            &["p50 / one", "at most linear"],
         ];
         let mut rows = MarkdownTable::new(&columns.concat());
         for row in &table.controllers {
+            let n = if row.reference {
+                format!("{} (reference)", row.n_controllers)
+            } else {
+                row.n_controllers.to_string()
+            };
             rows.row(
-                [row.n_controllers.to_string(), row.n_processes.to_string()]
+                [n, row.n_processes.to_string(), row.wait.to_string()]
                     .into_iter()
                     .chain(row.figures.cells())
-                    .chain([format!("{:.2}", row.p50_over_first)]),
+                    .chain([
+                        format!("{:.2}", row.p50_over_one),
+                        if row.at_most_linear { "yes" } else { "no" }.to_string(),
+                    ]),
             );
         }
         out.push_str(&rows.into_text());
+        out.push_str(
+            "\np50 / one = p50 over the p50 of one controller with the same wait; at most linear \
+             = p50 / one <= N (the goal)\n",
+        );
     }
     if !table.payload.is_empty() {
         out.push_str(
@@ -689,12 +744,20 @@ mod tests {
     }
 
     #[test]
+    fn auto_waits_spin_while_every_process_has_a_cpu_and_block_beyond() {
+        assert_eq!(wait_for(None, 1, 2), Transport::HilPredictive);
+        assert_eq!(wait_for(None, 2, 2), Transport::HilBlock);
+        assert_eq!(wait_for(None, 4, 8), Transport::HilPredictive);
+        assert_eq!(wait_for(Some(Transport::HilSpin), 4, 2), Transport::HilSpin);
+    }
+
+    #[test]
     fn bad_flags_are_errors_naming_the_flag() {
         let args = |controllers: Vec<usize>, bytes: Vec<usize>| ScalingArgs {
             iterations: 10,
             warmup: 0,
             controllers,
-            wait: Transport::HilPredictive,
+            wait: None,
             bytes,
             json: false,
         };
@@ -704,7 +767,7 @@ mod tests {
         assert!(message(args(vec![1], vec![100])).contains("--bytes"));
         assert!(validate(&args(vec![1, 2, 4], PAYLOAD_SIZES.to_vec())).is_ok());
         let mut uds_wait = args(vec![1], vec![128]);
-        uds_wait.wait = Transport::Uds;
+        uds_wait.wait = Some(Transport::Uds);
         assert!(message(uds_wait).contains("--wait"));
     }
 }

@@ -21,11 +21,32 @@ fn scaling_bench_measures_every_round_trip_of_each_row_and_all_processes_cpu() {
     ]);
     let table = json(&out);
     let controllers = table["controllers"].as_array().expect("controllers rows");
-    let n_controllers: Vec<u64> = controllers
+    let asked: Vec<u64> = controllers
         .iter()
+        .filter(|r| r["reference"] == false)
         .map(|r| r["n_controllers"].as_u64().unwrap())
         .collect();
-    assert_eq!(n_controllers, [1, 4]);
+    assert_eq!(asked, [1, 4]);
+    // Each row's growth is against one controller with the same wait strategy (a reference
+    // row is added when the default picks another strategy for 4 than for 1).
+    for row in controllers {
+        let one = controllers
+            .iter()
+            .find(|r| r["n_controllers"] == 1 && r["wait"] == row["wait"])
+            .unwrap_or_else(|| panic!("no one-controller row for {row}"));
+        let ratio = row["p50_ns"].as_f64().unwrap() / one["p50_ns"].as_f64().unwrap();
+        let reported = row["p50_over_one"].as_f64().unwrap();
+        assert!((ratio - reported).abs() < 1e-9, "{row}");
+        assert_eq!(
+            row["at_most_linear"],
+            reported <= row["n_controllers"].as_f64().unwrap(),
+            "{row}"
+        );
+    }
+    assert!(controllers
+        .iter()
+        .filter(|r| r["reference"] == true)
+        .all(|r| r["n_controllers"] == 1));
     let payload = table["payload"].as_array().expect("payload rows");
     let sizes: Vec<(u64, &str)> = payload
         .iter()
