@@ -32,6 +32,11 @@ pub struct LoopArgs {
     /// Simulated (and wall-clock) duration of each realtime run [s].
     #[arg(long, default_value_t = 2.0)]
     pub duration_s: f64,
+    /// The controller's wait strategy in the realtime runs (`run.controller_wait`: `auto`,
+    /// `spin`, `block`, `spin-then-block[:US]`, `predictive[:GUARD_US[:SPIN_US]]`); the default
+    /// scenario's (`auto`) if absent.
+    #[arg(long, value_parser = runtime::scenario::ControllerWait::parse)]
+    pub controller_wait: Option<runtime::scenario::ControllerWait>,
     /// Pairs of lockstep runs without and with the progress display, alternating, that
     /// measure what the display costs (0: not measured).
     #[arg(long, default_value_t = 5)]
@@ -161,6 +166,8 @@ struct LoopTable {
     plant_cpu: Option<usize>,
     /// `run.rt.fifo_priority` of the plant and the baseline.
     fifo_priority: Option<i32>,
+    /// The controller's wait strategy in the realtime runs, as resolved on this machine.
+    controller_wait: String,
     max_miss_ratio: f64,
     rows: Vec<LoopRow>,
     /// Highest measured rate with a miss rate below 1e-4 and no fault.
@@ -252,11 +259,20 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
     }
     let mut rows = Vec::new();
     let mut plant_rt = None;
+    let mut controller_wait = None;
     for &rate_hz in &args.rates_hz {
-        let scenario = scenario_for(Mode::Realtime, Some(rate_hz), args.duration_s)
+        let mut scenario = scenario_for(Mode::Realtime, Some(rate_hz), args.duration_s)
             .with_context(|| format!("scenario at {rate_hz} Hz"))?;
+        if let Some(wait) = args.controller_wait {
+            scenario.run.controller_wait = wait;
+        }
         let run = &scenario.run;
         plant_rt.get_or_insert_with(|| run.rt.clone());
+        controller_wait.get_or_insert_with(|| {
+            scenario
+                .controller_wait(0, runtime::clock::online_cpus())
+                .to_string()
+        });
         if !args.json {
             eprintln!(
                 "hil bench loop: baseline (pacing alone) {rate_hz} Hz for {} s",
@@ -335,6 +351,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         load_average_end: load_average(),
         plant_cpu: runtime::clock::role_cpu(&plant_rt, runtime::clock::Role::Plant),
         fifo_priority: plant_rt.fifo_priority,
+        controller_wait: controller_wait.unwrap_or_default(),
         max_miss_ratio: MAX_MISS_RATIO,
         rows,
         max_rate_hz,
@@ -353,7 +370,8 @@ fn render(table: &LoopTable) -> String {
         table.duration_s
     );
     out.push_str(&format!(
-        "rt check: {}\nplant and baseline: CPU {}, {}; load average {} at start, {} at end\n\n",
+        "rt check: {}\nplant and baseline: CPU {}, {}; controller wait {}; load average {} at \
+         start, {} at end\n\n",
         table.rt_check.summary_line(),
         table
             .plant_cpu
@@ -363,6 +381,7 @@ fn render(table: &LoopTable) -> String {
             .map_or("normal scheduler".to_string(), |p| format!(
                 "SCHED_FIFO {p}"
             )),
+        table.controller_wait,
         table.load_average_start,
         table.load_average_end
     ));
@@ -493,6 +512,7 @@ mod tests {
         LoopArgs {
             rates_hz,
             duration_s,
+            controller_wait: None,
             display_pairs: 0,
             display_duration_s: 1.0,
             json: false,

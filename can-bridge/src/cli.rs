@@ -17,7 +17,7 @@ pub enum Role {
 }
 
 /// Bridges a CANopen CiA 402 bus and shared memory.
-#[derive(Debug, Parser)]
+#[derive(Debug, Clone, PartialEq, Eq, Parser)]
 #[command(name = "can-bridge", version)]
 pub struct Args {
     /// drive-sim: the drives of a plant-server; master: the controller's side.
@@ -51,6 +51,30 @@ pub struct Args {
     /// cycle, as a plant behind drives under a real CANopen master. Give it to both roles.
     #[arg(long)]
     pub bus_clock: bool,
+}
+
+impl Args {
+    /// The command line that parses back into these arguments (a launcher starting a bridge
+    /// as its child).
+    pub fn to_args(&self) -> Vec<String> {
+        let role = self
+            .role
+            .to_possible_value()
+            .expect("every role has a name")
+            .get_name()
+            .to_string();
+        runtime::process::Argv::new()
+            .value("role", role)
+            .value("iface", &self.iface)
+            .value("instance", &self.instance)
+            .option("scenario", self.scenario.as_ref().map(|p| p.display()))
+            .value("controller-index", self.controller_index)
+            .option("log", self.log.as_ref().map(|p| p.display()))
+            .value("bitrate", self.bitrate)
+            .flag("emulate-bitrate", self.emulate_bitrate)
+            .flag("bus-clock", self.bus_clock)
+            .finish()
+    }
 }
 
 /// Runs the bridge; returns the process exit code (3: the run ended with a plant fault).

@@ -389,7 +389,29 @@ mod tests {
             ChildCommand::Recorder(recording::recorder::RecordArgs {
                 instance: "run-7".to_string(),
                 out: PathBuf::from("/tmp/run/recording.mcap"),
-                scenario,
+                scenario: scenario.clone(),
+            }),
+            ChildCommand::CanBridge(can_bridge::cli::Args {
+                role: can_bridge::cli::Role::Master,
+                iface: "vcan3".to_string(),
+                instance: "run-7-bus".to_string(),
+                scenario: scenario.clone(),
+                controller_index: 0,
+                log: Some(PathBuf::from("/tmp/run/bus.log")),
+                bitrate: 500_000,
+                emulate_bitrate: true,
+                bus_clock: false,
+            }),
+            ChildCommand::CanBridge(can_bridge::cli::Args {
+                role: can_bridge::cli::Role::DriveSim,
+                iface: "vcan0".to_string(),
+                instance: "run-7".to_string(),
+                scenario: None,
+                controller_index: 1,
+                log: None,
+                bitrate: 1_000_000,
+                emulate_bitrate: false,
+                bus_clock: true,
             }),
         ];
         for child in children {
@@ -399,6 +421,7 @@ mod tests {
                 Commands::PlantServer(args) => ChildCommand::PlantServer(args),
                 Commands::Controller(args) => ChildCommand::Controller(args),
                 Commands::Record(args) => ChildCommand::Recorder(args),
+                Commands::CanBridge(args) => ChildCommand::CanBridge(args),
                 other => panic!("{child:?} parsed as {other:?}"),
             };
             assert_eq!(back, child);

@@ -340,7 +340,8 @@ pub enum RunError {
 /// Runs every case and checks its expectations: lockstep cases `options.jobs` at a time
 /// (with more than one at a time, worker `w` puts its processes on CPU `w` with blocking
 /// waits, as `hil sweep` does; lockstep results do not depend on it), then the realtime
-/// ones one after the other, as written and with the machine to themselves.
+/// ones and those over CAN (`[can]`: one bus, one run on it at a time) one after the
+/// other, as written and with the machine to themselves.
 pub fn run_cases(cases: &[TestCase], options: &TestOptions) -> Result<TestSummary, RunError> {
     if let Some(dir) = &options.record_failures {
         std::fs::create_dir_all(dir).map_err(|source| RunError::RecordFailures {
@@ -372,8 +373,11 @@ pub fn run_cases(cases: &[TestCase], options: &TestOptions) -> Result<TestSummar
     );
     let started = Instant::now();
     let results: Mutex<Vec<Option<CaseResult>>> = Mutex::new(cases.iter().map(|_| None).collect());
-    let (lockstep, realtime): (Vec<usize>, Vec<usize>) =
-        (0..cases.len()).partition(|&i| cases[i].scenario.run.mode == Mode::Lockstep);
+    // Runs over CAN share their bus (the same node ids on one interface): they run alone,
+    // with the realtime ones.
+    let (lockstep, realtime): (Vec<usize>, Vec<usize>) = (0..cases.len()).partition(|&i| {
+        cases[i].scenario.run.mode == Mode::Lockstep && cases[i].scenario.can.is_none()
+    });
     let finish = |idx: usize, result: CaseResult| {
         bar.set_message(format!(
             "{} {}",

@@ -15,6 +15,9 @@ pub(crate) struct Supervised {
     pub(crate) status: Option<ExitStatus>,
     /// Whether the launcher had to signal it to stop (then its exit is not a failure).
     pub(crate) stopped_by_launcher: bool,
+    /// Whether exit code 3 (the plant ended the run with a fault) is a clean end for it: a
+    /// CAN drive-sim passes the plant's fault on.
+    pub(crate) passes_plant_fault: bool,
 }
 
 impl Supervised {
@@ -80,6 +83,8 @@ pub enum ChildCommand {
     Controller(controllers::cli::Args),
     /// `hil record`.
     Recorder(recording::recorder::RecordArgs),
+    /// `hil can-bridge` (a drive-sim or master bridge of a run over CAN).
+    CanBridge(can_bridge::cli::Args),
 }
 
 impl ChildCommand {
@@ -89,6 +94,7 @@ impl ChildCommand {
             Self::PlantServer(_) => "plant-server",
             Self::Controller(_) => "controller",
             Self::Recorder(_) => "record",
+            Self::CanBridge(_) => "can-bridge",
         }
     }
 
@@ -99,6 +105,7 @@ impl ChildCommand {
             Self::PlantServer(args) => args.to_args(),
             Self::Controller(args) => args.to_args(),
             Self::Recorder(args) => args.to_args(),
+            Self::CanBridge(args) => args.to_args(),
         });
         argv
     }
@@ -125,6 +132,7 @@ pub(crate) fn spawn(
         child,
         status: None,
         stopped_by_launcher: false,
+        passes_plant_fault: false,
     })
 }
 
@@ -254,6 +262,7 @@ pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::R
         child,
         status: None,
         stopped_by_launcher: false,
+        passes_plant_fault: false,
     })
 }
 

@@ -160,6 +160,9 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
     if let Some(dir) = plot {
         plot::prepare_output_dir(dir, "--plot")?;
     }
+    if let Some(can) = &scenario.can {
+        check_can_interface(&can.interface)?;
+    }
     let hil_exe = match &options.hil_exe {
         Some(exe) => exe.clone(),
         None => std::env::current_exe().context("cannot find the hil executable")?,
@@ -197,9 +200,13 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
         },
     )
     .err();
-    // Whatever happened, remove what dead processes of this instance left in shared memory.
-    if let Err(e) = runtime::ipc::cleanup_instance(&instance) {
-        eprintln!("hil: warning: {}", runtime::describe_error(&e));
+    // Whatever happened, remove what dead processes of this instance (and of the bus's, over
+    // CAN) left in shared memory.
+    let bus = scenario.can.as_ref().map(|_| bus_instance(&instance));
+    for instance in std::iter::once(&instance).chain(bus.as_ref()) {
+        if let Err(e) = runtime::ipc::cleanup_instance(instance) {
+            eprintln!("hil: warning: {}", runtime::describe_error(&e));
+        }
     }
     let report = read_report(&report_path);
     let (report, error) = match (report, error) {
@@ -222,6 +229,18 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
         workdir,
         plots,
     })
+}
+
+/// A run over CAN needs its interface: checked before anything starts.
+fn check_can_interface(interface: &str) -> anyhow::Result<()> {
+    if Path::new("/sys/class/net").join(interface).exists() {
+        return Ok(());
+    }
+    bail!(
+        "can.interface: there is no network interface {interface:?} on this machine (a virtual \
+         CAN bus: `ip link add dev {interface} type vcan && ip link set {interface} up`; the \
+         kernel needs the vcan module)"
+    )
 }
 
 fn read_report(path: &Path) -> anyhow::Result<RunReport> {
@@ -256,6 +275,11 @@ struct Observers<'a> {
     record: Option<&'a Path>,
     /// Whether to show the progress display.
     display: Display,
+}
+
+/// The instance the master bridge serves to the controllers of a run over CAN.
+pub fn bus_instance(instance: &str) -> String {
+    format!("{instance}-bus")
 }
 
 /// How long the plant-server may take to end its run and write its report once the
@@ -302,7 +326,43 @@ fn supervise(
         None => None,
     };
     let mut children: Vec<Supervised> = Vec::new();
+    // Over CAN the controllers live in the master bridge's instance; the plant's only
+    // command publisher is the drive-sim bridge.
+    let controller_instance = match &scenario.can {
+        Some(_) => bus_instance(instance),
+        None => instance.to_string(),
+    };
     let mut start = || -> anyhow::Result<()> {
+        let mut bus_pids = Vec::new();
+        if let Some(can) = &scenario.can {
+            let bridge = |role, instance: &str| can_bridge::cli::Args {
+                role,
+                iface: can.interface.clone(),
+                instance: instance.to_string(),
+                scenario: Some(scenario_path.to_path_buf()),
+                controller_index: 0,
+                log: None,
+                bitrate: can.bitrate,
+                emulate_bitrate: can.emulate_bitrate,
+                bus_clock: false,
+            };
+            let mut drive_sim = spawn(
+                hil_exe,
+                &format!("CAN drive-sim on {}", can.interface),
+                &ChildCommand::CanBridge(bridge(can_bridge::cli::Role::DriveSim, instance)),
+            )?;
+            drive_sim.passes_plant_fault = true;
+            bus_pids.push(drive_sim.child.id());
+            children.push(drive_sim);
+            children.push(spawn(
+                hil_exe,
+                &format!("CAN master on {}", can.interface),
+                &ChildCommand::CanBridge(bridge(
+                    can_bridge::cli::Role::Master,
+                    &controller_instance,
+                )),
+            )?);
+        }
         let mut attached = false;
         for (idx, c) in scenario.controllers.iter().enumerate() {
             let role = format!("controller {} (law {})", c.id, c.law);
@@ -312,14 +372,14 @@ fn supervise(
                     &role,
                     &ChildCommand::Controller(controllers::cli::Args {
                         scenario: Some(scenario_path.to_path_buf()),
-                        instance: Some(instance.to_string()),
+                        instance: Some(controller_instance.clone()),
                         index: idx,
                         law: None,
                     }),
                 )?);
                 continue;
             }
-            let mut config = hil_sdk::Config::for_scenario(scenario, idx, instance)
+            let mut config = hil_sdk::Config::for_scenario(scenario, idx, &controller_instance)
                 .context("the controller is in the scenario")?;
             config.scenario = Some(scenario_path.to_path_buf());
             let cpu =
@@ -340,7 +400,9 @@ fn supervise(
         }
         // An attached controller's pid is not known: then the start handshake takes the
         // publishers connected at the start (the port limits leave no room for others).
-        let expect_pids = if attached {
+        let expect_pids = if scenario.can.is_some() {
+            bus_pids
+        } else if attached {
             Vec::new()
         } else {
             children.iter().map(|c| c.child.id()).collect()
@@ -454,11 +516,17 @@ fn supervise(
     let failed_controllers: Vec<String> = children[1..]
         .iter()
         .filter_map(|c| match c.status {
-            Some(status) if !status.success() => Some(format!(
-                "{} failed at the end of the run ({})",
-                c.role,
-                describe(status)
-            )),
+            Some(status)
+                if !status.success()
+                    && !(c.passes_plant_fault
+                        && status.code() == Some(runtime::process::EXIT_FAULT)) =>
+            {
+                Some(format!(
+                    "{} failed at the end of the run ({})",
+                    c.role,
+                    describe(status)
+                ))
+            }
             _ => None,
         })
         .collect();

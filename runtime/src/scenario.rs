@@ -37,7 +37,43 @@ pub struct Scenario {
     /// validated by the `hiltest` crate; a run (`hil run`) does not use them.
     #[serde(rename = "expect", default, skip_serializing_if = "Vec::is_empty")]
     pub expectations: Vec<toml::Table>,
+    /// `[can]`: the controller reaches the plant over a CANopen CiA 402 bus (drive-sim and
+    /// master bridges on a SocketCAN interface) instead of shared memory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub can: Option<CanConfig>,
 }
+
+/// `[can]`: run the loop over a CAN bus. `hil run` then starts, besides the plant-server,
+/// a drive-sim bridge (the plant's drives as CiA 402 nodes on `interface`) and a master
+/// bridge (the CANopen master, serving the controller in an instance of its own), and the
+/// controller talks to the master:
+/// controller -> master -> CAN -> drive-sim -> plant-server and back.
+///
+/// ```toml
+/// [can]
+/// interface = "vcan0"      # a SocketCAN interface (`ip link add vcan0 type vcan`)
+/// bitrate = 1000000        # [bit/s], for the bus load and the cycle budget
+/// emulate_bitrate = false  # delay each frame by its wire time (vcan has none)
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanConfig {
+    /// The SocketCAN interface.
+    pub interface: String,
+    /// Bus bitrate [bit/s].
+    #[serde(default = "default_can_bitrate")]
+    pub bitrate: u32,
+    /// Delay each frame by its frame time at `bitrate`, as a real bus would.
+    #[serde(default)]
+    pub emulate_bitrate: bool,
+}
+
+fn default_can_bitrate() -> u32 {
+    1_000_000
+}
+
+/// Longest network interface name Linux accepts (IFNAMSIZ - 1).
+const MAX_INTERFACE_NAME: usize = 15;
 
 /// `[nominal]`: the model the control laws design from, separate from the simulated plant.
 ///
@@ -595,6 +631,49 @@ impl Scenario {
             }
         }
 
+        if let Some(can) = &self.can {
+            let name = &can.interface;
+            if name.is_empty()
+                || name.len() > MAX_INTERFACE_NAME
+                || !name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+            {
+                return Err(invalid(
+                    "can.interface",
+                    format!(
+                        "must be a network interface name of 1 to {MAX_INTERFACE_NAME} letters, digits, '_', '-' or '.' (got {name:?})"
+                    ),
+                ));
+            }
+            if !(1..=1_000_000).contains(&can.bitrate) {
+                return Err(invalid(
+                    "can.bitrate",
+                    format!(
+                        "must be 1..=1000000 bit/s (classical CAN) (got {})",
+                        can.bitrate
+                    ),
+                ));
+            }
+            if let Some(instance) = run.instance.as_ref().filter(|i| i.len() > 60) {
+                return Err(invalid(
+                    "run.instance",
+                    format!(
+                        "a run over CAN needs at most 60 characters (the master's instance adds \"-bus\"); got {}",
+                        instance.len()
+                    ),
+                ));
+            }
+            if self.controllers.len() != 1 {
+                return Err(invalid(
+                    "can",
+                    format!(
+                        "a run over CAN has exactly one [[controller]] (its drives are the bus's nodes); the scenario has {}",
+                        self.controllers.len()
+                    ),
+                ));
+            }
+        }
         if self.controllers.is_empty() {
             return Err(invalid(
                 "controller",
@@ -716,6 +795,33 @@ mod tests {
     fn with(replace: &str, by: &str) -> String {
         assert!(DEFAULT_SCENARIO_TOML.contains(replace), "{replace}");
         DEFAULT_SCENARIO_TOML.replacen(replace, by, 1)
+    }
+
+    #[test]
+    fn a_can_section_is_checked_naming_its_field() {
+        let can = |section: &str| format!("{DEFAULT_SCENARIO_TOML}\n[can]\n{section}\n");
+        let s = Scenario::parse(&can("interface = \"vcan0\""), "can.toml").unwrap();
+        let config = s.can.as_ref().unwrap();
+        assert_eq!(
+            (config.interface.as_str(), config.bitrate),
+            ("vcan0", 1_000_000)
+        );
+        assert!(!config.emulate_bitrate);
+        assert_eq!(Scenario::parse(&s.to_toml(), "again").unwrap(), s);
+        for (section, field) in [
+            ("interface = \"\"", "can.interface"),
+            ("interface = \"can0; rm -rf\"", "can.interface"),
+            ("interface = \"a_very_long_name0\"", "can.interface"),
+            ("interface = \"vcan0\"\nbitrate = 0", "can.bitrate"),
+            ("interface = \"vcan0\"\nbitrate = 2000000", "can.bitrate"),
+            ("interface = \"vcan0\"\nbaud = 5", "baud"),
+            ("bitrate = 500000", "interface"),
+        ] {
+            let error = Scenario::parse(&can(section), "can.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(error.contains(field), "{section}: {error}");
+        }
     }
 
     #[test]

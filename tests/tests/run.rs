@@ -259,6 +259,27 @@ fn bad_scenario_files_give_errors_naming_file_and_field() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn a_run_over_a_can_interface_that_does_not_exist_fails_before_it_starts_naming_it() {
+    let dir = std::env::temp_dir().join(format!("hil-can-missing-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("can.toml");
+    let text = format!(
+        "{}\n[can]\ninterface = \"nocan9\"\n",
+        runtime_default_scenario()
+    );
+    std::fs::write(&path, text).unwrap();
+    let path_text = path.display().to_string();
+    let stderr = hil_fails(&["run", "--scenario", &path_text]);
+    assert!(stderr.contains("can.interface"), "{stderr}");
+    assert!(stderr.contains("\"nocan9\""), "{stderr}");
+    assert!(
+        !stderr.contains("plant-server") && !stderr.contains("can-bridge"),
+        "nothing may start: {stderr}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 fn runtime_default_scenario() -> String {
     std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),

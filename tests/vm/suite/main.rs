@@ -11,6 +11,7 @@ mod bench;
 mod bus;
 mod can_utils;
 mod closed_loop;
+mod hil_test;
 mod python;
 mod smoke;
 
@@ -70,6 +71,10 @@ const CASES: &[Case] = &[
     (
         "all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can",
         closed_loop::all_drives_stopped_mid_run_ends_the_run_with_a_fault_over_can,
+    ),
+    (
+        "hil_test_runs_can_scenarios_with_junit",
+        hil_test::hil_test_runs_can_scenarios_with_junit,
     ),
     (
         "bench_can_reports_vcan_next_to_shm_round_trips",
