@@ -516,17 +516,11 @@ fn supervise(
     let failed_controllers: Vec<String> = children[1..]
         .iter()
         .filter_map(|c| match c.status {
-            Some(status)
-                if !status.success()
-                    && !(c.passes_plant_fault
-                        && status.code() == Some(runtime::process::EXIT_FAULT)) =>
-            {
-                Some(format!(
-                    "{} failed at the end of the run ({})",
-                    c.role,
-                    describe(status)
-                ))
-            }
+            Some(status) if !ends_cleanly(c, status) => Some(format!(
+                "{} failed at the end of the run ({})",
+                c.role,
+                describe(status)
+            )),
             _ => None,
         })
         .collect();
@@ -558,6 +552,13 @@ fn supervise(
         bail!(first);
     }
     Ok(())
+}
+
+/// Whether a child's exit after the run is a clean one: success, or a CAN drive-sim that
+/// passes the plant's fault on (exit code 3).
+fn ends_cleanly(child: &Supervised, status: std::process::ExitStatus) -> bool {
+    status.success()
+        || (child.passes_plant_fault && status.code() == Some(runtime::process::EXIT_FAULT))
 }
 
 /// Polls `children` until each has exited or `limit` has passed.
