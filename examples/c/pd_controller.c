@@ -2,9 +2,9 @@
  * (sdk/include/gantry_hil.h): both gantry drives follow a 1 mm step. The same law,
  * operation for operation, as examples/rust-pd and examples/python/pd_controller.py.
  *
- * Build: cargo build --release -p hil-sdk
+ * Build: cargo build --release -p hil-sdk-c
  *        cc -O2 -ffp-contract=off -I sdk/include examples/c/pd_controller.c \
- *           -L target/release -lhil_sdk -Wl,-rpath,$PWD/target/release -o target/pd_controller_c
+ *           -L target/release -lgantry_hil -Wl,-rpath,$PWD/target/release -o target/pd_controller_c
  * Run:   cargo run --release --bin hil -- run --scenario examples/pd-c.toml
  */
 #include <math.h>

@@ -21,13 +21,13 @@
 //! # Ok::<(), hil_sdk::SdkError>(())
 //! ```
 //!
-//! The C API over the same code is in [`ffi`] (header `sdk/include/gantry_hil.h`); the
+//! The C API over the same code is the `hil-sdk-c` package in `sdk/c/` (`libgantry_hil`,
+//! header `sdk/include/gantry_hil.h`); the
 //! Python package in `sdk/python/` speaks the same wire types through the iceoryx2 Python
 //! bindings.
 #![deny(missing_docs)]
 
 pub mod config;
-pub mod ffi;
 
 use std::time::Duration;
 

@@ -6,6 +6,7 @@ pub mod vm;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::{PoisonError, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 /// Path of the `hil` executable of this cargo invocation's profile, built (or brought up
 /// to date) once per test process: `cargo test -p tests` alone does not rebuild binaries of
@@ -147,4 +148,22 @@ pub fn alive(pid: u32) -> bool {
             .unwrap_or(false),
         Err(_) => false,
     }
+}
+
+/// The tests of one binary run in parallel threads; on two cores a realtime loop then shares
+/// its CPUs with whole other runs and misses deadlines that are not its own. A test whose
+/// assertions depend on timing holds [`machine_alone`]; the other tests of its binary hold
+/// [`machine_shared`], so none runs beside it.
+static MACHINE: RwLock<()> = RwLock::new(());
+
+/// The machine to this test alone (no other test of this binary holding
+/// [`machine_shared`] runs meanwhile).
+pub fn machine_alone() -> RwLockWriteGuard<'static, ()> {
+    MACHINE.write().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// A share of the machine: runs beside other shared tests, never beside a
+/// [`machine_alone`] one.
+pub fn machine_shared() -> RwLockReadGuard<'static, ()> {
+    MACHINE.read().unwrap_or_else(PoisonError::into_inner)
 }

@@ -39,12 +39,12 @@ pub fn rust_pd() -> PathBuf {
         .clone()
 }
 
-/// The C example, compiled with `cc` against `libhil_sdk` (built for this profile).
+/// The C example, compiled with `cc` against `libgantry_hil` (the hil-sdk-c package) (built for this profile).
 pub fn c_pd() -> PathBuf {
     static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     BUILT
         .get_or_init(|| {
-            cargo_build("hil-sdk");
+            cargo_build("hil-sdk-c");
             let lib_dir = profile_dir();
             let out = lib_dir.join("pd_controller_c");
             let status = Command::new("cc")
@@ -53,7 +53,7 @@ pub fn c_pd() -> PathBuf {
                 .arg(repo().join("examples/c/pd_controller.c"))
                 .arg("-L")
                 .arg(&lib_dir)
-                .args(["-lhil_sdk", "-lm"])
+                .args(["-lgantry_hil", "-lm"])
                 .arg(format!("-Wl,-rpath,{}", lib_dir.display()))
                 .arg("-o")
                 .arg(&out)

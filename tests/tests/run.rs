@@ -18,6 +18,7 @@ fn f64_at(v: &serde_json::Value, path: &[&str]) -> f64 {
 
 #[test]
 fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
+    let _machine = tests::machine_shared();
     let run = |tag: &str| {
         let inst = instance(tag);
         let out = hil_ok(&["run", "--json", "--duration-s", "1.9", "--instance", &inst]);
@@ -62,6 +63,7 @@ fn lockstep_loop_tracks_the_step_and_two_runs_are_bit_identical() {
 
 #[test]
 fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
+    let _machine = tests::machine_alone();
     let inst = instance("rt");
     let out = hil_ok(&[
         "run",
@@ -153,6 +155,7 @@ fn wait_with_timeout(child: std::process::Child, timeout: Duration) -> std::proc
 
 #[test]
 fn killed_controller_is_reported_and_everything_is_cleaned_up() {
+    let _machine = tests::machine_shared();
     let inst = instance("kill");
     let (child, kids) = start_long_run(&inst);
     let controller = *kids
@@ -181,6 +184,7 @@ fn killed_controller_is_reported_and_everything_is_cleaned_up() {
 
 #[test]
 fn ctrl_c_stops_all_processes() {
+    let _machine = tests::machine_shared();
     let inst = instance("sigint");
     let (child, kids) = start_long_run(&inst);
     // SAFETY: signalling the process we started.
@@ -211,6 +215,7 @@ fn fails_naming(args: &[&str], needles: &[&str]) {
 
 #[test]
 fn bad_command_line_values_give_errors_naming_the_flag_or_field() {
+    let _machine = tests::machine_shared();
     fails_naming(&["run", "--rate-hz=-5"], &["run.rate_hz", "> 0"]);
     fails_naming(&["run", "--rate-hz", "fast"], &["--rate-hz"]);
     fails_naming(&["run", "--duration-s", "NaN"], &["run.duration_s"]);
@@ -228,6 +233,7 @@ fn bad_command_line_values_give_errors_naming_the_flag_or_field() {
 
 #[test]
 fn bad_scenario_files_give_errors_naming_file_and_field() {
+    let _machine = tests::machine_shared();
     let dir = std::env::temp_dir().join(format!("hil-bad-scenario-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let default = runtime_default_scenario();
@@ -261,6 +267,7 @@ fn bad_scenario_files_give_errors_naming_file_and_field() {
 
 #[test]
 fn a_run_over_a_can_interface_that_does_not_exist_fails_before_it_starts_naming_it() {
+    let _machine = tests::machine_shared();
     let dir = std::env::temp_dir().join(format!("hil-can-missing-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("can.toml");
@@ -290,6 +297,7 @@ fn runtime_default_scenario() -> String {
 
 #[test]
 fn two_controller_processes_each_drive_their_own_motors() {
+    let _machine = tests::machine_shared();
     // hgantry12: GSLQR synchronizes the two Y drives, a separate PID process holds the load
     // motor; each process commands only the drives it owns.
     let dir = std::env::temp_dir().join(format!("hil-two-ctrl-{}", std::process::id()));

@@ -29,6 +29,7 @@ fn run_example(lang: &str, extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn the_same_pd_law_in_rust_c_and_python_gives_bit_identical_lockstep_runs() {
+    let _machine = tests::machine_shared();
     let mut telemetry = Vec::new();
     for lang in LANGS {
         let file = std::env::temp_dir().join(format!("{}.mcap", instance(lang)));
@@ -68,6 +69,7 @@ fn the_same_pd_law_in_rust_c_and_python_gives_bit_identical_lockstep_runs() {
 
 #[test]
 fn every_sdk_controller_keeps_a_realtime_loop_at_1_khz() {
+    let _machine = tests::machine_alone();
     for lang in LANGS {
         let report = run_example(
             lang,
@@ -152,6 +154,7 @@ fn run_attached(lang: &str, program: &[String], extra_env: &[(&str, String)]) {
 
 #[test]
 fn every_sdk_controller_runs_attached_from_the_printed_command() {
+    let _machine = tests::machine_shared();
     run_attached("rust", &[tests::sdk::rust_pd().display().to_string()], &[]);
     run_attached("c", &[tests::sdk::c_pd().display().to_string()], &[]);
     let (python, script, sdk) = tests::sdk::python_pd();
@@ -164,6 +167,7 @@ fn every_sdk_controller_runs_attached_from_the_printed_command() {
 
 #[test]
 fn the_python_structures_have_the_rust_wire_layout() {
+    let _machine = tests::machine_shared();
     let rust = json(&hil_ok(&["wire-layout", "--json"]));
     let (python, _, sdk) = tests::sdk::python_pd();
     let out = Command::new(python)
@@ -245,6 +249,7 @@ fn attached_with(tag: &str, change: &[(&str, &str)]) -> (String, String) {
 
 #[test]
 fn a_wrong_controller_id_or_drive_or_layout_gives_one_clear_line() {
+    let _machine = tests::machine_shared();
     // An id the run did not plan has no command board: the controller cannot connect.
     let (_, controller) = attached_with("unknown-id", &[("GANTRY_HIL_CONTROLLER_ID", "9")]);
     assert!(
@@ -307,6 +312,7 @@ except gantry_hil.WireLayoutMismatch as e:
 
 #[test]
 fn a_controller_command_that_does_not_exist_fails_the_run_naming_it() {
+    let _machine = tests::machine_shared();
     let text = tests::sdk::example_scenario("rust").replace(
         &format!("{:?}", tests::sdk::rust_pd().display().to_string()),
         "\"/nonexistent/controller\"",
@@ -321,6 +327,7 @@ fn a_controller_command_that_does_not_exist_fails_the_run_naming_it() {
 
 #[test]
 fn bench_sdk_measures_every_sdk_next_to_the_built_in_controller() {
+    let _machine = tests::machine_alone();
     let (python, _, _) = tests::sdk::python_pd();
     let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let out = Command::new(hil_bin())

@@ -11,14 +11,14 @@ use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Duration;
 
-use crate::{Config, Controller, Next};
+use hil_sdk::{Config, Controller, Next};
 
 /// Drive slots of a sample and a command (`runtime::wire::MAX_DRIVES`).
 pub const HIL_MAX_DRIVES: usize = 4;
 /// Encoder slots of a sample and a command (`runtime::wire::MAX_ENCODERS`).
 pub const HIL_MAX_ENCODERS: usize = 4;
-const _: () = assert!(HIL_MAX_DRIVES == crate::MAX_DRIVES);
-const _: () = assert!(HIL_MAX_ENCODERS == crate::MAX_ENCODERS);
+const _: () = assert!(HIL_MAX_DRIVES == hil_sdk::MAX_DRIVES);
+const _: () = assert!(HIL_MAX_ENCODERS == hil_sdk::MAX_ENCODERS);
 
 /// The status of a call.
 #[repr(C)]
