@@ -37,6 +37,10 @@ pub struct LoopArgs {
     /// scenario's (`auto`) if absent.
     #[arg(long, value_parser = runtime::scenario::ControllerWait::parse)]
     pub controller_wait: Option<runtime::scenario::ControllerWait>,
+    /// SCHED_FIFO priority (1..=99) of the plant, the controller and the baseline in the
+    /// realtime runs (`run.rt.fifo_priority`); the normal scheduler if absent.
+    #[arg(long, value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub fifo_priority: Option<i32>,
     /// Pairs of lockstep runs without and with the progress display, alternating, that
     /// measure what the display costs (0: not measured).
     #[arg(long, default_value_t = 5)]
@@ -265,6 +269,9 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             .with_context(|| format!("scenario at {rate_hz} Hz"))?;
         if let Some(wait) = args.controller_wait {
             scenario.run.controller_wait = wait;
+        }
+        if let Some(priority) = args.fifo_priority {
+            scenario.run.rt.fifo_priority = Some(priority);
         }
         let run = &scenario.run;
         plant_rt.get_or_insert_with(|| run.rt.clone());
@@ -513,6 +520,7 @@ mod tests {
             rates_hz,
             duration_s,
             controller_wait: None,
+            fifo_priority: None,
             display_pairs: 0,
             display_duration_s: 1.0,
             json: false,
