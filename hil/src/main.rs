@@ -72,6 +72,25 @@ enum Commands {
     /// `--role master` (CANopen master for a controller process).
     #[command(name = "can-bridge")]
     CanBridge(can_bridge::cli::Args),
+    /// Bridges to other hosts.
+    Bridge {
+        #[command(subcommand)]
+        to: BridgeCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BridgeCommand {
+    /// The loop across hosts over Zenoh: `hil bridge zenoh controller --connect
+    /// tcp/PLANT_HOST:7447` on the controller's host runs the remote controllers of the
+    /// `hil run` on the plant's host (`hil bridge zenoh --help` for everything). Runs the
+    /// `hil-zenoh` program next to this one (`cargo build --release -p hil-zenoh`).
+    #[command(disable_help_flag = true)]
+    Zenoh {
+        /// The arguments of `hil-zenoh`.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -218,6 +237,7 @@ fn main() {
         }
         Commands::Controller(args) => exit_code("controller", controllers::cli::main_with(args)),
         Commands::CanBridge(args) => exit_code("can-bridge", can_bridge::cli::main_with(args)),
+        Commands::Bridge { to } => exit_code("hil bridge", bridge(to)),
         Commands::Record(args) => exit_code("recorder", recording::recorder::main_with(args)),
         Commands::Inspect(args) => exit_code("hil inspect", recording::inspect::inspect(&args)),
         Commands::Replay(args) => exit_code("hil replay", recording::replay::replay(&args)),
@@ -239,6 +259,7 @@ fn run(command: launch::RunCommandArgs) -> i32 {
             record: command.record.clone(),
             plot: command.plot.clone(),
             display: launch::Display::OnTerminal,
+            live: command.live.clone(),
         };
         launch::run_scenario(&scenario, &options)
     });
@@ -246,6 +267,19 @@ fn run(command: launch::RunCommandArgs) -> i32 {
         Ok(outcome) => outcome.print(args.json, args.keep_workdir),
         Err(e) => exit_code("hil", Err(e)),
     }
+}
+
+/// Runs a bridge program next to `hil` with the given arguments and takes its exit code.
+fn bridge(to: BridgeCommand) -> anyhow::Result<i32> {
+    let BridgeCommand::Zenoh { args } = to;
+    let program = runtime::process::sibling_executable(
+        launch::remote::ZENOH_PROGRAM,
+        launch::remote::ZENOH_PROGRAM,
+    )?;
+    use std::os::unix::process::CommandExt;
+    // exec: the bridge takes this process's place (its pid, its signals).
+    let error = std::process::Command::new(&program).args(&args).exec();
+    Err(anyhow::anyhow!("cannot run {}: {error}", program.display()))
 }
 
 fn design(law: DesignCommand) -> anyhow::Result<i32> {

@@ -125,6 +125,36 @@ pub(crate) fn spawn(role: &str, command: &ChildCommand) -> anyhow::Result<Superv
     })
 }
 
+/// Starts `program` (one of the workspace's programs outside `hil`, see [`crate::remote`])
+/// with `args`; it dies with the launcher, its output goes to our stderr.
+pub(crate) fn spawn_program(
+    role: &str,
+    program: &std::path::Path,
+    args: &[String],
+) -> anyhow::Result<Supervised> {
+    let mut process = std::process::Command::new(program);
+    process
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::from(
+            std::io::stderr()
+                .as_fd()
+                .try_clone_to_owned()
+                .context("cannot pass stderr to a child")?,
+        ))
+        .stderr(Stdio::inherit());
+    runtime::process::die_with_parent(&mut process);
+    let child = process
+        .spawn()
+        .with_context(|| format!("cannot start {role} ({})", program.display()))?;
+    Ok(Supervised {
+        role: role.to_string(),
+        child,
+        status: None,
+        stopped_by_launcher: false,
+    })
+}
+
 /// The user's own controller program (`law = "external"`): what to start and how.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ExternalCommand {

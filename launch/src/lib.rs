@@ -20,12 +20,13 @@ use runtime::scenario::{Mode, Scenario};
 
 pub use crate::child::ChildCommand;
 pub use crate::child::ExternalCommand;
-use crate::child::{describe, spawn, spawn_external, stop_all, Supervised};
+use crate::child::{describe, spawn, spawn_external, spawn_program, stop_all, Supervised};
 pub use crate::progress::Display;
 use crate::progress::Progress;
 pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
 
 mod child;
+pub mod remote;
 pub mod progress;
 mod resolve;
 
@@ -132,6 +133,8 @@ pub struct RunOptions {
     pub plot: Option<PathBuf>,
     /// Whether to show the progress display.
     pub display: Display,
+    /// Serve the run live over the Foxglove WebSocket protocol on this address (`hil-live`).
+    pub live: Option<String>,
 }
 
 impl RunOptions {
@@ -183,6 +186,7 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
         Observers {
             record: record.as_deref(),
             display: options.display,
+            live: options.live.as_deref(),
         },
     )
     .err();
@@ -233,6 +237,8 @@ struct Observers<'a> {
     record: Option<&'a Path>,
     /// Whether to show the progress display.
     display: Display,
+    /// Serve the run live on this address (a `hil-live` child).
+    live: Option<&'a str>,
 }
 
 /// How long the plant-server may take to end its run and write its report once the
@@ -259,7 +265,29 @@ fn supervise(
     stop: &std::sync::atomic::AtomicBool,
     observers: Observers<'_>,
 ) -> anyhow::Result<()> {
-    let Observers { record, display } = observers;
+    let Observers {
+        record,
+        display,
+        live,
+    } = observers;
+    // Programs outside `hil` are looked up first: a missing one fails before anything runs.
+    let zenoh_program = match &scenario.remote {
+        Some(_) => Some(runtime::process::sibling_executable(
+            remote::ZENOH_PROGRAM,
+            remote::ZENOH_PROGRAM,
+        )?),
+        None => None,
+    };
+    let live_program = match live {
+        Some(addr) => Some({
+            remote::split_live_addr(addr)?;
+            runtime::process::sibling_executable(
+            remote::LIVE_PROGRAM,
+            remote::LIVE_PROGRAM,
+        )?
+        }),
+        None => None,
+    };
     // The recorder and the controllers start first and wait for the plant's services; the
     // plant is told their pids (only those may command), then waits for all of them.
     let mut recorder = match record {
@@ -278,6 +306,9 @@ fn supervise(
         let mut attached = false;
         for (idx, c) in scenario.controllers.iter().enumerate() {
             let role = format!("controller {} (law {})", c.id, c.law);
+            if scenario.is_remote(c.id) {
+                continue;
+            }
             if !c.is_external() {
                 children.push(spawn(
                     &role,
@@ -309,6 +340,16 @@ fn supervise(
                 children.push(spawn_external(&role, &external)?);
             }
         }
+        if let (Some(program), Some(remote)) = (&zenoh_program, &scenario.remote) {
+            // The plant side of the Zenoh bridge publishes the remote controllers' Commands:
+            // its pid is one the plant expects.
+            let args = remote::ZenohPlantArgs {
+                scenario: scenario_path.to_path_buf(),
+                instance: instance.to_string(),
+            };
+            let role = format!("zenoh bridge for controller(s) {:?}", remote.controllers);
+            children.push(spawn_program(&role, program, &args.argv())?);
+        }
         // An attached controller's pid is not known: then the start handshake takes the
         // publishers connected at the start (the port limits leave no room for others).
         let expect_pids = if attached {
@@ -316,6 +357,17 @@ fn supervise(
         } else {
             children.iter().map(|c| c.child.id()).collect()
         };
+        let mut n_monitors = usize::from(Progress::wanted(display));
+        if let (Some(program), Some(addr)) = (&live_program, live) {
+            let args = remote::LiveArgs {
+                instance: instance.to_string(),
+                addr: addr.to_string(),
+                rate_hz: remote::DEFAULT_LIVE_RATE_HZ,
+                startup_timeout_s: scenario.run.startup_timeout_s,
+            };
+            children.push(spawn_program("live view", program, &args.argv())?);
+            n_monitors += 1;
+        }
         children.insert(
             0,
             spawn(
@@ -326,7 +378,7 @@ fn supervise(
                     report_json: Some(report_path.to_path_buf()),
                     json: false,
                     expect_recorders: usize::from(record.is_some()),
-                    expect_monitors: usize::from(Progress::wanted(display)),
+                    expect_monitors: n_monitors,
                     expect_pids,
                 }),
             )?,

@@ -46,6 +46,19 @@ pub struct RunArgs {
     /// `hil run` prints the variables it needs and the plant waits for it. Repeatable.
     #[arg(long, value_name = "ID")]
     pub attach: Vec<u32>,
+    /// Controller ID runs on another host through the Zenoh bridge (adds it to the
+    /// scenario's [remote] section); there, run `hil bridge zenoh controller --connect
+    /// tcp/THIS_HOST:7447`. Repeatable.
+    #[arg(long, value_name = "ID")]
+    pub remote: Vec<u32>,
+    /// Zenoh endpoint the plant side listens on for remote controllers (replaces the
+    /// scenario's remote.listen, default tcp/0.0.0.0:7447). Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh_listen: Vec<String>,
+    /// Zenoh endpoint the plant side connects to (a router, or a listening controller side;
+    /// replaces remote.connect). Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh_connect: Vec<String>,
 }
 
 /// `hil run` arguments: the scenario ([`RunArgs`]) plus where to record the run.
@@ -61,6 +74,10 @@ pub struct RunCommandArgs {
     /// file, or from a recording in the working directory if --record is not given).
     #[arg(long, value_name = "DIR")]
     pub plot: Option<PathBuf>,
+    /// Serve the run live over the Foxglove WebSocket protocol on ADDR (default
+    /// 127.0.0.1:8765; the `hil-live` program, built with `cargo build --release -p hil-live`).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = crate::remote::DEFAULT_LIVE_ADDR)]
+    pub live: Option<String>,
 }
 
 /// Loads the scenario and applies the command-line overrides, then validates everything,
@@ -117,6 +134,7 @@ pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
         c.command.clear();
         c.attach = true;
     }
+    apply_remote_flags(&mut scenario, args);
     let origin = if args_override_anything(args) {
         format!("{origin} with command-line overrides")
     } else {
@@ -125,13 +143,35 @@ pub fn resolve_scenario(args: &RunArgs) -> anyhow::Result<Scenario> {
     scenario.validate(&origin)?;
     plant_server::server::build_plant(&scenario).with_context(|| origin.clone())?;
     for (idx, c) in scenario.controllers.iter().enumerate() {
-        // The user's own programs are validated by starting them; ours are built here.
+        // The user's own programs are validated by starting them; ours are built here (a
+        // remote one too: the controller side runs this very scenario).
         if !c.is_external() {
             controllers::process::build_for_scenario(&scenario, idx)
                 .with_context(|| origin.clone())?;
         }
     }
     Ok(scenario)
+}
+
+/// `--remote`, `--zenoh-listen`, `--zenoh-connect`: into the scenario's `[remote]` section.
+fn apply_remote_flags(scenario: &mut Scenario, args: &RunArgs) {
+    if args.remote.is_empty() && args.zenoh_listen.is_empty() && args.zenoh_connect.is_empty() {
+        return;
+    }
+    let remote = scenario
+        .remote
+        .get_or_insert_with(|| runtime::scenario::RemoteConfig::new(Vec::new()));
+    for id in &args.remote {
+        if !remote.controllers.contains(id) {
+            remote.controllers.push(*id);
+        }
+    }
+    if !args.zenoh_listen.is_empty() {
+        remote.listen = args.zenoh_listen.clone();
+    }
+    if !args.zenoh_connect.is_empty() {
+        remote.connect = args.zenoh_connect.clone();
+    }
 }
 
 fn args_override_anything(args: &RunArgs) -> bool {
@@ -142,4 +182,7 @@ fn args_override_anything(args: &RunArgs) -> bool {
         || args.mode.is_some()
         || args.load_position_m.is_some()
         || !args.attach.is_empty()
+        || !args.remote.is_empty()
+        || !args.zenoh_listen.is_empty()
+        || !args.zenoh_connect.is_empty()
 }

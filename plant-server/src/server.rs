@@ -420,6 +420,14 @@ impl<S: Service> Loop<'_, S> {
         }
     }
 
+    /// How many sample subscribers a publish must reach: the connected ones, but no more
+    /// than the planned consumers (controllers and recorders); the others are monitors (the
+    /// live view), which lose display updates, not data.
+    fn sample_expected(&self) -> usize {
+        let planned = self.scenario.controllers.len() + self.options.expect_recorders;
+        self.services.sample_subscriber_count().min(planned)
+    }
+
     fn publish_telemetry(&mut self, telemetry: &Telemetry) -> Result<(), ServerError> {
         let expected = telemetry_expected(&self.services, self.options);
         self.telemetry_tx.send(telemetry, expected)?;
@@ -529,8 +537,7 @@ pub fn run<S: Service>(
         let mut telemetry = cycle_telemetry(seq, period, lateness_ns, plant.as_ref());
         let publish_ns = monotonic_ns();
         let sample = cycle_sample(seq, period, &measurement, sample_status, &info, publish_ns);
-        lp.sample_tx
-            .send(&sample, lp.services.sample_subscriber_count())?;
+        lp.sample_tx.send(&sample, lp.sample_expected())?;
         telemetry.sample_publish_ns = publish_ns;
 
         let mut collected = lp.collect(

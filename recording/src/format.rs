@@ -290,6 +290,58 @@ pub struct EventRecord {
     pub message: String,
 }
 
+/// The events a telemetry record raises (on `/events`): one per flag among deadline miss,
+/// fault, saturation and rejected command.
+pub fn telemetry_events(t: &Telemetry) -> impl Iterator<Item = EventRecord> + '_ {
+    const EVENTS: [(u32, &str, &str); 4] = [
+        (
+            wire::TELEMETRY_DEADLINE_MISS,
+            event_kind::DEADLINE_MISS,
+            "the command for this cycle missed its deadline",
+        ),
+        (
+            wire::TELEMETRY_FAULT,
+            event_kind::FAULT,
+            "the plant is in fault stop",
+        ),
+        (
+            wire::TELEMETRY_SATURATED,
+            event_kind::SATURATION,
+            "a drive voltage was clipped at the bus voltage",
+        ),
+        (
+            wire::TELEMETRY_REJECTED,
+            event_kind::REJECTED_COMMAND,
+            "a command was rejected (see the plant-server log)",
+        ),
+    ];
+    EVENTS
+        .into_iter()
+        .filter(|(flag, _, _)| t.flags & flag != 0)
+        .map(|(_, kind, text)| EventRecord {
+            seq: t.seq,
+            kind: kind.to_string(),
+            message: format!("cycle {}: {text}", t.seq),
+        })
+}
+
+/// The event of the end-of-run sample (on `/events`).
+pub fn end_of_run_event(s: &Sample) -> EventRecord {
+    EventRecord {
+        seq: s.seq,
+        kind: event_kind::END_OF_RUN.to_string(),
+        message: format!(
+            "end of run after {} cycles{}",
+            s.seq,
+            if s.status & wire::SAMPLE_FAULT != 0 {
+                " (fault)"
+            } else {
+                ""
+            }
+        ),
+    }
+}
+
 /// Counts of one topic, as printed and stored in the `recording` metadata.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct TopicCount {

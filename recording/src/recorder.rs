@@ -28,7 +28,8 @@ use runtime::scenario::Scenario;
 use runtime::wire::{self, Command, RecorderProgress, Sample, Telemetry};
 
 use crate::format::{
-    event_kind, CommandRecord, EventRecord, LatencyRecord, SampleRecord, TelemetryRecord,
+    end_of_run_event, event_kind, telemetry_events, CommandRecord, EventRecord, LatencyRecord,
+    SampleRecord, TelemetryRecord,
     TopicCount, TOPIC_COMMAND, TOPIC_EVENTS, TOPIC_LATENCY, TOPIC_SAMPLE, TOPIC_TELEMETRY,
 };
 use crate::writer::Writer;
@@ -330,19 +331,7 @@ fn on_sample(out: &mut Writer, tracker: &mut Tracker, s: &Sample) -> anyhow::Res
     if s.status & wire::SAMPLE_END_OF_RUN != 0 {
         // Not a cycle: it only tells the controllers (and us) that the run is over.
         tracker.end_of_run_seq = Some(s.seq);
-        let event = EventRecord {
-            seq: s.seq,
-            kind: event_kind::END_OF_RUN.to_string(),
-            message: format!(
-                "end of run after {} cycles{}",
-                s.seq,
-                if s.status & wire::SAMPLE_FAULT != 0 {
-                    " (fault)"
-                } else {
-                    ""
-                }
-            ),
-        };
+        let event = end_of_run_event(s);
         return out.write(TOPIC_EVENTS, s.sim_time_ns, s.publish_ns, &event);
     }
     tracker.samples.recorded += 1;
@@ -392,37 +381,8 @@ fn on_telemetry(out: &mut Writer, tracker: &mut Tracker, t: &Telemetry) -> anyho
     if t.flags & wire::TELEMETRY_DEADLINE_MISS != 0 {
         tracker.miss_cycles.insert(t.seq);
     }
-    let events = [
-        (
-            wire::TELEMETRY_DEADLINE_MISS,
-            event_kind::DEADLINE_MISS,
-            "the command for this cycle missed its deadline",
-        ),
-        (
-            wire::TELEMETRY_FAULT,
-            event_kind::FAULT,
-            "the plant is in fault stop",
-        ),
-        (
-            wire::TELEMETRY_SATURATED,
-            event_kind::SATURATION,
-            "a drive voltage was clipped at the bus voltage",
-        ),
-        (
-            wire::TELEMETRY_REJECTED,
-            event_kind::REJECTED_COMMAND,
-            "a command was rejected (see the plant-server log)",
-        ),
-    ];
-    for (flag, kind, text) in events {
-        if t.flags & flag != 0 {
-            let event = EventRecord {
-                seq: t.seq,
-                kind: kind.to_string(),
-                message: format!("cycle {}: {text}", t.seq),
-            };
-            out.write(TOPIC_EVENTS, log_time, publish_time, &event)?;
-        }
+    for event in telemetry_events(t) {
+        out.write(TOPIC_EVENTS, log_time, publish_time, &event)?;
     }
     Ok(())
 }

@@ -294,9 +294,9 @@ pub struct HilServices<S: Service> {
 pub struct ServiceLimits {
     /// Command publishers: the controllers (or the CAN drive-sims standing in for them).
     pub command_publishers: usize,
-    /// Sample subscribers: the controllers (or drive-sims) and the recorders.
+    /// Sample subscribers: the controllers (or drive-sims), the recorders and the monitors.
     pub sample_subscribers: usize,
-    /// Command subscribers: the plant and the recorders.
+    /// Command subscribers: the plant, the recorders and the monitors.
     pub command_subscribers: usize,
     /// Telemetry subscribers: the recorders and the monitors.
     pub telemetry_subscribers: usize,
@@ -306,12 +306,13 @@ pub struct ServiceLimits {
 
 impl ServiceLimits {
     /// The limits of a plant with `n_controllers` controllers, `n_recorders` recorders and
-    /// `n_monitors` monitors.
+    /// `n_monitors` monitors. A monitor watches Telemetry (the progress display) or every
+    /// topic (the live view), so each has a slot on every topic.
     pub fn for_run(n_controllers: usize, n_recorders: usize, n_monitors: usize) -> Self {
         Self {
             command_publishers: n_controllers.max(1),
-            sample_subscribers: (n_controllers + n_recorders).max(1),
-            command_subscribers: 1 + n_recorders,
+            sample_subscribers: (n_controllers + n_recorders + n_monitors).max(1),
+            command_subscribers: 1 + n_recorders + n_monitors,
             telemetry_subscribers: (n_recorders + n_monitors).max(1),
             recorders: n_recorders.max(1),
         }
@@ -605,6 +606,19 @@ impl<S: Service> HilServices<S> {
             &self.names.telemetry,
             MAX_SUBSCRIBER_BUFFER,
         )
+    }
+
+    /// A sample subscriber for a monitor (the live view): like [`HilServices::telemetry_monitor`],
+    /// the deepest buffer and no event listener; the plant does not count it as a consumer
+    /// a Sample must reach.
+    pub fn sample_monitor(&self) -> Result<Receiver<S, Sample>, IpcError> {
+        Receiver::new_without_event(&self.sample, &self.names.sample, MAX_SUBSCRIBER_BUFFER)
+    }
+
+    /// A command subscriber for a monitor (the live view): the deepest buffer, no event
+    /// listener.
+    pub fn command_monitor(&self) -> Result<Receiver<S, Command>, IpcError> {
+        Receiver::new_without_event(&self.command, &self.names.command, MAX_SUBSCRIBER_BUFFER)
     }
 
     /// Publisher of a recorder's progress (the recorder).

@@ -99,6 +99,42 @@ pub fn pin_child_to_cpu(
     }
 }
 
+/// A program of the workspace that is not part of `hil` (its dependencies would add minutes
+/// to the build of `hil` alone): found next to the running executable, as `cargo build`
+/// puts every binary of a profile in one directory.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{program} is not built: {} does not exist; build it with `cargo build --release -p {package}` (or without --release for a debug hil)", .path.display())]
+pub struct SiblingMissing {
+    /// Program name.
+    pub program: String,
+    /// Its package.
+    pub package: String,
+    /// Where it was looked for.
+    pub path: std::path::PathBuf,
+}
+
+/// The path of `program` (of cargo package `package`) next to the running executable, or
+/// an error that names the `cargo build` command that makes it.
+pub fn sibling_executable(
+    program: &str,
+    package: &str,
+) -> Result<std::path::PathBuf, SiblingMissing> {
+    let exe = std::env::current_exe().unwrap_or_default();
+    let path = exe
+        .parent()
+        .unwrap_or(std::path::Path::new("."))
+        .join(program);
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(SiblingMissing {
+            program: program.to_string(),
+            package: package.to_string(),
+            path,
+        })
+    }
+}
+
 /// The exit code of a binary whose work returned `result`, printing an error as one line
 /// `role: error: cause: cause` on stderr (the one place errors of a process are printed).
 pub fn exit_code<E>(role: &str, result: Result<i32, E>) -> i32

@@ -33,6 +33,71 @@ pub struct Scenario {
     /// The controllers' nominal model, when it is not the plant's own parameter file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nominal: Option<NominalConfig>,
+    /// Controllers that run on another host, reached through the Zenoh bridge.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub remote: Option<RemoteConfig>,
+}
+
+/// `[remote]`: controllers that run on another host and reach the plant through the Zenoh
+/// bridge (`hil-zenoh`), with the Zenoh session's settings. Absent fields keep Zenoh's
+/// defaults where they serve (peer mode); the listen endpoint defaults to Zenoh's port.
+///
+/// ```toml
+/// [remote]
+/// controllers = [1]                       # run by `hil bridge zenoh controller` on the other host
+/// listen = ["tcp/0.0.0.0:7447"]           # the plant side listens here (the default)
+/// # connect = ["tcp/plant-host:7447"]     # or connects (then the controller side listens)
+/// # mode = "peer"                         # or "client" (through a Zenoh router)
+/// # multicast_scouting = false            # Zenoh's LAN discovery (off: endpoints only)
+/// # lowlatency = true                     # Zenoh's low-latency unicast transport
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteConfig {
+    /// Ids of the `[[controller]]`s that run remotely.
+    pub controllers: Vec<u32>,
+    /// Zenoh mode of the plant side's session: `peer` or `client`.
+    #[serde(default = "default_zenoh_mode")]
+    pub mode: String,
+    /// Endpoints the plant side listens on (`tcp/HOST:PORT`).
+    #[serde(default = "default_zenoh_listen")]
+    pub listen: Vec<String>,
+    /// Endpoints the plant side connects to (a router, or a listening controller side).
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Zenoh's multicast scouting (discovery on the LAN).
+    #[serde(default)]
+    pub multicast_scouting: bool,
+    /// Zenoh's low-latency unicast transport (both sides must enable it to use it).
+    #[serde(default = "default_true")]
+    pub lowlatency: bool,
+}
+
+/// Zenoh's registered port, where the plant side listens unless the scenario says otherwise.
+pub const DEFAULT_ZENOH_LISTEN: &str = "tcp/0.0.0.0:7447";
+
+fn default_zenoh_mode() -> String {
+    "peer".to_string()
+}
+fn default_zenoh_listen() -> Vec<String> {
+    vec![DEFAULT_ZENOH_LISTEN.to_string()]
+}
+fn default_true() -> bool {
+    true
+}
+
+impl RemoteConfig {
+    /// The `[remote]` section for `controllers` with every default.
+    pub fn new(controllers: Vec<u32>) -> Self {
+        Self {
+            controllers,
+            mode: default_zenoh_mode(),
+            listen: default_zenoh_listen(),
+            connect: Vec::new(),
+            multicast_scouting: false,
+            lowlatency: true,
+        }
+    }
 }
 
 /// `[nominal]`: the model the control laws design from, separate from the simulated plant.
@@ -608,6 +673,10 @@ impl Scenario {
             }
         }
 
+        if let Some(remote) = &self.remote {
+            self.validate_remote(remote, origin)?;
+        }
+
         let mut owned = 0u32;
         let mut ids = Vec::new();
         for (idx, c) in self.controllers.iter().enumerate() {
@@ -671,6 +740,49 @@ impl Scenario {
             }
         }
         Ok(())
+    }
+
+    fn validate_remote(&self, remote: &RemoteConfig, origin: &str) -> Result<(), ScenarioError> {
+        let invalid = |field: &str, message: String| ScenarioError::Invalid {
+            origin: origin.to_string(),
+            field: format!("remote.{field}"),
+            message,
+        };
+        if remote.controllers.is_empty() {
+            return Err(invalid("controllers", "must name at least one controller id".into()));
+        }
+        for (idx, id) in remote.controllers.iter().enumerate() {
+            if !self.controllers.iter().any(|c| c.id == *id) {
+                let known: Vec<String> = self.controllers.iter().map(|c| c.id.to_string()).collect();
+                return Err(invalid(
+                    "controllers",
+                    format!("names controller {id}, which the scenario does not have (its controllers: {})", known.join(", ")),
+                ));
+            }
+            if remote.controllers[..idx].contains(id) {
+                return Err(invalid("controllers", format!("names controller {id} twice")));
+            }
+        }
+        if remote.mode != "peer" && remote.mode != "client" {
+            return Err(invalid("mode", format!("must be \"peer\" or \"client\" (got {:?})", remote.mode)));
+        }
+        if remote.listen.is_empty() && remote.connect.is_empty() && !remote.multicast_scouting {
+            return Err(invalid(
+                "listen",
+                "and remote.connect are both empty and multicast scouting is off: the two sides cannot meet".into(),
+            ));
+        }
+        for (field, endpoints) in [("listen", &remote.listen), ("connect", &remote.connect)] {
+            if let Some(bad) = endpoints.iter().find(|e| !e.contains('/') || e.ends_with('/')) {
+                return Err(invalid(field, format!("{bad:?} is not a Zenoh endpoint (PROTOCOL/ADDRESS, e.g. tcp/192.0.2.1:7447)")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether controller `id` runs on another host (`[remote] controllers`).
+    pub fn is_remote(&self, id: u32) -> bool {
+        self.remote.as_ref().is_some_and(|r| r.controllers.contains(&id))
     }
 
     /// The wait strategy of controller `index` (its own `wait`, else `run.controller_wait`),
@@ -778,6 +890,28 @@ mod tests {
             format!("{DEFAULT_SCENARIO_TOML}\n[nominal]\nscale = {{ mass_crossbeam_kg = -1.0 }}\n");
         let err = Scenario::parse(&bad, "n.toml").unwrap_err().to_string();
         assert!(err.contains("nominal.scale.mass_crossbeam_kg"), "{err}");
+    }
+
+    #[test]
+    fn a_remote_section_names_controllers_of_the_scenario_and_zenoh_endpoints() {
+        let text = format!("{DEFAULT_SCENARIO_TOML}\n[remote]\ncontrollers = [1]\n");
+        let s = Scenario::parse(&text, "r.toml").unwrap();
+        assert_eq!(s.remote, Some(RemoteConfig::new(vec![1])));
+        assert!(s.is_remote(1) && !s.is_remote(2));
+        assert_eq!(Scenario::parse(&s.to_toml(), "again").unwrap(), s);
+        assert_eq!(Scenario::default_scenario().remote, None);
+        for (extra, field) in [
+            ("controllers = [7]", "remote.controllers"),
+            ("controllers = []", "remote.controllers"),
+            ("controllers = [1]\nmode = \"router\"", "remote.mode"),
+            ("controllers = [1]\nlisten = [\"7447\"]", "remote.listen"),
+            ("controllers = [1]\nlisten = []", "remote.listen"),
+            ("controllers = [1]\nport = 1", "port"),
+        ] {
+            let text = format!("{DEFAULT_SCENARIO_TOML}\n[remote]\n{extra}\n");
+            let err = Scenario::parse(&text, "r.toml").unwrap_err().to_string();
+            assert!(err.contains(field), "{field} not in: {err}");
+        }
     }
 
     #[test]
