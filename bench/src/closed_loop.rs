@@ -78,6 +78,9 @@ fn run_once(mode: Mode, rate_hz: Option<f64>, duration_s: f64) -> anyhow::Result
         json: false,
         keep_workdir: false,
         attach: Vec::new(),
+        remote: Vec::new(),
+        zenoh_listen: Vec::new(),
+        zenoh_connect: Vec::new(),
     };
     let scenario = resolve_scenario(&args)?;
     run_scenario(&scenario, &RunOptions::benchmark())?.into_report()

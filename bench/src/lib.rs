@@ -2,8 +2,8 @@
 //! against a baseline measured in the same run.
 //!
 //! - `hil bench transport`: Sample/Command ping-pong between two processes over our runtime's
-//!   path (one row per wait strategy), raw iceoryx2, a Unix datagram socket, UDP and a
-//!   shared-memory seqlock (the physical limit).
+//!   path (one row per wait strategy), raw iceoryx2, a Unix datagram socket, UDP, a
+//!   shared-memory seqlock (the physical limit), and through the Zenoh bridges on loopback.
 //! - `hil bench can`: a CANopen bus cycle over SocketCAN (vcan) between the real master and
 //!   drive nodes in two processes, next to the shared-memory round trip between the same
 //!   processes, plus the computed wire time of the cycle's frames on a real bus.
@@ -23,7 +23,8 @@
 //!
 //! ```text
 //! scaling     -> transport, harness
-//! transport   -> seqlock, harness
+//! transport   -> seqlock, zenoh, harness
+//! zenoh       -> transport (its peer), harness
 //! seqlock     -> harness
 //! can         -> harness
 //! closed_loop -> harness
@@ -49,6 +50,7 @@ mod scaling;
 mod sdk;
 mod seqlock;
 mod transport;
+mod zenoh;
 
 pub use can::{run_can, run_can_peer, CanArgs, CanPeerArgs};
 pub use closed_loop::{run_loop, LoopArgs};

@@ -17,6 +17,9 @@
 //! - `uds`: a blocking Unix datagram socket pair (named sockets).
 //! - `udp`: blocking UDP sockets on 127.0.0.1.
 //! - `seqlock`: two cache-line slots in a shared file, busy polling a sequence counter.
+//! - `zenoh`: through the Zenoh bridges (`hil-zenoh`) on loopback, shared memory at either
+//!   end (`crate::zenoh`); the CPU column counts the measuring process and the answering
+//!   peer, not the two bridges.
 
 use std::net::UdpSocket;
 use std::os::unix::net::UnixDatagram;
@@ -100,9 +103,11 @@ pub enum Transport {
     Uds,
     /// UDP on 127.0.0.1, blocking.
     Udp,
+    /// Through both Zenoh bridges on 127.0.0.1 (`hil-zenoh`), shared memory at either end.
+    Zenoh,
 }
 
-const ALL_TRANSPORTS: [Transport; 8] = [
+const ALL_TRANSPORTS: [Transport; 9] = [
     Transport::Seqlock,
     Transport::Iceoryx2Poll,
     Transport::HilSpin,
@@ -111,6 +116,7 @@ const ALL_TRANSPORTS: [Transport; 8] = [
     Transport::HilPredictive,
     Transport::Uds,
     Transport::Udp,
+    Transport::Zenoh,
 ];
 
 impl Transport {
@@ -125,6 +131,7 @@ impl Transport {
             Self::HilPredictive => "hil-predictive",
             Self::Uds => "uds",
             Self::Udp => "udp",
+            Self::Zenoh => "zenoh",
         }
     }
 
@@ -362,6 +369,9 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
             let own_port = endpoint.port()?.to_string();
             pong(endpoint, args.warmup, &own_port)
         }
+        Transport::Zenoh => bail!(
+            "the zenoh row's far end is `hil-zenoh controller` with a hil-block peer, not this peer"
+        ),
     }
 }
 
@@ -455,6 +465,10 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
             let port = endpoint.port()?.to_string();
             ping(endpoint, transport, &port, plan)
         }
+        Transport::Zenoh => {
+            let program = crate::zenoh::bridge_program()?;
+            crate::zenoh::measure(&program, plan.warmup, plan.iterations, plan.peer_cpu)
+        }
     }
 }
 
@@ -524,6 +538,12 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
     let default_wait = default_controller_wait();
     let mut rows = Vec::new();
     for transport in transports {
+        if transport == Transport::Zenoh && args.only.is_empty() {
+            if let Err(missing) = crate::zenoh::bridge_program() {
+                eprintln!("hil bench transport: zenoh row left out: {missing}");
+                continue;
+            }
+        }
         if !args.json {
             eprintln!(
                 "hil bench transport: {} ({} + {} round trips)",
