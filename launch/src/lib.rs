@@ -26,8 +26,8 @@ use crate::progress::Progress;
 pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
 
 mod child;
-pub mod remote;
 pub mod progress;
+pub mod remote;
 mod resolve;
 
 /// The outcome of `hil run`.
@@ -281,10 +281,7 @@ fn supervise(
     let live_program = match live {
         Some(addr) => Some({
             remote::split_live_addr(addr)?;
-            runtime::process::sibling_executable(
-            remote::LIVE_PROGRAM,
-            remote::LIVE_PROGRAM,
-        )?
+            runtime::process::sibling_executable(remote::LIVE_PROGRAM, remote::LIVE_PROGRAM)?
         }),
         None => None,
     };

@@ -30,8 +30,7 @@ pub struct Cli {
 pub fn main_with(cli: Cli) -> anyhow::Result<i32> {
     let args = cli.args;
     let stop = runtime::signals::install_stop_flag();
-    let mut decimator =
-        Decimator::new(args.rate_hz, monotonic_ns()).map_err(anyhow::Error::msg)?;
+    let mut decimator = Decimator::new(args.rate_hz, monotonic_ns()).map_err(anyhow::Error::msg)?;
     runtime::names::validate_instance(&args.instance).map_err(anyhow::Error::msg)?;
     if !(args.startup_timeout_s.is_finite()
         && args.startup_timeout_s > 0.0

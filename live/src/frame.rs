@@ -58,8 +58,8 @@ impl Frame {
 
     fn push_event(&mut self, log_time_ns: u64, event: EventRecord) {
         // Faults and the end of the run always get through.
-        let important = event.kind == format::event_kind::FAULT
-            || event.kind == format::event_kind::END_OF_RUN;
+        let important =
+            event.kind == format::event_kind::FAULT || event.kind == format::event_kind::END_OF_RUN;
         if self.events.len() < MAX_EVENTS_PER_FRAME || important {
             self.events.push((log_time_ns, event));
         } else {
@@ -159,7 +159,11 @@ mod tests {
             status: wire::SAMPLE_END_OF_RUN,
             ..Sample::default()
         });
-        assert_eq!(frame.sample.unwrap().seq, 99, "the end-of-run sample is an event");
+        assert_eq!(
+            frame.sample.unwrap().seq,
+            99,
+            "the end-of-run sample is an event"
+        );
         assert_eq!(frame.telemetry.unwrap().seq, 100);
         assert_eq!(frame.commands.len(), 2);
         assert!(frame.commands.iter().all(|c| c.sample_seq == 99));

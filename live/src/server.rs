@@ -46,7 +46,11 @@ impl LiveServer {
             .map(|channel| {
                 ChannelBuilder::new(channel.topic)
                     .message_encoding("json")
-                    .schema(Schema::new(channel.schema_name, "jsonschema", channel.schema))
+                    .schema(Schema::new(
+                        channel.schema_name,
+                        "jsonschema",
+                        channel.schema,
+                    ))
                     .context(&context)
                     .build_raw()
                     .map_err(|e| LiveError::Server {
@@ -104,7 +108,11 @@ impl LiveServer {
     /// Logs a frame on the channels, with the recording's log times (simulated time).
     pub fn send(&mut self, frame: &Frame) {
         if let Some(sample) = &frame.sample {
-            self.log(format::TOPIC_SAMPLE, sample.sim_time_ns, &SampleRecord::new(sample));
+            self.log(
+                format::TOPIC_SAMPLE,
+                sample.sim_time_ns,
+                &SampleRecord::new(sample),
+            );
         }
         let period_ns = frame
             .sample

@@ -23,7 +23,10 @@ use crate::frame::Frame;
 pub struct Source {
     // Field order is drop order: ports before the services, the services before the node.
     telemetry: Receiver<ipc::Service, Telemetry>,
-    streams: Option<(Receiver<ipc::Service, Sample>, Receiver<ipc::Service, Command>)>,
+    streams: Option<(
+        Receiver<ipc::Service, Sample>,
+        Receiver<ipc::Service, Command>,
+    )>,
     services: HilServices<ipc::Service>,
     _node: runtime::iceoryx2::node::Node<ipc::Service>,
     plant_seen: bool,

@@ -58,10 +58,14 @@ fn the_layout_plots_fields_of_the_live_channels_and_configures_every_panel() {
                     .iter()
                     .find(|s| s.contains(&declared))
                     .unwrap_or_else(|| panic!("{id}: no script outputs {topic}"));
-                assert!(script.contains(field), "{id}: the script has no field {field}");
-                for input in ["\"/telemetry\""] {
-                    assert!(script.contains(input));
-                }
+                assert!(
+                    script.contains(field),
+                    "{id}: the script has no field {field}"
+                );
+                assert!(
+                    script.contains("\"/telemetry\""),
+                    "{id}: the script reads /telemetry"
+                );
             } else {
                 let channel = channels
                     .iter()

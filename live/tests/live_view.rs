@@ -151,14 +151,12 @@ fn a_viewer_that_connects_during_the_run_sees_the_recordings_channels_and_its_me
 
     // Every message is the recording's record of the same cycle, at the same log time.
     let rec = recording::reader::load(&mcap).expect("the run's recording");
-    let samples: BTreeMap<u64, Value> =
-        rec.samples.iter().map(|s| (s.seq, to_value(s))).collect();
+    let samples: BTreeMap<u64, Value> = rec.samples.iter().map(|s| (s.seq, to_value(s))).collect();
     let sample_time: BTreeMap<u64, u64> =
         rec.samples.iter().map(|s| (s.seq, s.sim_time_ns)).collect();
     let telemetry: BTreeMap<u64, Value> =
         rec.telemetry.iter().map(|t| (t.seq, to_value(t))).collect();
-    let latency: BTreeMap<u64, Value> =
-        rec.latency.iter().map(|l| (l.seq, to_value(l))).collect();
+    let latency: BTreeMap<u64, Value> = rec.latency.iter().map(|l| (l.seq, to_value(l))).collect();
     let commands: BTreeMap<(u32, u64), Value> = rec
         .commands
         .iter()
@@ -187,7 +185,10 @@ fn a_viewer_that_connects_during_the_run_sees_the_recordings_channels_and_its_me
             format::TOPIC_COMMAND => {
                 let id = message["controller_id"].as_u64().expect("id") as u32;
                 let seq = message["sample_seq"].as_u64().expect("sample_seq");
-                assert_eq!(*log_time, sample_time[&seq], "a command at its sample's time");
+                assert_eq!(
+                    *log_time, sample_time[&seq],
+                    "a command at its sample's time"
+                );
                 (commands.get(&(id, seq)), seq * 16 + u64::from(id))
             }
             _ => {
@@ -207,7 +208,10 @@ fn a_viewer_that_connects_during_the_run_sees_the_recordings_channels_and_its_me
             }
         };
         if let Some(recorded) = recorded {
-            assert_eq!(message, recorded, "{topic} message differs from the recording");
+            assert_eq!(
+                message, recorded,
+                "{topic} message differs from the recording"
+            );
         } else if topic != format::TOPIC_EVENTS {
             panic!("{topic} message {message} is not in the recording");
         }
@@ -220,7 +224,9 @@ fn a_viewer_that_connects_during_the_run_sees_the_recordings_channels_and_its_me
     }
     assert_eq!(seen.closed, "end_of_run", "{seen:?}");
     assert!(
-        rec.events.iter().any(|e| e.kind == format::event_kind::END_OF_RUN),
+        rec.events
+            .iter()
+            .any(|e| e.kind == format::event_kind::END_OF_RUN),
         "the recording ends the run"
     );
 
@@ -276,7 +282,14 @@ fn a_stopped_live_view_misses_display_updates_and_costs_the_plant_no_deliveries(
     let args = run_args(
         &inst,
         &live,
-        &["--mode", "realtime", "--rate-hz", "2000", "--duration-s", "8"],
+        &[
+            "--mode",
+            "realtime",
+            "--rate-hz",
+            "2000",
+            "--duration-s",
+            "8",
+        ],
     );
     let mut run = Command::new(hil_bin())
         .args(&args)
@@ -318,10 +331,17 @@ fn a_stopped_live_view_misses_display_updates_and_costs_the_plant_no_deliveries(
     // It did fall behind: it says how many cycles it did not see.
     let missed: u64 = text
         .lines()
-        .find_map(|l| l.split(" cycles not seen").next().filter(|_| l.contains("not seen")))
+        .find_map(|l| {
+            l.split(" cycles not seen")
+                .next()
+                .filter(|_| l.contains("not seen"))
+        })
         .and_then(|head| head.rsplit(' ').next()?.parse().ok())
         .unwrap_or_else(|| panic!("no count of missed cycles: {text}"));
-    assert!(missed > 0, "the view was stopped for 5 s and missed nothing: {text}");
+    assert!(
+        missed > 0,
+        "the view was stopped for 5 s and missed nothing: {text}"
+    );
     assert!(leftover_files(&inst).is_empty());
 }
 
@@ -329,6 +349,9 @@ fn a_stopped_live_view_misses_display_updates_and_costs_the_plant_no_deliveries(
 fn a_live_address_that_is_not_host_and_port_is_a_clear_error() {
     let inst = instance("live-bad");
     let stderr = hil_fails(&["run", "--instance", &inst, "--live", "nonsense"]);
-    assert!(stderr.contains("--live") && stderr.contains("HOST:PORT"), "{stderr}");
+    assert!(
+        stderr.contains("--live") && stderr.contains("HOST:PORT"),
+        "{stderr}"
+    );
     assert!(leftover_files(&inst).is_empty());
 }

@@ -612,8 +612,7 @@ pub fn run<S: Service>(
     if let Ok(m) = sensors.measure(plant.as_ref()) {
         last.encoder_counts = m.encoder_counts;
     }
-    lp.sample_tx
-        .send(&last, lp.services.sample_subscriber_count())?;
+    lp.sample_tx.send(&last, lp.sample_expected())?;
 
     let mut final_position = [0.0; MAX_ENCODERS];
     plant.encoder_positions_m(&mut final_position[..info.n_encoders]);

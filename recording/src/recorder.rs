@@ -29,8 +29,8 @@ use runtime::wire::{self, Command, RecorderProgress, Sample, Telemetry};
 
 use crate::format::{
     end_of_run_event, event_kind, telemetry_events, CommandRecord, EventRecord, LatencyRecord,
-    SampleRecord, TelemetryRecord,
-    TopicCount, TOPIC_COMMAND, TOPIC_EVENTS, TOPIC_LATENCY, TOPIC_SAMPLE, TOPIC_TELEMETRY,
+    SampleRecord, TelemetryRecord, TopicCount, TOPIC_COMMAND, TOPIC_EVENTS, TOPIC_LATENCY,
+    TOPIC_SAMPLE, TOPIC_TELEMETRY,
 };
 use crate::writer::Writer;
 

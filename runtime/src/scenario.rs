@@ -749,22 +749,32 @@ impl Scenario {
             message,
         };
         if remote.controllers.is_empty() {
-            return Err(invalid("controllers", "must name at least one controller id".into()));
+            return Err(invalid(
+                "controllers",
+                "must name at least one controller id".into(),
+            ));
         }
         for (idx, id) in remote.controllers.iter().enumerate() {
             if !self.controllers.iter().any(|c| c.id == *id) {
-                let known: Vec<String> = self.controllers.iter().map(|c| c.id.to_string()).collect();
+                let known: Vec<String> =
+                    self.controllers.iter().map(|c| c.id.to_string()).collect();
                 return Err(invalid(
                     "controllers",
                     format!("names controller {id}, which the scenario does not have (its controllers: {})", known.join(", ")),
                 ));
             }
             if remote.controllers[..idx].contains(id) {
-                return Err(invalid("controllers", format!("names controller {id} twice")));
+                return Err(invalid(
+                    "controllers",
+                    format!("names controller {id} twice"),
+                ));
             }
         }
         if remote.mode != "peer" && remote.mode != "client" {
-            return Err(invalid("mode", format!("must be \"peer\" or \"client\" (got {:?})", remote.mode)));
+            return Err(invalid(
+                "mode",
+                format!("must be \"peer\" or \"client\" (got {:?})", remote.mode),
+            ));
         }
         if remote.listen.is_empty() && remote.connect.is_empty() && !remote.multicast_scouting {
             return Err(invalid(
@@ -773,7 +783,10 @@ impl Scenario {
             ));
         }
         for (field, endpoints) in [("listen", &remote.listen), ("connect", &remote.connect)] {
-            if let Some(bad) = endpoints.iter().find(|e| !e.contains('/') || e.ends_with('/')) {
+            if let Some(bad) = endpoints
+                .iter()
+                .find(|e| !e.contains('/') || e.ends_with('/'))
+            {
                 return Err(invalid(field, format!("{bad:?} is not a Zenoh endpoint (PROTOCOL/ADDRESS, e.g. tcp/192.0.2.1:7447)")));
             }
         }
@@ -782,7 +795,9 @@ impl Scenario {
 
     /// Whether controller `id` runs on another host (`[remote] controllers`).
     pub fn is_remote(&self, id: u32) -> bool {
-        self.remote.as_ref().is_some_and(|r| r.controllers.contains(&id))
+        self.remote
+            .as_ref()
+            .is_some_and(|r| r.controllers.contains(&id))
     }
 
     /// The wait strategy of controller `index` (its own `wait`, else `run.controller_wait`),
