@@ -27,7 +27,8 @@
 //! zenoh       -> transport (its peer), harness
 //! seqlock     -> harness
 //! can         -> harness
-//! closed_loop -> harness
+//! closed_loop -> baseline, harness
+//! baseline    -> (no module of this crate)
 //! model       -> (no module of this crate)
 //! harness     -> (no module of this crate; inside it round_trip -> endpoint, peer and
 //!                 raw -> endpoint)
@@ -42,6 +43,8 @@
 //! baseline. `model` uses only the `models` crate.
 #![deny(missing_docs)]
 
+mod baseline;
+mod breakdown;
 mod can;
 mod closed_loop;
 mod harness;
@@ -52,6 +55,7 @@ mod seqlock;
 mod transport;
 mod zenoh;
 
+pub use breakdown::{run_breakdown, BreakdownArgs};
 pub use can::{run_can, run_can_peer, CanArgs, CanPeerArgs};
 pub use closed_loop::{run_loop, LoopArgs};
 pub use model::{run_model, ModelArgs};

@@ -9,7 +9,7 @@
 //! when the end-of-run Sample arrives.
 //!
 //! Rows:
-//! - `hil-*`: our runtime's path (`HilServices`, `Sender::send`, `wait::receive_next`) with
+//! - `hil-*`: our runtime's path (`HilServices`: the sample and command boards, `wait::receive_next`) with
 //!   one wait strategy on both sides. Ping-pong has no period, so the predictive strategy
 //!   gets no expected arrival and behaves as spin-then-block with its spin budget.
 //! - `iceoryx2-poll`: a plain iceoryx2 publisher and subscriber per direction, busy polling,
@@ -33,8 +33,9 @@ use runtime::wait::WaitStrategy;
 use runtime::wire::{as_bytes, from_bytes, Command, Sample};
 use serde::Serialize;
 
+use crate::harness::blackboard::BlackboardEndpoint;
 use crate::harness::endpoint::{
-    default_controller_wait, Endpoint, HilEndpoint, RECEIVE_TIMEOUT_NS,
+    default_controller_wait, Endpoint, HilParent, HilPeer, RECEIVE_TIMEOUT_NS,
 };
 use crate::harness::peer::{pin_to_cpu, Peer};
 use crate::harness::raw::{RawPorts, RawQos};
@@ -91,6 +92,11 @@ pub enum Transport {
     Seqlock,
     /// Raw iceoryx2 publish/subscribe, busy polling.
     Iceoryx2Poll,
+    /// Raw iceoryx2 publish/subscribe, busy polling, the smallest port configuration that
+    /// loses nothing (one message in flight, buffers of 2, safe overflow off), written in place.
+    Iceoryx2Small,
+    /// iceoryx2's blackboard (latest value per key), busy polling the entry's generation.
+    Iceoryx2Blackboard,
     /// Our runtime, wait strategy `spin`.
     HilSpin,
     /// Our runtime, wait strategy `spin-then-block:50`.
@@ -107,9 +113,11 @@ pub enum Transport {
     Zenoh,
 }
 
-const ALL_TRANSPORTS: [Transport; 9] = [
+const ALL_TRANSPORTS: [Transport; 11] = [
     Transport::Seqlock,
     Transport::Iceoryx2Poll,
+    Transport::Iceoryx2Small,
+    Transport::Iceoryx2Blackboard,
     Transport::HilSpin,
     Transport::HilSpinThenBlock,
     Transport::HilBlock,
@@ -125,6 +133,8 @@ impl Transport {
         match self {
             Self::Seqlock => "seqlock",
             Self::Iceoryx2Poll => "iceoryx2-poll",
+            Self::Iceoryx2Small => "iceoryx2-small",
+            Self::Iceoryx2Blackboard => "iceoryx2-blackboard",
             Self::HilSpin => "hil-spin",
             Self::HilSpinThenBlock => "hil-spin-then-block",
             Self::HilBlock => "hil-block",
@@ -159,7 +169,8 @@ impl Transport {
 const RAW_SAMPLE_SERVICE: &str = "bench/raw/sample";
 const RAW_COMMAND_SERVICE: &str = "bench/raw/command";
 
-/// Plain iceoryx2 with iceoryx2's default QoS, the payload copied in and out.
+/// Plain iceoryx2 (iceoryx2's default QoS, or the smallest one), the payload written into
+/// the loaned slot and copied out.
 struct RawEndpoint<Tx, Rx>
 where
     Tx: core::fmt::Debug + ZeroCopySend + Copy + 'static,
@@ -169,28 +180,37 @@ where
 }
 
 impl RawEndpoint<Sample, Command> {
-    fn parent(instance: &str) -> anyhow::Result<Self> {
+    fn parent(instance: &str, qos: RawQos) -> anyhow::Result<Self> {
         let ports = RawPorts::open(
             instance,
             "bench-ping",
             RAW_SAMPLE_SERVICE,
             RAW_COMMAND_SERVICE,
-            RawQos::Defaults,
+            qos,
         )?;
         Ok(Self { ports })
     }
 }
 
 impl RawEndpoint<Command, Sample> {
-    fn peer(instance: &str) -> anyhow::Result<Self> {
+    fn peer(instance: &str, qos: RawQos) -> anyhow::Result<Self> {
         let ports = RawPorts::open(
             instance,
             "bench-pong",
             RAW_COMMAND_SERVICE,
             RAW_SAMPLE_SERVICE,
-            RawQos::Defaults,
+            qos,
         )?;
         Ok(Self { ports })
+    }
+}
+
+impl Transport {
+    fn raw_qos(self) -> RawQos {
+        match self {
+            Self::Iceoryx2Small => RawQos::OneInFlight,
+            _ => RawQos::Defaults,
+        }
     }
 }
 
@@ -344,7 +364,14 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
             args.warmup,
             "",
         ),
-        Transport::Iceoryx2Poll => pong(RawEndpoint::peer(rendezvous)?, args.warmup, ""),
+        Transport::Iceoryx2Poll | Transport::Iceoryx2Small => pong(
+            RawEndpoint::peer(rendezvous, args.transport.raw_qos())?,
+            args.warmup,
+            "",
+        ),
+        Transport::Iceoryx2Blackboard => {
+            pong(BlackboardEndpoint::peer(rendezvous)?, args.warmup, "")
+        }
         Transport::HilSpin
         | Transport::HilSpinThenBlock
         | Transport::HilBlock
@@ -353,7 +380,7 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
                 .transport
                 .wait_strategy()
                 .expect("hil rows have a wait strategy");
-            pong(HilEndpoint::peer(rendezvous, strategy)?, args.warmup, "")
+            pong(HilPeer::open(rendezvous, strategy)?, args.warmup, "")
         }
         Transport::Uds => {
             let endpoint = UdsEndpoint::bind(Path::new(rendezvous), UDS_PEER, UDS_PARENT)?;
@@ -433,8 +460,14 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
             let _ = std::fs::remove_file(&path);
             result
         }
-        Transport::Iceoryx2Poll => {
-            let result = RawEndpoint::parent(&instance)
+        Transport::Iceoryx2Poll | Transport::Iceoryx2Small => {
+            let result = RawEndpoint::parent(&instance, transport.raw_qos())
+                .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
+            runtime::ipc::cleanup_instance(&instance)?;
+            result
+        }
+        Transport::Iceoryx2Blackboard => {
+            let result = BlackboardEndpoint::parent(&instance)
                 .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
             runtime::ipc::cleanup_instance(&instance)?;
             result
@@ -446,7 +479,7 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
             let strategy = transport
                 .wait_strategy()
                 .expect("hil rows have a wait strategy");
-            let result = HilEndpoint::parent(&instance, strategy)
+            let result = HilParent::open(&instance, strategy, 1)
                 .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
             runtime::ipc::cleanup_instance(&instance)?;
             result

@@ -14,17 +14,15 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use runtime::clock::monotonic_ns;
-use runtime::iceoryx2::service::ipc;
-use runtime::ipc::{create_node, HilServices};
 use runtime::wait::WaitStrategy;
 
-use crate::harness::endpoint::HilEndpoint;
+use crate::harness::endpoint::HilParent;
 use crate::harness::round_trip::{ping_pong, Measured};
 use crate::transport::{spawn_peer, Transport};
 
 /// The Zenoh bridge program, or why the row is left out.
 pub(crate) fn bridge_program() -> Result<std::path::PathBuf, runtime::process::SiblingMissing> {
-    runtime::process::sibling_executable("hil-zenoh", "hil-zenoh")
+    runtime::process::own_sibling_executable("hil-zenoh", "hil-zenoh")
 }
 
 /// A bridge process, stopped and reaped when dropped.
@@ -103,9 +101,7 @@ pub(crate) fn measure(
         let scenario_path = dir.join("scenario.toml");
         std::fs::write(&scenario_path, scenario.to_toml())?;
 
-        let mut endpoint = HilEndpoint::parent(&instance, WaitStrategy::Block)?;
-        let node = create_node::<ipc::Service>(&instance, "bench-zenoh-watch")?;
-        let services = HilServices::<ipc::Service>::open(&node, &instance, Duration::from_secs(5))?;
+        let mut endpoint = HilParent::open(&instance, WaitStrategy::Block, 1)?;
         let plant_side = Bridge::start(
             program,
             &[
@@ -126,9 +122,10 @@ pub(crate) fn measure(
         )?;
         let mut peer = spawn_peer(Transport::HilBlock, &local, warmup, peer_cpu)?;
         peer.expect_line("ready")?;
-        // The chain is up when the plant side publishes Commands on our instance.
+        // The chain is up when the plant side writes the command board on our instance (a
+        // Sample posted before its sample reader is there would never be taken).
         let give_up = monotonic_ns() + 15_000_000_000;
-        while services.command_publisher_count() < 1 {
+        while endpoint.command_writer_count() < 1 {
             if monotonic_ns() > give_up {
                 bail!("the Zenoh bridges did not connect within 15 s");
             }

@@ -27,6 +27,12 @@ enum Commands {
         #[command(subcommand)]
         seed: ReproduceCommand,
     },
+    /// Run scenario files and check their `[[expect]]` entries: a table (or JSON), JUnit
+    /// XML with --junit, exit code 0 only if every expectation held.
+    Test(hiltest::cli::TestArgs),
+    /// A misbehaving controller of the scenarios of `hil test` (started by `hil run`).
+    #[command(name = "test-peer", hide = true)]
+    TestPeer(hiltest::peer::PeerArgs),
     /// Many lockstep runs of the seed laws on plants perturbed away from their nominal
     /// model (grid or seeded random), one process pair per CPU; prints the worst and
     /// percentile errors per law and the runs per second.
@@ -183,6 +189,9 @@ enum BenchCommand {
     Can(bench::CanArgs),
     /// Round trip and CPU against the number of controller processes and the payload size.
     Scaling(bench::ScalingArgs),
+    /// Where a round trip goes: each step of iceoryx2 publish-subscribe and of the
+    /// blackboard, timed.
+    Breakdown(bench::BreakdownArgs),
     /// Round trip of a controller written with each SDK (Rust, C, Python) next to the
     /// built-in controller.
     Sdk(bench::SdkArgs),
@@ -231,6 +240,8 @@ fn main() {
         Commands::Design { law } => exit_code("hil design", design(law)),
         Commands::Reproduce { seed } => exit_code("hil reproduce", reproduce(seed)),
         Commands::Sweep(args) => exit_code("hil sweep", sweep(args)),
+        Commands::Test(args) => exit_code("hil test", hiltest::cli::main_with(&args)),
+        Commands::TestPeer(args) => exit_code("test-peer", hiltest::peer::run_peer(&args)),
         Commands::Bench { what } => exit_code("hil bench", bench(what)),
         Commands::PlantServer(args) => {
             exit_code("plant-server", plant_server::cli::main_with(args))
@@ -260,6 +271,7 @@ fn run(command: launch::RunCommandArgs) -> i32 {
             plot: command.plot.clone(),
             display: launch::Display::OnTerminal,
             live: command.live.clone(),
+            hil_exe: None,
         };
         launch::run_scenario(&scenario, &options)
     });
@@ -272,7 +284,7 @@ fn run(command: launch::RunCommandArgs) -> i32 {
 /// Runs a bridge program next to `hil` with the given arguments and takes its exit code.
 fn bridge(to: BridgeCommand) -> anyhow::Result<i32> {
     let BridgeCommand::Zenoh { args } = to;
-    let program = runtime::process::sibling_executable(
+    let program = runtime::process::own_sibling_executable(
         launch::remote::ZENOH_PROGRAM,
         launch::remote::ZENOH_PROGRAM,
     )?;
@@ -376,6 +388,7 @@ fn bench(what: BenchCommand) -> anyhow::Result<i32> {
         BenchCommand::PayloadPeer(args) => bench::run_payload_peer(&args),
         BenchCommand::Model(args) => bench::run_model(&args),
         BenchCommand::Sdk(args) => bench::run_sdk(&args),
+        BenchCommand::Breakdown(args) => bench::run_breakdown(&args),
     }
 }
 

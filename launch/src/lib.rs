@@ -23,7 +23,7 @@ pub use crate::child::ExternalCommand;
 use crate::child::{describe, spawn, spawn_external, spawn_program, stop_all, Supervised};
 pub use crate::progress::Display;
 use crate::progress::Progress;
-pub use crate::resolve::{resolve_scenario, RunArgs, RunCommandArgs};
+pub use crate::resolve::{resolve_scenario, validate_scenario, RunArgs, RunCommandArgs};
 
 mod child;
 pub mod progress;
@@ -135,6 +135,10 @@ pub struct RunOptions {
     pub display: Display,
     /// Serve the run live over the Foxglove WebSocket protocol on this address (`hil-live`).
     pub live: Option<String>,
+    /// The `hil` executable started as the plant-server, controller and recorder processes
+    /// (its hidden subcommands); this executable if `None`. A program that is not `hil`
+    /// itself (a test binary using `hiltest`) names the `hil` to start here.
+    pub hil_exe: Option<PathBuf>,
 }
 
 impl RunOptions {
@@ -159,6 +163,10 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
     if let Some(dir) = plot {
         plot::prepare_output_dir(dir, "--plot")?;
     }
+    let hil_exe = match &options.hil_exe {
+        Some(exe) => exe.clone(),
+        None => std::env::current_exe().context("cannot find the hil executable")?,
+    };
     let stop = runtime::signals::install_stop_flag();
     let instance = scenario
         .run
@@ -179,8 +187,11 @@ pub fn run_scenario(scenario: &Scenario, options: &RunOptions) -> anyhow::Result
     let error = supervise(
         scenario,
         &instance,
-        &scenario_path,
-        &report_path,
+        RunFiles {
+            scenario: &scenario_path,
+            report: &report_path,
+            hil_exe: &hil_exe,
+        },
         Duration::from_secs_f64(timeout_s),
         stop,
         Observers {
@@ -230,6 +241,18 @@ fn read_report(path: &Path) -> anyhow::Result<RunReport> {
 /// The plant-server's report is a few kB; anything beyond this is not a report.
 const MAX_REPORT_BYTES: u64 = 16 << 20;
 
+/// The files of a run: the resolved scenario the children read, the report the plant
+/// writes, and the executable started as the children.
+#[derive(Debug, Clone, Copy)]
+struct RunFiles<'a> {
+    /// The resolved scenario in the working directory.
+    scenario: &'a Path,
+    /// Where the plant writes its JSON report.
+    report: &'a Path,
+    /// The `hil` executable.
+    hil_exe: &'a Path,
+}
+
 /// What watches a run besides the plant and the controllers.
 #[derive(Debug, Clone, Copy)]
 struct Observers<'a> {
@@ -259,12 +282,16 @@ const RECORDER_DRAIN: Duration = Duration::from_secs(10);
 fn supervise(
     scenario: &Scenario,
     instance: &str,
-    scenario_path: &Path,
-    report_path: &Path,
+    files: RunFiles<'_>,
     timeout: Duration,
     stop: &std::sync::atomic::AtomicBool,
     observers: Observers<'_>,
 ) -> anyhow::Result<()> {
+    let RunFiles {
+        scenario: scenario_path,
+        report: report_path,
+        hil_exe,
+    } = files;
     let Observers {
         record,
         display,
@@ -273,6 +300,7 @@ fn supervise(
     // Programs outside `hil` are looked up first: a missing one fails before anything runs.
     let zenoh_program = match &scenario.remote {
         Some(_) => Some(runtime::process::sibling_executable(
+            hil_exe,
             remote::ZENOH_PROGRAM,
             remote::ZENOH_PROGRAM,
         )?),
@@ -281,7 +309,11 @@ fn supervise(
     let live_program = match live {
         Some(addr) => Some({
             remote::split_live_addr(addr)?;
-            runtime::process::sibling_executable(remote::LIVE_PROGRAM, remote::LIVE_PROGRAM)?
+            runtime::process::sibling_executable(
+                hil_exe,
+                remote::LIVE_PROGRAM,
+                remote::LIVE_PROGRAM,
+            )?
         }),
         None => None,
     };
@@ -289,6 +321,7 @@ fn supervise(
     // plant is told their pids (only those may command), then waits for all of them.
     let mut recorder = match record {
         Some(out) => Some(spawn(
+            hil_exe,
             "recorder",
             &ChildCommand::Recorder(recording::recorder::RecordArgs {
                 instance: instance.to_string(),
@@ -308,6 +341,7 @@ fn supervise(
             }
             if !c.is_external() {
                 children.push(spawn(
+                    hil_exe,
                     &role,
                     &ChildCommand::Controller(controllers::cli::Args {
                         scenario: Some(scenario_path.to_path_buf()),
@@ -323,7 +357,7 @@ fn supervise(
             config.scenario = Some(scenario_path.to_path_buf());
             let cpu =
                 runtime::clock::role_cpu(&scenario.run.rt, runtime::clock::Role::Controller(idx));
-            let external = ExternalCommand::new(c, &config, cpu);
+            let external = ExternalCommand::new(c, &config, cpu).with_hil_exe(hil_exe);
             if c.attach {
                 attached = true;
                 eprintln!(
@@ -368,6 +402,7 @@ fn supervise(
         children.insert(
             0,
             spawn(
+                hil_exe,
                 "plant-server",
                 &ChildCommand::PlantServer(plant_server::cli::Args {
                     scenario: Some(scenario_path.to_path_buf()),

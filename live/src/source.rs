@@ -1,15 +1,18 @@
 //! The live view's one contact with the instance's shared memory (`runtime::ipc`): passive
-//! monitors of the Telemetry, Sample and Command streams, the recorder-style
-//! publish-subscribe topics. Everything else in this crate sees only [`Frame`]s.
+//! monitors of the recorder streams (publish-subscribe), on which the plant streams every
+//! Sample it posts, every Command it received, and Telemetry. The view never touches the
+//! control path's boards: it takes no board reader or writer slot and nothing waits for
+//! it inside the cycle. Everything else in this crate sees only [`Frame`]s.
 //!
 //! Before the run starts the view holds only a Telemetry monitor, like the progress
 //! display: the plant waits for it (`--expect-monitors`) and then never counts it among
-//! the subscribers a message must reach. The Sample and Command monitors are opened once
-//! the first Telemetry record has arrived, so they never take part in the plant's start
-//! handshake either; the plant does not count them as consumers
-//! (`plant_server::server` expects only its planned controllers and recorders). All three
-//! have the deepest buffer and no event listener: a view that falls behind loses display
-//! updates when its buffers are full, never a delivery to anyone else.
+//! the subscribers a message must reach. The Sample and Command monitors
+//! (`HilServices::stream_monitors`) are opened once the first Telemetry record has
+//! arrived, so they never take part in the plant's start handshake either (it counts the
+//! sample stream's subscribers as recorders); the plant counts at most its recorders as
+//! the subscribers a streamed message must reach. All three have the deepest buffer and no
+//! event listener: a view that falls behind loses display updates when its buffers are
+//! full, never a delivery to anyone else, and says how many cycles it did not see.
 
 use std::time::Duration;
 
@@ -72,17 +75,14 @@ impl Source {
         }
         if self.streams.is_none() && frame.telemetry.is_some() {
             // The run has started: now the streams (see the module doc).
-            self.streams = Some((
-                self.services.sample_monitor()?,
-                self.services.command_monitor()?,
-            ));
+            self.streams = Some(self.services.stream_monitors()?);
         }
         Ok(n_drained)
     }
 
-    /// Whether the plant has left: its Sample publisher was there and is no more.
+    /// Whether the plant has left: its sample-board writer was there and is no more.
     pub fn plant_gone(&mut self) -> bool {
-        let present = self.services.sample_publisher_count() > 0;
+        let present = self.services.sample_writer_count() > 0;
         self.plant_seen |= present;
         self.plant_seen && !present
     }

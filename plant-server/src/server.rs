@@ -15,7 +15,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
 use runtime::iceoryx2::prelude::Service;
-use runtime::ipc::{HilServices, IpcError, Origin, Receiver, Role, Sender, ServiceLimits};
+use runtime::ipc::{
+    CommandBoards, HilServices, IpcError, Origin, Receiver, Role, SamplePoster, Sender,
+    ServiceLimits,
+};
 use runtime::report::RunReport;
 use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, Scenario};
 use runtime::stats::CycleStats;
@@ -36,8 +39,8 @@ pub struct ServerOptions {
     pub instance: String,
     /// Recorders that must be connected before the first cycle.
     pub expect_recorders: usize,
-    /// Telemetry-only subscribers (the launcher's progress display) that must be connected
-    /// before the first cycle.
+    /// Monitors (the launcher's progress display, the live view) whose telemetry
+    /// subscriber must be connected before the first cycle.
     pub expect_monitors: usize,
     /// Pids of the command publishers the launcher started; empty: whoever is connected at
     /// the start handshake.
@@ -52,6 +55,14 @@ fn telemetry_expected<S: Service>(services: &HilServices<S>, options: &ServerOpt
     services
         .telemetry_subscriber_count()
         .saturating_sub(options.expect_monitors)
+}
+
+/// How many subscribers of the sample or command stream a message must reach to count as
+/// delivered, of `connected`: the recorders. The others are monitors (the live view, which
+/// subscribes to these streams after the start handshake); like the progress display on
+/// Telemetry, a monitor that falls behind loses display updates, not data.
+fn stream_expected(connected: usize, options: &ServerOptions) -> usize {
+    connected.min(options.expect_recorders)
 }
 
 /// Why the plant-server could not run.
@@ -194,9 +205,11 @@ struct Loop<'a, S: Service> {
     stop: &'a AtomicBool,
     node: runtime::iceoryx2::node::Node<S>,
     services: HilServices<S>,
-    sample_tx: Sender<S, Sample>,
+    sample_tx: SamplePoster<S>,
     telemetry_tx: Sender<S, Telemetry>,
-    command_rx: Receiver<S, Command>,
+    command_rx: CommandBoards<S>,
+    /// Every Command the plant receives, to the recorders.
+    command_stream: Sender<S, Command>,
     progress_rx: Receiver<S, RecorderProgress>,
     authority: Authority,
     owners: Owners,
@@ -258,7 +271,8 @@ impl<S: Service> Loop<'_, S> {
                 Mode::Realtime => deadline_ns,
                 Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
             };
-            let received = receive_next_from(&self.command_rx, run.plant_wait, None, wait_until)?;
+            let received =
+                receive_next_from(&mut self.command_rx, run.plant_wait, None, wait_until)?;
             let Some((cmd, origin)) = received else {
                 if wait_until < deadline_ns {
                     if self.stop.load(Ordering::Relaxed) {
@@ -274,6 +288,11 @@ impl<S: Service> Loop<'_, S> {
                 break;
             };
             let arrival_ns = monotonic_ns();
+            let subscribers = self.services.command_stream_subscriber_count();
+            if subscribers > 0 {
+                self.command_stream
+                    .send(&cmd, stream_expected(subscribers, self.options))?;
+            }
             if let Err(foreign) = self.authority.check(cmd.controller_id, &origin) {
                 self.on_foreign(&foreign, &mut collected, counters);
                 continue;
@@ -321,7 +340,7 @@ impl<S: Service> Loop<'_, S> {
         if !dead_publishers.is_empty() {
             return Some(format!("{} died", dead_publishers.join(", ")));
         }
-        if self.services.command_publisher_count() == 0 {
+        if self.services.command_writer_count() == 0 {
             return Some(
                 "every command publisher (controller or CAN drive-sim) has gone".to_string(),
             );
@@ -420,12 +439,15 @@ impl<S: Service> Loop<'_, S> {
         }
     }
 
-    /// How many sample subscribers a publish must reach: the connected ones, but no more
-    /// than the planned consumers (controllers and recorders); the others are monitors (the
-    /// live view), which lose display updates, not data.
-    fn sample_expected(&self) -> usize {
-        let planned = self.scenario.controllers.len() + self.options.expect_recorders;
-        self.services.sample_subscriber_count().min(planned)
+    /// Posts `sample` for the controllers and streams it to the recorders and monitors.
+    fn post_sample(&mut self, sample: &Sample) -> Result<(), ServerError> {
+        let subscribers = self.services.sample_stream_subscriber_count();
+        self.sample_tx.post_reaching(
+            sample,
+            subscribers,
+            stream_expected(subscribers, self.options),
+        )?;
+        Ok(())
     }
 
     fn publish_telemetry(&mut self, telemetry: &Telemetry) -> Result<(), ServerError> {
@@ -449,15 +471,16 @@ pub fn run<S: Service>(
 
     let node = runtime::ipc::create_node::<S>(&options.instance, "plant-server")?;
     let limits = ServiceLimits::for_run(
-        n_controllers,
+        scenario.controllers.iter().map(|c| c.id).collect(),
         options.expect_recorders,
         options.expect_monitors,
     );
     let services = HilServices::<S>::join(&node, &options.instance, Role::Owner(limits))?;
     let mut lp = Loop {
-        sample_tx: services.sample_publisher()?,
+        sample_tx: services.sample_poster()?,
         telemetry_tx: services.telemetry_publisher()?,
-        command_rx: services.command_subscriber()?,
+        command_rx: services.command_reader(&node)?,
+        command_stream: services.command_stream()?,
         progress_rx: services.progress_subscriber()?,
         node,
         services,
@@ -484,7 +507,7 @@ pub fn run<S: Service>(
     let mut fault: Option<String> = None;
     // The start handshake: the command publishers connected now are the ones that command.
     let (authority, unplanned) =
-        Authority::handshake(lp.services.command_publishers(), &options.expect_pids);
+        Authority::handshake(lp.services.command_writers(), &options.expect_pids);
     lp.authority = authority;
     for foreign in &unplanned {
         counters.foreign(foreign);
@@ -537,7 +560,7 @@ pub fn run<S: Service>(
         let mut telemetry = cycle_telemetry(seq, period, lateness_ns, plant.as_ref());
         let publish_ns = monotonic_ns();
         let sample = cycle_sample(seq, period, &measurement, sample_status, &info, publish_ns);
-        lp.sample_tx.send(&sample, lp.sample_expected())?;
+        lp.post_sample(&sample)?;
         telemetry.sample_publish_ns = publish_ns;
 
         let mut collected = lp.collect(
@@ -612,7 +635,7 @@ pub fn run<S: Service>(
     if let Ok(m) = sensors.measure(plant.as_ref()) {
         last.encoder_counts = m.encoder_counts;
     }
-    lp.sample_tx.send(&last, lp.sample_expected())?;
+    lp.post_sample(&last)?;
 
     let mut final_position = [0.0; MAX_ENCODERS];
     plant.encoder_positions_m(&mut final_position[..info.n_encoders]);
@@ -621,7 +644,10 @@ pub fn run<S: Service>(
         wall_s,
         fault,
         final_position,
-        undelivered: lp.sample_tx.n_undelivered + lp.telemetry_tx.n_undelivered,
+        undelivered: lp.sample_tx.n_undelivered()
+            + lp.telemetry_tx.n_undelivered
+            + lp.command_stream.n_undelivered,
+        overwritten: lp.command_rx.n_overwritten(),
     };
     Ok(report(
         scenario, options, &info, finished, counters, &tracking, &stats,
@@ -635,6 +661,7 @@ struct Finished {
     fault: Option<String>,
     final_position: [f64; MAX_ENCODERS],
     undelivered: u64,
+    overwritten: u64,
 }
 
 fn report(
@@ -654,6 +681,7 @@ fn report(
         fault,
         final_position,
         undelivered,
+        overwritten,
     } = finished;
     let n_enc = info.n_encoders;
     let latency = stats.summary();
@@ -687,6 +715,7 @@ fn report(
         final_position_m: final_position[..n_enc].to_vec(),
         deadline_misses: counters.deadline_misses,
         late_commands: counters.late_commands,
+        overwritten_commands: overwritten,
         rejected_commands: counters.rejected,
         saturated_cycles: counters.saturated_cycles,
         undelivered_messages: undelivered,
@@ -735,14 +764,19 @@ fn wait_for_peers<S: Service>(
     loop {
         let checks = [
             (
-                "command publishers (controllers)",
-                services.command_publisher_count(),
+                "command board writers (controllers)",
+                services.command_writer_count(),
                 n_controllers,
             ),
             (
-                "sample subscribers (controllers and recorders)",
-                services.sample_subscriber_count(),
-                n_controllers + options.expect_recorders,
+                "sample board readers (controllers)",
+                services.sample_reader_count(),
+                n_controllers,
+            ),
+            (
+                "sample stream subscribers (recorders)",
+                services.sample_stream_subscriber_count(),
+                options.expect_recorders,
             ),
             (
                 "telemetry subscribers (recorders and monitors)",

@@ -100,8 +100,8 @@ pub fn pin_child_to_cpu(
 }
 
 /// A program of the workspace that is not part of `hil` (its dependencies would add minutes
-/// to the build of `hil` alone): found next to the running executable, as `cargo build`
-/// puts every binary of a profile in one directory.
+/// to the build of `hil` alone): found next to the `hil` executable, as `cargo build` puts
+/// every binary of a profile in one directory.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{program} is not built: {} does not exist; build it with `cargo build --release -p {package}` (or without --release for a debug hil)", .path.display())]
 pub struct SiblingMissing {
@@ -113,14 +113,15 @@ pub struct SiblingMissing {
     pub path: std::path::PathBuf,
 }
 
-/// The path of `program` (of cargo package `package`) next to the running executable, or
-/// an error that names the `cargo build` command that makes it.
+/// The path of `program` (of cargo package `package`) in the directory of the executable
+/// `next_to` (the running `hil`, or the `hil` a launcher starts), or an error that names the
+/// `cargo build` command that makes it.
 pub fn sibling_executable(
+    next_to: &std::path::Path,
     program: &str,
     package: &str,
 ) -> Result<std::path::PathBuf, SiblingMissing> {
-    let exe = std::env::current_exe().unwrap_or_default();
-    let path = exe
+    let path = next_to
         .parent()
         .unwrap_or(std::path::Path::new("."))
         .join(program);
@@ -133,6 +134,18 @@ pub fn sibling_executable(
             path,
         })
     }
+}
+
+/// [`sibling_executable`] next to the running executable.
+pub fn own_sibling_executable(
+    program: &str,
+    package: &str,
+) -> Result<std::path::PathBuf, SiblingMissing> {
+    sibling_executable(
+        &std::env::current_exe().unwrap_or_default(),
+        program,
+        package,
+    )
 }
 
 /// The exit code of a binary whose work returned `result`, printing an error as one line

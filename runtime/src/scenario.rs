@@ -36,6 +36,10 @@ pub struct Scenario {
     /// Controllers that run on another host, reached through the Zenoh bridge.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub remote: Option<RemoteConfig>,
+    /// `[[expect]]`: pass/fail criteria of `hil test` (a metric, a comparison, a limit),
+    /// validated by the `hiltest` crate; a run (`hil run`) does not use them.
+    #[serde(rename = "expect", default, skip_serializing_if = "Vec::is_empty")]
+    pub expectations: Vec<toml::Table>,
 }
 
 /// `[remote]`: controllers that run on another host and reach the plant through the Zenoh
@@ -372,8 +376,9 @@ pub struct ControllerConfig {
     #[serde(default)]
     pub wait: Option<ControllerWait>,
     /// `law = "external"`: the program and its arguments that `hil run` starts, supervises
-    /// and stops like its own controllers. `{instance}`, `{controller_id}`, `{drives}` and
-    /// `{scenario}` in an argument are replaced; the `GANTRY_HIL_*` variables are set too.
+    /// and stops like its own controllers. `{instance}`, `{controller_id}`, `{drives}`,
+    /// `{scenario}` and `{hil_dir}` (the directory of the `hil` executable) in an argument are
+    /// replaced; the `GANTRY_HIL_*` variables are set too.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub command: Vec<String>,
     /// `law = "external"`: working directory of the program (relative to where `hil run`
@@ -927,6 +932,20 @@ mod tests {
             let err = Scenario::parse(&text, "r.toml").unwrap_err().to_string();
             assert!(err.contains(field), "{field} not in: {err}");
         }
+    }
+
+    #[test]
+    fn expectations_are_kept_as_tables_and_round_trip_through_toml() {
+        let text = format!(
+            "{DEFAULT_SCENARIO_TOML}\n[[expect]]\nmetric = \"max_sync_error_mm\"\nop = \"<=\"\nlimit = 0.8\n\n\
+             [[expect]]\nmetric = \"rise_time_s\"\naxis = \"y1\"\nop = \"<\"\nlimit = 0.1\nwindow_s = [0.9, 2.0]\n"
+        );
+        let s = Scenario::parse(&text, "e.toml").unwrap();
+        assert_eq!(s.expectations.len(), 2);
+        assert_eq!(s.expectations[1]["axis"].as_str(), Some("y1"));
+        assert_eq!(Scenario::parse(&s.to_toml(), "again").unwrap(), s);
+        // Without expectations the resolved scenario has no `expect` key at all.
+        assert!(!Scenario::default_scenario().to_toml().contains("expect"));
     }
 
     #[test]

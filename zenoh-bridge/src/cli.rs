@@ -122,8 +122,8 @@ pub fn main_with(cli: Cli) -> anyhow::Result<i32> {
             crate::shm::leave(&args.instance);
             let summary = result?;
             eprintln!(
-                "hil-zenoh plant: {} samples out, {} commands in, {} dropped",
-                summary.n_samples, summary.n_commands, summary.n_dropped
+                "hil-zenoh plant: {} samples out ({} replaced on the board before the bridge took them), {} commands in, {} dropped",
+                summary.n_samples, summary.n_skipped, summary.n_commands, summary.n_dropped
             );
         }
         Side::Controller {
@@ -165,8 +165,8 @@ pub fn main_with(cli: Cli) -> anyhow::Result<i32> {
             };
             let summary = controller_side::run(&options, &session, stop)?;
             eprintln!(
-                "hil-zenoh controller: {} samples in, {} commands out",
-                summary.n_samples, summary.n_commands
+                "hil-zenoh controller: {} samples in, {} commands out ({} replaced on the boards before the bridge took them)",
+                summary.n_samples, summary.n_commands, summary.n_overwritten
             );
         }
     }

@@ -12,20 +12,20 @@
 
 use std::path::PathBuf;
 use std::process::{Child, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use runtime::clock::monotonic_ns;
 use runtime::private::{InstanceLock, WorkDir};
 use runtime::scenario::Scenario;
-use runtime::wire::{self, Command, Sample};
+use runtime::wire::{self, Sample};
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 use crate::keys::Keys;
 use crate::plant_side::ScenarioOffer;
-use crate::shm::{self, LocalCommands, LocalInstance, LocalSamples};
+use crate::shm::{self, LocalCommands, LocalSamples};
 use crate::{zenoh_error, BridgeError};
 
 /// How the controller side runs.
@@ -48,6 +48,8 @@ pub struct ControllerSideSummary {
     pub n_samples: u64,
     /// Commands put on Zenoh.
     pub n_commands: u64,
+    /// Commands a local controller posted that were replaced before the bridge took them.
+    pub n_overwritten: u64,
 }
 
 /// Asks the plant side for the run's scenario until one answers or `timeout` passes.
@@ -149,10 +151,6 @@ pub fn run(
         .write_new("scenario.toml", offer.scenario_toml.as_bytes())
         .map_err(|e| BridgeError::Scenario(runtime::describe_error(&e)))?;
 
-    // This side stands in for the plant on the local instance: it owns the services, with
-    // exactly the ports of the remote controllers.
-    let services = LocalInstance::create(&local, ids.len())?;
-
     let samples = session
         .declare_subscriber(keys.sample())
         .wait()
@@ -180,6 +178,67 @@ pub fn run(
 
     let end_of_run = Arc::new(AtomicBool::new(false));
     let quit = Arc::new(AtomicBool::new(false));
+    // Local controllers connected, as the command thread (the owner of the local instance)
+    // last counted them.
+    let connected = Arc::new(AtomicUsize::new(0));
+    // This side stands in for the plant on the local instance: the command thread owns its
+    // services, with exactly the command boards of the remote controllers, and reads them;
+    // the sample thread writes the sample board. The owner comes first.
+    let (owner_tx, owner_rx) = std::sync::mpsc::channel::<()>();
+    let uplink = {
+        let (local, end_of_run, quit) = (local.clone(), Arc::clone(&end_of_run), Arc::clone(&quit));
+        let (ids, connected) = (ids.clone(), Arc::clone(&connected));
+        std::thread::Builder::new()
+            .name("commands".into())
+            .spawn(move || -> Result<(u64, u64), BridgeError> {
+                let mut rx = LocalCommands::create(&local, &ids)?;
+                let _ = owner_tx.send(());
+                let mut n = 0u64;
+                let mut n_dropped = 0u64;
+                loop {
+                    connected.store(rx.n_connected(), Ordering::Relaxed);
+                    let until = monotonic_ns() + 50_000_000;
+                    let Some(command) = rx.next(until)? else {
+                        if quit.load(Ordering::Relaxed) || end_of_run.load(Ordering::Relaxed) {
+                            return Ok((n, rx.n_overwritten()));
+                        }
+                        continue;
+                    };
+                    match command_txs
+                        .iter()
+                        .find(|(id, _)| *id == command.controller_id)
+                    {
+                        Some((_, publisher)) => {
+                            publisher
+                                .put(wire::as_bytes(&command))
+                                .wait()
+                                .map_err(zenoh_error("put a command"))?;
+                            n += 1;
+                        }
+                        None => {
+                            n_dropped += 1;
+                            if n_dropped <= 10 {
+                                eprintln!(
+                                    "hil-zenoh controller: dropped a command that claims controller {}, \
+                                     which is not remote in this run",
+                                    command.controller_id
+                                );
+                            }
+                        }
+                    }
+                }
+            })
+            .map_err(|e| BridgeError::Child(format!("cannot start the command thread: {e}")))?
+    };
+    if owner_rx.recv().is_err() {
+        // The thread ended before it owned the instance: its error.
+        return Err(match uplink.join() {
+            Ok(Err(e)) => e,
+            _ => BridgeError::Child(
+                "the command thread ended before it owned the local instance".into(),
+            ),
+        });
+    }
     let downlink = {
         let (local, end_of_run, quit) = (local.clone(), Arc::clone(&end_of_run), Arc::clone(&quit));
         std::thread::Builder::new()
@@ -196,7 +255,7 @@ pub fn run(
                     };
                     let sample = wire::from_bytes::<Sample>(&message.payload().to_bytes())
                         .map_err(|e| BridgeError::Peer(format!("a sample from Zenoh: {e}")))?;
-                    tx.publish(&sample)?;
+                    tx.post(&sample)?;
                     n += 1;
                     if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
                         end_of_run.store(true, Ordering::Relaxed);
@@ -207,51 +266,6 @@ pub fn run(
             })
             .map_err(|e| BridgeError::Child(format!("cannot start the sample thread: {e}")))?
     };
-    let uplink = {
-        let (local, end_of_run, quit) = (local.clone(), Arc::clone(&end_of_run), Arc::clone(&quit));
-        std::thread::Builder::new()
-            .name("commands".into())
-            .spawn(move || -> Result<u64, BridgeError> {
-                let rx = LocalCommands::open(&local, startup)?;
-                let mut n = 0u64;
-                let mut n_dropped = 0u64;
-                loop {
-                    let until = monotonic_ns() + 50_000_000;
-                    let received = rx.next(until)?;
-                    let Some(command) = received else {
-                        if quit.load(Ordering::Relaxed) || end_of_run.load(Ordering::Relaxed) {
-                            return Ok(n);
-                        }
-                        continue;
-                    };
-                    let command: Command = command;
-                    match command_txs
-                        .iter()
-                        .find(|(id, _)| *id == command.controller_id)
-                    {
-                        Some((_, publisher)) => {
-                            publisher
-                                .put(wire::as_bytes(&command))
-                                .wait()
-                                .map_err(zenoh_error("put a command"))?;
-                            n += 1;
-                        }
-                        None => {
-                            n_dropped += 1;
-                            if n_dropped <= 10 {
-                                eprintln!(
-                                    "hil-zenoh controller: dropped a command of controller {}, \
-                                     which is not remote in this run",
-                                    command.controller_id
-                                );
-                            }
-                        }
-                    }
-                }
-            })
-            .map_err(|e| BridgeError::Child(format!("cannot start the command thread: {e}")))?
-    };
-
     let result = supervise(
         Supervision {
             options,
@@ -264,25 +278,22 @@ pub fn run(
             startup,
         },
         session,
-        &services,
+        &connected,
         &plant_alive,
         (&end_of_run, stop),
         (&downlink, &uplink),
     );
     quit.store(true, Ordering::Relaxed);
-    let join = |thread: std::thread::JoinHandle<Result<u64, BridgeError>>| {
-        thread
-            .join()
-            .unwrap_or_else(|_| Err(BridgeError::Child("a bridge thread panicked".into())))
-    };
-    let n_samples = join(downlink);
-    let n_commands = join(uplink);
-    drop(services);
+    let panicked = |_| BridgeError::Child("a bridge thread panicked".into());
+    let n_samples = downlink.join().map_err(panicked).and_then(|r| r);
+    let commands = uplink.join().map_err(panicked).and_then(|r| r);
     shm::leave(&local);
     result?;
+    let (n_commands, n_overwritten) = commands?;
     Ok(ControllerSideSummary {
         n_samples: n_samples?,
-        n_commands: n_commands?,
+        n_commands,
+        n_overwritten,
     })
 }
 
@@ -299,7 +310,7 @@ struct Supervision<'a> {
 
 type Threads<'a> = (
     &'a std::thread::JoinHandle<Result<u64, BridgeError>>,
-    &'a std::thread::JoinHandle<Result<u64, BridgeError>>,
+    &'a std::thread::JoinHandle<Result<(u64, u64), BridgeError>>,
 );
 
 /// Starts the controllers, declares their tokens once they are connected, and watches them
@@ -307,7 +318,7 @@ type Threads<'a> = (
 fn supervise(
     s: Supervision<'_>,
     session: &zenoh::Session,
-    services: &LocalInstance,
+    connected: &AtomicUsize,
     plant_alive: &zenoh::pubsub::Subscriber<
         zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
     >,
@@ -332,15 +343,15 @@ fn supervise(
         }
         // Every controller connected to the local instance: then tell the plant side.
         let give_up = monotonic_ns() + s.startup.as_nanos() as u64;
-        while services.n_connected() < s.ids.len() {
+        while connected.load(Ordering::Relaxed) < s.ids.len() {
             children.check()?;
-            if stop.load(Ordering::Relaxed) {
-                return Ok(());
+            if stop.load(Ordering::Relaxed) || uplink.is_finished() || downlink.is_finished() {
+                return Ok(()); // a thread's error is returned by the caller
             }
             if monotonic_ns() > give_up {
                 return Err(BridgeError::Child(format!(
                     "only {} of {} remote controllers connected to the local instance {:?} within {} s",
-                    services.n_connected(),
+                    connected.load(Ordering::Relaxed),
                     s.ids.len(),
                     s.local,
                     s.startup.as_secs_f64()
@@ -424,7 +435,7 @@ fn controller_command(s: &Supervision<'_>, idx: usize) -> Result<CommandLine, Br
             external.cwd,
         ));
     }
-    let hil = runtime::process::sibling_executable("hil", "hil")
+    let hil = runtime::process::own_sibling_executable("hil", "hil")
         .map_err(|e| BridgeError::Child(e.to_string()))?;
     // `hil controller`'s own typed command line, as the launcher builds it.
     let controller = controllers::cli::Args {

@@ -3,16 +3,17 @@
 //! Two sides, one process each, talking over one Zenoh session pair:
 //!
 //! - the **plant side** ([`plant_side`], `hil-zenoh plant`) runs on the plant's host and
-//!   joins the plant's instance as the command publishers of the remote controllers: one
-//!   sample subscriber and one command publisher per remote controller id, so the plant's
-//!   port limits, start handshake and id binding apply to it as to local controllers. It
-//!   puts every Sample on Zenoh and publishes each Command that comes back through the
-//!   publisher of its controller id;
+//!   joins the plant's instance as the remote controllers, like an SDK controller: one
+//!   sample-board reader and the writer of the command board of each remote controller id,
+//!   so the plant's board limits, start handshake and id binding apply to it as to local
+//!   controllers. It puts every Sample on Zenoh and posts each Command that comes back on
+//!   the board of its controller id;
 //! - the **controller side** ([`controller_side`], `hil-zenoh controller`) runs on the
 //!   controller's host. It fetches the run's scenario from the plant side, creates an
 //!   iceoryx2 instance of its own (as the CAN master role does) and starts the remote
-//!   controllers on it: ours (`hil controller`) or the user's SDK programs. Samples from
-//!   Zenoh are published there; the Commands the controllers answer with go back.
+//!   controllers on it: ours (`hil controller`) or the user's SDK programs. It is the plant
+//!   there: Samples from Zenoh are posted on its sample board; the Commands the controllers
+//!   post on their command boards go back.
 //!
 //! The payloads are the wire types' bytes (`runtime::wire::as_bytes`/`from_bytes`) on the
 //! key expressions of [`keys`]. Liveliness tokens tell each side that the other is there:

@@ -1,18 +1,20 @@
 //! The plant side (`hil-zenoh plant`): joins the plant's instance on the plant's host as the
 //! remote controllers' ports and carries their Samples and Commands over Zenoh.
 //!
-//! For each remote controller id it holds one sample subscriber and one command publisher,
-//! as that controller would if it ran here: the plant's port limits count them, its start
-//! handshake takes the publishers (the launcher names this process's pid), and each
-//! controller id is bound to the publisher that first sends for it. So a Command that
-//! arrives for id 1 goes out through id 1's publisher only; a Command whose key and id
-//! disagree, or for an id this bridge does not stand for, is dropped and counted.
+//! For each remote controller id it holds one sample-board reader and the writer of that
+//! id's command board, as that controller would if it ran here (the SDK's `Controller`):
+//! the plant's port limits count them, its start handshake takes the board writers (the
+//! launcher names this process's pid), and each board has one writer. So a Command that
+//! arrives for id 1 is posted on id 1's board only; a Command whose key and id disagree, or
+//! for an id this bridge does not stand for, is dropped and counted. The board keeps the
+//! latest value: a Sample the bridge was too late to take is counted (`n_skipped`), as the
+//! plant counts a Command that was replaced before it read it.
 //!
-//! The publishers are created only once every remote controller is connected on the far
+//! The command boards are taken only once every remote controller is connected on the far
 //! side (its liveliness token): until then the plant waits at its handshake, so no Sample
 //! goes out to nobody. A remote controller whose token disappears before the end of the run
 //! (its process or the controller side died, or Zenoh's lease expired on a broken link) ends
-//! the bridge with an error; the plant then finds its publishers gone, as when a local
+//! the bridge with an error; the plant then finds its board writers gone, as when a local
 //! controller dies. A link that stalls without closing is a controller that does not answer:
 //! the plant's deadline (realtime) or lockstep timeout applies.
 
@@ -60,8 +62,10 @@ pub struct PlantSideOptions {
 pub struct PlantSideSummary {
     /// Samples put on Zenoh (with the end-of-run sample).
     pub n_samples: u64,
-    /// Commands published to the plant.
+    /// Commands posted to the plant.
     pub n_commands: u64,
+    /// Samples the plant posted that were replaced before the bridge took them.
+    pub n_skipped: u64,
     /// Commands dropped (key and id disagree, an id this bridge does not stand for, a wrong
     /// size).
     pub n_dropped: u64,
@@ -132,16 +136,16 @@ pub fn run(
         let (end_of_run, quit) = (Arc::clone(&end_of_run), Arc::clone(&quit));
         std::thread::Builder::new()
             .name("samples".into())
-            .spawn(move || -> Result<u64, BridgeError> {
-                let samples = PlantSamples::open(&instance, n_ids, startup)?;
+            .spawn(move || -> Result<(u64, u64), BridgeError> {
+                let mut samples = PlantSamples::open(&instance, n_ids, startup)?;
                 let _ = ready_tx.send(());
-                forward_samples(&samples, &sample_tx, wait, startup, &quit).inspect(|_| {
+                forward_samples(&mut samples, &sample_tx, wait, startup, &quit).inspect(|_| {
                     end_of_run.store(true, Ordering::Relaxed);
                 })
             })
             .map_err(|e| BridgeError::Child(format!("cannot start the sample thread: {e}")))?
     };
-    let joined = |uplink: std::thread::JoinHandle<Result<u64, BridgeError>>| {
+    let joined = |uplink: std::thread::JoinHandle<Result<(u64, u64), BridgeError>>| {
         uplink
             .join()
             .unwrap_or_else(|_| Err(BridgeError::Child("the sample thread panicked".into())))
@@ -162,7 +166,7 @@ pub fn run(
             "hil-zenoh plant: remote controller(s) {ids:?} connected; instance {:?}",
             options.instance
         );
-        // Now stand in for them: the plant's start handshake takes these publishers.
+        // Now stand in for them: the plant's start handshake takes these board writers.
         let mut publishers = PlantCommands::open(&options.instance, &ids, startup)?;
         let mut summary = PlantSideSummary::default();
         let mut ended_at: Option<u64> = None;
@@ -212,9 +216,9 @@ pub fn run(
         }
     })();
     quit.store(true, Ordering::Relaxed);
-    let n_samples = joined(uplink);
+    let samples = joined(uplink);
     let mut summary = result?;
-    summary.n_samples = n_samples?;
+    (summary.n_samples, summary.n_skipped) = samples?;
     Ok(summary)
 }
 
@@ -258,14 +262,15 @@ fn wait_for_remote(
     Ok(())
 }
 
-/// Puts every Sample of the plant on Zenoh until the end-of-run sample (returns how many).
+/// Puts every Sample of the plant on Zenoh until the end-of-run sample (returns how many,
+/// and how many the bridge was too late to take).
 fn forward_samples(
-    samples: &PlantSamples,
+    samples: &mut PlantSamples,
     sample_tx: &zenoh::pubsub::Publisher<'_>,
     wait: WaitStrategy,
     startup: Duration,
     quit: &AtomicBool,
-) -> Result<u64, BridgeError> {
+) -> Result<(u64, u64), BridgeError> {
     let mut n_samples = 0u64;
     let mut last_ns = monotonic_ns();
     loop {
@@ -293,12 +298,12 @@ fn forward_samples(
             .map_err(zenoh_error("put a sample"))?;
         n_samples += 1;
         if sample.status & wire::SAMPLE_END_OF_RUN != 0 {
-            return Ok(n_samples);
+            return Ok((n_samples, samples.n_skipped()));
         }
     }
 }
 
-/// Publishes a Command from Zenoh through its controller id's publisher.
+/// Posts a Command from Zenoh on its controller id's board.
 fn forward_command(
     command: &zenoh::sample::Sample,
     publishers: &mut PlantCommands,
@@ -308,7 +313,7 @@ fn forward_command(
     let bytes = command.payload().to_bytes();
     let problem = match (trailing_id(key), wire::from_bytes::<Command>(&bytes)) {
         (Some(id), Ok(cmd)) if cmd.controller_id == id => {
-            if publishers.publish(id, &cmd)? {
+            if publishers.post(id, &cmd)? {
                 summary.n_commands += 1;
                 return Ok(());
             }
