@@ -168,7 +168,9 @@ mod tests {
         assert_eq!(frame.commands.len(), 2);
         assert!(frame.commands.iter().all(|c| c.sample_seq == 99));
         assert_eq!(frame.events.len(), MAX_EVENTS_PER_FRAME + 2);
-        assert_eq!(frame.n_events_dropped, 101 - MAX_EVENTS_PER_FRAME as u64);
+        // 100 deadline misses: the first MAX_EVENTS_PER_FRAME are kept, the rest counted;
+        // the fault and the end of the run get through beyond the bound.
+        assert_eq!(frame.n_events_dropped, 100 - MAX_EVENTS_PER_FRAME as u64);
         let kinds: Vec<&str> = frame.events.iter().map(|(_, e)| e.kind.as_str()).collect();
         assert_eq!(&kinds[kinds.len() - 2..], ["fault", "end_of_run"]);
         let sent = frame.take();

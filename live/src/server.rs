@@ -32,6 +32,9 @@ pub struct LiveServer {
     channels: Vec<Arc<RawChannel>>,
     /// Messages logged (to subscribed clients).
     pub n_logged: u64,
+    /// The cycle period in simulated time, from the first sample after cycle 0 (a frame
+    /// may hold commands whose sample came in an earlier frame).
+    period_ns: Option<u64>,
     /// The SDK's context: the server and the channels hold only weak references to it.
     _context: Arc<Context>,
 }
@@ -72,6 +75,7 @@ impl LiveServer {
             handle: Some(handle),
             channels,
             n_logged: 0,
+            period_ns: None,
             _context: context,
         })
     }
@@ -114,15 +118,14 @@ impl LiveServer {
                 &SampleRecord::new(sample),
             );
         }
-        let period_ns = frame
-            .sample
-            .filter(|s| s.seq > 0)
-            .map_or(0, |s| s.sim_time_ns / s.seq);
+        if let Some(sample) = frame.sample.filter(|s| s.seq > 0) {
+            self.period_ns.get_or_insert(sample.sim_time_ns / sample.seq);
+        }
         for command in &frame.commands {
             // As the recorder: a command is logged at its sample's time.
             self.log(
                 format::TOPIC_COMMAND,
-                command.sample_seq * period_ns,
+                command.sample_seq * self.period_ns.unwrap_or(0),
                 &CommandRecord::new(command),
             );
         }
