@@ -119,7 +119,8 @@ impl LiveServer {
             );
         }
         if let Some(sample) = frame.sample.filter(|s| s.seq > 0) {
-            self.period_ns.get_or_insert(sample.sim_time_ns / sample.seq);
+            self.period_ns
+                .get_or_insert(sample.sim_time_ns / sample.seq);
         }
         for command in &frame.commands {
             // As the recorder: a command is logged at its sample's time.
