@@ -201,6 +201,9 @@ fn scenario_for(
         json: false,
         keep_workdir: false,
         attach: Vec::new(),
+        remote: Vec::new(),
+        zenoh_listen: Vec::new(),
+        zenoh_connect: Vec::new(),
     };
     resolve_scenario(&args)
 }

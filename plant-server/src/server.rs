@@ -41,8 +41,8 @@ pub struct ServerOptions {
     pub instance: String,
     /// Recorders that must be connected before the first cycle.
     pub expect_recorders: usize,
-    /// Telemetry-only subscribers (the launcher's progress display) that must be connected
-    /// before the first cycle.
+    /// Monitors (the launcher's progress display, the live view) whose telemetry
+    /// subscriber must be connected before the first cycle.
     pub expect_monitors: usize,
     /// Pids of the command publishers the launcher started; empty: whoever is connected at
     /// the start handshake.
@@ -57,6 +57,14 @@ fn telemetry_expected<S: Service>(services: &HilServices<S>, options: &ServerOpt
     services
         .telemetry_subscriber_count()
         .saturating_sub(options.expect_monitors)
+}
+
+/// How many subscribers of the sample or command stream a message must reach to count as
+/// delivered, of `connected`: the recorders. The others are monitors (the live view, which
+/// subscribes to these streams after the start handshake); like the progress display on
+/// Telemetry, a monitor that falls behind loses display updates, not data.
+fn stream_expected(connected: usize, options: &ServerOptions) -> usize {
+    connected.min(options.expect_recorders)
 }
 
 /// Why the plant-server could not run.
@@ -314,9 +322,10 @@ impl<S: Service> Loop<'_, S> {
                 break;
             };
             let arrival_ns = monotonic_ns();
-            let recorders = self.services.command_stream_subscriber_count();
-            if recorders > 0 {
-                self.command_stream.send(&cmd, recorders)?;
+            let subscribers = self.services.command_stream_subscriber_count();
+            if subscribers > 0 {
+                self.command_stream
+                    .send(&cmd, stream_expected(subscribers, self.options))?;
             }
             if let Err(foreign) = self.authority.check(cmd.controller_id, &origin) {
                 self.on_foreign(&foreign, &mut collected, counters);
@@ -464,6 +473,17 @@ impl<S: Service> Loop<'_, S> {
         }
     }
 
+    /// Posts `sample` for the controllers and streams it to the recorders and monitors.
+    fn post_sample(&mut self, sample: &Sample) -> Result<(), ServerError> {
+        let subscribers = self.services.sample_stream_subscriber_count();
+        self.sample_tx.post_reaching(
+            sample,
+            subscribers,
+            stream_expected(subscribers, self.options),
+        )?;
+        Ok(())
+    }
+
     /// Streams the cycle's telemetry to its subscribers (none: nothing to send) and takes
     /// it into the running figures of the progress board.
     fn publish_telemetry(
@@ -594,8 +614,7 @@ pub fn run<S: Service>(
         let mut telemetry = cycle_telemetry(seq, period, lateness_ns, plant.as_ref());
         let publish_ns = monotonic_ns();
         let sample = cycle_sample(seq, period, &measurement, sample_status, &info, publish_ns);
-        lp.sample_tx
-            .post(&sample, lp.services.sample_stream_subscriber_count())?;
+        lp.post_sample(&sample)?;
         telemetry.sample_publish_ns = publish_ns;
 
         let mut collected = lp.collect(
@@ -671,8 +690,7 @@ pub fn run<S: Service>(
     if let Ok(m) = sensors.measure(plant.as_ref()) {
         last.encoder_counts = m.encoder_counts;
     }
-    lp.sample_tx
-        .post(&last, lp.services.sample_stream_subscriber_count())?;
+    lp.post_sample(&last)?;
 
     let mut final_position = [0.0; MAX_ENCODERS];
     plant.encoder_positions_m(&mut final_position[..info.n_encoders]);

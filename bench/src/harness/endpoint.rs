@@ -59,7 +59,7 @@ pub(crate) struct HilParent {
     poster: SamplePoster<ipc::Service>,
     reader: CommandBoards<ipc::Service>,
     strategy: WaitStrategy,
-    _services: HilServices<ipc::Service>,
+    services: HilServices<ipc::Service>,
     _node: Node<ipc::Service>,
 }
 
@@ -78,9 +78,15 @@ impl HilParent {
             poster: services.sample_poster()?,
             reader: services.command_reader(&node)?,
             strategy,
-            _services: services,
+            services,
             _node: node,
         })
+    }
+
+    /// Command-board writers connected now (the answering processes, or a bridge standing
+    /// in for them).
+    pub(crate) fn command_writer_count(&self) -> usize {
+        self.services.command_writer_count()
     }
 }
 

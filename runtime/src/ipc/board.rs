@@ -248,6 +248,18 @@ impl<S: Service> SamplePoster<S> {
     /// `stream_subscribers` subscribers (fewer delivered is counted in
     /// [`SamplePoster::n_undelivered`]; with none, nothing is streamed).
     pub fn post(&mut self, sample: &Sample, stream_subscribers: usize) -> Result<(), IpcError> {
+        self.post_reaching(sample, stream_subscribers, stream_subscribers)
+    }
+
+    /// [`SamplePoster::post`] when not every stream subscriber must get the Sample: it is
+    /// streamed if any of `stream_subscribers` are connected, and counted undelivered only if
+    /// it reached fewer than `must_reach` (the plant's recorders, not its monitors).
+    pub fn post_reaching(
+        &mut self,
+        sample: &Sample,
+        stream_subscribers: usize,
+        must_reach: usize,
+    ) -> Result<(), IpcError> {
         self.board.post(sample);
         self.notifier.notify().map_err(|e| IpcError::Transfer {
             op: "notify",
@@ -255,7 +267,7 @@ impl<S: Service> SamplePoster<S> {
             source: Box::new(e),
         })?;
         if stream_subscribers > 0 {
-            self.stream.send(sample, stream_subscribers)?;
+            self.stream.send(sample, must_reach)?;
         }
         Ok(())
     }
@@ -448,6 +460,37 @@ mod tests {
         assert_eq!(reader.n_skipped, 2);
         assert_eq!(reader.try_receive(), None);
         assert_eq!(poster.n_posted(), 4);
+    }
+
+    #[test]
+    fn a_monitor_gets_the_stream_but_a_full_monitor_is_not_undelivered() {
+        // MAX_SUBSCRIBER_BUFFER + 1 Samples into one subscriber that reads none: posted
+        // for the recorders (must reach all), the last is undelivered; posted for a monitor
+        // only (must reach none), nothing is.
+        let inst = format!("board-monitor-{}", std::process::id());
+        let node = create_node::<local::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1]).unwrap();
+        let mut poster = services.sample_poster().unwrap();
+        let (monitor, _commands) = services.stream_monitors().unwrap();
+        let n = crate::ipc::MAX_SUBSCRIBER_BUFFER as u64 + 1;
+        for seq in 0..n {
+            poster.post_reaching(&sample(seq), 1, 0).unwrap();
+        }
+        assert_eq!(
+            poster.n_undelivered(),
+            0,
+            "a monitor is not a recipient that must get it"
+        );
+        assert_eq!(
+            monitor.try_receive().unwrap().map(|s| s.seq),
+            Some(0),
+            "but it is streamed"
+        );
+        while monitor.try_receive().unwrap().is_some() {}
+        for seq in n..2 * n {
+            poster.post(&sample(seq), 1).unwrap();
+        }
+        assert_eq!(poster.n_undelivered(), 1);
     }
 
     #[test]

@@ -283,6 +283,9 @@ pub type RecorderReceivers<S> = (
     Receiver<S, Telemetry>,
 );
 
+/// The receivers of a monitor that shows the whole run (the live view): samples, commands.
+pub type StreamMonitors<S> = (Receiver<S, Sample>, Receiver<S, Command>);
+
 /// The services of one plant instance.
 ///
 /// The control path is on boards (iceoryx2 blackboards, latest value only): the sample
@@ -749,6 +752,19 @@ impl<S: Service> HilServices<S> {
         )
     }
 
+    /// The Sample and Command streams for a monitor that shows the whole run (the live
+    /// view), with the deepest buffers. Like [`HilServices::telemetry_monitor`] the plant
+    /// does not count them among the subscribers a message must reach (it expects at most
+    /// its recorders there): a monitor that falls behind misses display updates, no
+    /// delivery. Open them after the plant's start handshake, which counts the sample
+    /// stream's subscribers as recorders.
+    pub fn stream_monitors(&self) -> Result<StreamMonitors<S>, IpcError> {
+        Ok((
+            Receiver::new(&self.sample, &self.names.sample, MAX_SUBSCRIBER_BUFFER)?,
+            Receiver::new(&self.command, &self.names.command, MAX_SUBSCRIBER_BUFFER)?,
+        ))
+    }
+
     /// Publisher of a recorder's progress (the recorder).
     pub fn progress_publisher(&self) -> Result<Sender<S, RecorderProgress>, IpcError> {
         Sender::new(&self.progress, &self.names.recorder_progress)
@@ -773,12 +789,14 @@ impl<S: Service> HilServices<S> {
         self.telemetry.dynamic_config().number_of_subscribers()
     }
 
-    /// Number of subscribers currently connected to the command stream (recorders).
+    /// Number of subscribers currently connected to the command stream (recorders and
+    /// monitors).
     pub fn command_stream_subscriber_count(&self) -> usize {
         self.command.dynamic_config().number_of_subscribers()
     }
 
-    /// Number of subscribers currently connected to the sample stream (recorders).
+    /// Number of subscribers currently connected to the sample stream (recorders and
+    /// monitors).
     pub fn sample_stream_subscriber_count(&self) -> usize {
         self.sample.dynamic_config().number_of_subscribers()
     }
