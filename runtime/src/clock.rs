@@ -379,7 +379,7 @@ pub fn isolated_cpus() -> Vec<usize> {
 }
 
 /// What this machine offers a real-time run, found by trying each setting ([`check_rt`]).
-#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct RtAvailability {
     /// A thread could switch to SCHED_FIFO.
     pub sched_fifo: bool,
@@ -391,6 +391,9 @@ pub struct RtAvailability {
     pub isolated_cpus: Vec<usize>,
     /// CPUs of `nohz_full=`.
     pub nohz_full_cpus: Vec<usize>,
+    /// The kernel's real-time throttling: the share of each second SCHED_FIFO tasks may run
+    /// ([`rt_throttle`]); `None` when it is off (`kernel.sched_rt_runtime_us = -1`) or unknown.
+    pub rt_throttle: Option<f64>,
     /// One phrase per missing piece, saying why (empty when everything is there).
     pub missing: Vec<String>,
 }
@@ -411,12 +414,14 @@ impl RtAvailability {
             }
         };
         format!(
-            "SCHED_FIFO {}, CPU affinity {}, mlockall {}, isolated CPUs {}, nohz_full {}",
+            "SCHED_FIFO {}, CPU affinity {}, mlockall {}, isolated CPUs {}, nohz_full {}, RT throttling {}",
             yes_no(self.sched_fifo),
             yes_no(self.affinity),
             yes_no(self.mlockall),
             list(&self.isolated_cpus),
-            list(&self.nohz_full_cpus)
+            list(&self.nohz_full_cpus),
+            self.rt_throttle
+                .map_or("off".to_string(), |share| format!("{:.0} %", share * 100.0))
         )
     }
 
@@ -513,14 +518,42 @@ pub fn check_rt() -> RtAvailability {
             format!("isolated CPUs ({})", why.join("; "))
         });
     }
+    let throttle = rt_throttle();
+    if let Some(share) = throttle {
+        missing.push(format!(
+            "RT throttling off (kernel.sched_rt_runtime_us: SCHED_FIFO tasks may run {:.0} % of \
+             each second, so a loop that spins at high rates is stopped for the rest; \
+             `sysctl kernel.sched_rt_runtime_us=-1` on a machine whose loop CPUs are isolated)",
+            share * 100.0
+        ));
+    }
     RtAvailability {
         sched_fifo: fifo.is_ok(),
         affinity: affinity.is_ok(),
         mlockall,
         isolated_cpus: isolated,
         nohz_full_cpus: cmdline.nohz_full,
+        rt_throttle: throttle,
         missing,
     }
+}
+
+/// The share of each `kernel.sched_rt_period_us` that SCHED_FIFO tasks may run
+/// (`kernel.sched_rt_runtime_us`, 95 % by default); `None` when throttling is off (-1) or
+/// the files cannot be read.
+pub fn rt_throttle() -> Option<f64> {
+    let read = |name: &str| -> Option<i64> {
+        std::fs::read_to_string(format!("/proc/sys/kernel/{name}"))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    throttle_share(read("sched_rt_runtime_us")?, read("sched_rt_period_us")?)
+}
+
+fn throttle_share(runtime_us: i64, period_us: i64) -> Option<f64> {
+    (runtime_us >= 0 && period_us > 0).then(|| runtime_us as f64 / period_us as f64)
 }
 
 /// The CPU the calling thread runs on (0 if the kernel does not say).
@@ -678,13 +711,16 @@ mod tests {
             mlockall: true,
             isolated_cpus: vec![1],
             nohz_full_cpus: vec![1],
+            rt_throttle: None,
             missing: Vec::new(),
         };
         assert_eq!(complete.warning(), None);
         assert_eq!(
             complete.summary_line(),
-            "SCHED_FIFO yes, CPU affinity yes, mlockall yes, isolated CPUs 1, nohz_full 1"
+            "SCHED_FIFO yes, CPU affinity yes, mlockall yes, isolated CPUs 1, nohz_full 1, RT throttling off"
         );
+        assert_eq!(throttle_share(950_000, 1_000_000), Some(0.95));
+        assert_eq!(throttle_share(-1, 1_000_000), None);
         let bare = RtAvailability {
             missing: vec!["SCHED_FIFO (EPERM)".into(), "isolated CPUs (none)".into()],
             ..RtAvailability::default()
@@ -704,6 +740,10 @@ mod tests {
         assert_eq!(
             found.isolated_cpus.is_empty(),
             found.missing.iter().any(|m| m.starts_with("isolated CPUs"))
+        );
+        assert_eq!(
+            found.rt_throttle.is_some(),
+            found.missing.iter().any(|m| m.starts_with("RT throttling"))
         );
     }
 
