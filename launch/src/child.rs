@@ -21,6 +21,17 @@ pub(crate) struct Supervised {
 }
 
 impl Supervised {
+    /// A child just started as `role`.
+    pub(crate) fn started(role: &str, child: Child) -> Self {
+        Self {
+            role: role.to_string(),
+            child,
+            status: None,
+            stopped_by_launcher: false,
+            passes_plant_fault: false,
+        }
+    }
+
     pub(crate) fn poll(&mut self) -> anyhow::Result<Option<ExitStatus>> {
         if self.status.is_none() {
             self.status = self
@@ -127,13 +138,7 @@ pub(crate) fn spawn(
     let child = process
         .spawn()
         .with_context(|| format!("cannot start {role} ({})", exe.display()))?;
-    Ok(Supervised {
-        role: role.to_string(),
-        child,
-        status: None,
-        stopped_by_launcher: false,
-        passes_plant_fault: false,
-    })
+    Ok(Supervised::started(role, child))
 }
 
 /// Starts `program` (one of the workspace's programs outside `hil`, see [`crate::remote`])
@@ -147,24 +152,23 @@ pub(crate) fn spawn_program(
     process
         .args(args)
         .stdin(Stdio::null())
-        .stdout(Stdio::from(
-            std::io::stderr()
-                .as_fd()
-                .try_clone_to_owned()
-                .context("cannot pass stderr to a child")?,
-        ))
+        .stdout(stderr_for_child()?)
         .stderr(Stdio::inherit());
     runtime::process::die_with_parent(&mut process);
     let child = process
         .spawn()
         .with_context(|| format!("cannot start {role} ({})", program.display()))?;
-    Ok(Supervised {
-        role: role.to_string(),
-        child,
-        status: None,
-        stopped_by_launcher: false,
-        passes_plant_fault: false,
-    })
+    Ok(Supervised::started(role, child))
+}
+
+/// Our stderr, for a child's stdout (the report owns our stdout).
+fn stderr_for_child() -> anyhow::Result<Stdio> {
+    Ok(Stdio::from(
+        std::io::stderr()
+            .as_fd()
+            .try_clone_to_owned()
+            .context("cannot pass stderr to a child")?,
+    ))
 }
 
 /// The user's own controller program (`law = "external"`): what to start and how.
@@ -264,12 +268,7 @@ pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::R
         .args(args)
         .envs(command.env.iter().map(|(k, v)| (k.as_str(), v.as_str())))
         .stdin(Stdio::null())
-        .stdout(Stdio::from(
-            std::io::stderr()
-                .as_fd()
-                .try_clone_to_owned()
-                .context("cannot pass stderr to a controller")?,
-        ))
+        .stdout(stderr_for_child()?)
         .stderr(Stdio::inherit());
     if let Some(cwd) = &command.cwd {
         process.current_dir(cwd);
@@ -288,13 +287,7 @@ pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::R
                 .unwrap_or_default()
         )
     })?;
-    Ok(Supervised {
-        role: role.to_string(),
-        child,
-        status: None,
-        stopped_by_launcher: false,
-        passes_plant_fault: false,
-    })
+    Ok(Supervised::started(role, child))
 }
 
 /// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
