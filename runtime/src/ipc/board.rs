@@ -173,6 +173,10 @@ impl<S: Service, P: Posted> BoardReader<S, P> {
     }
 }
 
+/// The shortest block: iceoryx2's socket timeout has microsecond resolution, and zero is
+/// "forever".
+const MIN_BLOCK: Duration = Duration::from_micros(1);
+
 fn block_on<S: Service>(
     listener: Option<&Listener<S>>,
     service: &str,
@@ -181,7 +185,10 @@ fn block_on<S: Service>(
     match listener {
         // A signal (SIGCONT after a stop, a profiler's timer) interrupts the wait; that is a
         // spurious wake-up, not an error: the caller checks for a value and waits again.
-        Some(listener) => match listener.timed_wait(|_| {}, timeout) {
+        // iceoryx2 waits on a socket with SO_RCVTIMEO in whole microseconds, and a timeout of
+        // zero there means no timeout at all: a wait of under 1 us would block until the next
+        // notification, forever if its writer has stopped. So at least 1 us.
+        Some(listener) => match listener.timed_wait(|_| {}, timeout.max(MIN_BLOCK)) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(IpcError::Transfer {
                 op: "wait",
@@ -491,6 +498,30 @@ mod tests {
             poster.post(&sample(seq), 1).unwrap();
         }
         assert_eq!(poster.n_undelivered(), 1);
+    }
+
+    #[test]
+    fn a_block_shorter_than_a_microsecond_returns_instead_of_waiting_forever() {
+        let inst = format!("board-short-block-{}", std::process::id());
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let inst_in = inst.clone();
+        std::thread::spawn(move || {
+            let node = create_node::<iceoryx2::prelude::ipc::Service>(&inst_in, "plant").unwrap();
+            let services = HilServices::create(&node, &inst_in, &[1]).unwrap();
+            let commands = services.command_reader(&node).unwrap();
+            let samples = services.sample_reader().unwrap();
+            // The socket-based event of the ipc service, as between processes. Nothing is
+            // ever posted: both must come back after (about) their timeout.
+            for nanos in [1, 500, 999] {
+                commands.block(Duration::from_nanos(nanos)).unwrap();
+                samples.block(Duration::from_nanos(nanos)).unwrap();
+            }
+            let _ = done_tx.send(());
+        });
+        assert!(
+            done_rx.recv_timeout(STARTUP).is_ok(),
+            "a block of under 1 us did not return ({inst})"
+        );
     }
 
     #[test]
