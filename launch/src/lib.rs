@@ -528,7 +528,7 @@ fn supervise(
             .chain(recorder.iter_mut())
             .find_map(|child| match child.poll() {
                 Ok(Some(status))
-                    if !status.success()
+                    if !ends_cleanly(child, status)
                         || *clean_exit_at.get_or_insert(now) + CLEAN_EXIT_GRACE < now =>
                 {
                     Some(format!(
