@@ -11,7 +11,10 @@ use crate::closed_loop::{hil_path, rand_tag, Proc, SCENARIO, STEP_M};
 /// The closed-loop case's scenario (lockstep, 300 cycles, a 1 mm step) over vcan0, with
 /// `expect` appended.
 fn can_scenario(expect: &str) -> String {
-    format!("{SCENARIO}\n[can]\ninterface = \"vcan0\"\nemulate_bitrate = true\n\n{expect}")
+    // The master boots the drives once the drive-sim's nodes answer; in the emulated VM that
+    // has taken more than the closed-loop case's 20 s (boot retries), so 90 s here.
+    let scenario = SCENARIO.replace("startup_timeout_s = 20.0", "startup_timeout_s = 90.0");
+    format!("{scenario}\n[can]\ninterface = \"vcan0\"\nemulate_bitrate = true\n\n{expect}")
 }
 
 /// Two scenarios over vcan0, one after the other: one whose expectations hold (no deadline
