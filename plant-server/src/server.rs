@@ -49,20 +49,17 @@ pub struct ServerOptions {
     pub expect_pids: Vec<u32>,
 }
 
-/// How many telemetry subscribers a publish must reach to count as delivered: all but the
-/// monitors (the launcher's progress display). A monitor that falls behind loses display
-/// updates, not data, so it must not show up as undelivered messages in the report; a
-/// recorder that loses a message finds the gap in the sequence numbers itself and fails.
-fn telemetry_expected<S: Service>(services: &HilServices<S>, options: &ServerOptions) -> usize {
-    services
-        .telemetry_subscriber_count()
-        .saturating_sub(options.expect_monitors)
+/// How many of `connected` telemetry subscribers a publish must reach to count as
+/// delivered: all but the monitors (the live view). A monitor that falls behind loses
+/// display updates, not data, so it must not show up as undelivered messages in the report;
+/// a recorder that loses a message finds the gap in the sequence numbers itself and fails.
+fn telemetry_expected(connected: usize, options: &ServerOptions) -> usize {
+    connected.saturating_sub(options.expect_monitors)
 }
 
 /// How many subscribers of the sample or command stream a message must reach to count as
 /// delivered, of `connected`: the recorders. The others are monitors (the live view, which
-/// subscribes to these streams after the start handshake); like the progress display on
-/// Telemetry, a monitor that falls behind loses display updates, not data.
+/// subscribes to these streams after the start handshake); as on Telemetry, a monitor that falls behind loses display updates, not data.
 fn stream_expected(connected: usize, options: &ServerOptions) -> usize {
     connected.min(options.expect_recorders)
 }
@@ -492,11 +489,12 @@ impl<S: Service> Loop<'_, S> {
         progress: &mut ProgressBoard<S>,
     ) -> Result<(), ServerError> {
         progress.record(telemetry);
-        if self.services.telemetry_subscriber_count() == 0 {
+        let subscribers = self.services.telemetry_subscriber_count();
+        if subscribers == 0 {
             return Ok(());
         }
-        let expected = telemetry_expected(&self.services, self.options);
-        self.telemetry_tx.send(telemetry, expected)?;
+        self.telemetry_tx
+            .send(telemetry, telemetry_expected(subscribers, self.options))?;
         Ok(())
     }
 }
