@@ -20,7 +20,7 @@ use runtime::ipc::{
     Sender, ServiceLimits,
 };
 use runtime::report::RunReport;
-use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, Scenario};
+use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, RunStart, Scenario};
 use runtime::stats::CycleStats;
 use runtime::wait::receive_next_from;
 use runtime::wire::{
@@ -241,7 +241,12 @@ impl<S: Service> ProgressBoard<S> {
     /// Takes a finished cycle into account; posts when the last post is old enough.
     fn record(&mut self, telemetry: &Telemetry) {
         if telemetry.seq == 0 {
-            self.figures.started_ns = telemetry.sample_publish_ns;
+            // Under `run.start = "first-answer"` the clock starts at cycle 0's answer: now.
+            self.figures.started_ns = if telemetry.flags & wire::TELEMETRY_CLOCK_START != 0 {
+                monotonic_ns()
+            } else {
+                telemetry.sample_publish_ns
+            };
         }
         self.figures.record(telemetry, self.realtime);
         if telemetry.sample_publish_ns >= self.next_post_ns {
@@ -273,18 +278,23 @@ struct Collected {
 
 impl<S: Service> Loop<'_, S> {
     /// Receives the commands answering sample `seq` until each needed drive has one or the
-    /// deadline passes, filling the reference and timestamps of `telemetry`.
+    /// deadline passes, filling the reference and timestamps of `telemetry`. `arming`: the
+    /// realtime run's cycle 0 under `run.start = "first-answer"`, waited for as in lockstep,
+    /// its commands taking effect at once (the clock starts after it).
+    #[allow(clippy::too_many_arguments)]
     fn collect(
         &mut self,
         seq: u64,
         due_ns: u64,
         publish_ns: u64,
+        arming: bool,
         n_drives: usize,
         telemetry: &mut Telemetry,
         counters: &mut Counters,
     ) -> Result<Collected, ServerError> {
         let run = &self.scenario.run;
-        let deadline_ns = match run.mode {
+        let wait_mode = if arming { Mode::Lockstep } else { run.mode };
+        let deadline_ns = match wait_mode {
             Mode::Realtime => due_ns + (run.deadline_fraction * self.period_ns as f64) as u64,
             Mode::Lockstep => publish_ns + self.lockstep_timeout_ns,
         };
@@ -298,7 +308,7 @@ impl<S: Service> Loop<'_, S> {
         };
         while !collected.cycle.is_complete() {
             // Lockstep waits long: look every 100 ms whether those it waits for are alive.
-            let wait_until = match run.mode {
+            let wait_until = match wait_mode {
                 Mode::Realtime => deadline_ns,
                 Mode::Lockstep => deadline_ns.min(monotonic_ns().saturating_add(PEER_CHECK_NS)),
             };
@@ -329,6 +339,7 @@ impl<S: Service> Loop<'_, S> {
                 continue;
             }
             let offset_ns = match run.mode {
+                Mode::Realtime if arming => 0,
                 Mode::Realtime => arrival_ns.saturating_sub(due_ns),
                 Mode::Lockstep => self.virtual_latency_ns,
             };
@@ -577,11 +588,16 @@ pub fn run<S: Service>(
         next_post_ns: 0,
     };
 
-    let wall_start = monotonic_ns();
-    let mut pacer = Pacer::new(wall_start + 2_000_000, period, run.spin_tail_us * 1000);
+    // Realtime under `run.start = "first-answer"`: cycle 0 is answered before the clock
+    // starts (a booting CAN bus, a controller still initializing).
+    let arm_first = run.mode == Mode::Realtime && run.start == RunStart::FirstAnswer;
+    let mut wall_start = monotonic_ns();
+    let spin_tail_ns = run.spin_tail_us * 1000;
+    let mut pacer = Pacer::new(wall_start + 2_000_000, period, spin_tail_ns);
     let mut cycles_done = 0u64;
 
     for seq in 0..scenario.n_cycles() {
+        let arming = arm_first && seq == 0;
         if fault.is_some() {
             break;
         }
@@ -592,13 +608,13 @@ pub fn run<S: Service>(
             }
         }
         let (due_ns, lateness_ns) = match run.mode {
-            Mode::Realtime => {
+            Mode::Realtime if !arming => {
                 let (tick, lateness) = pacer.wait_next();
                 (pacer.due_ns(tick), lateness)
             }
-            Mode::Lockstep => (monotonic_ns(), 0),
+            Mode::Realtime | Mode::Lockstep => (monotonic_ns(), 0),
         };
-        if run.mode == Mode::Realtime {
+        if run.mode == Mode::Realtime && !arming {
             stats.tick_lateness.record(lateness_ns);
         }
 
@@ -619,6 +635,7 @@ pub fn run<S: Service>(
             seq,
             due_ns,
             publish_ns,
+            arming,
             info.n_drives,
             &mut telemetry,
             &mut counters,
@@ -627,12 +644,20 @@ pub fn run<S: Service>(
             fault = Some(format!("stopped by signal in cycle {seq}"));
         } else if collected.cycle.is_complete() {
             counters.consecutive_misses = 0;
-            stats.record_exchange(
-                publish_ns,
-                telemetry.controller_rx_ns,
-                telemetry.controller_tx_ns,
-                telemetry.command_arrival_ns,
-            );
+            if !arming {
+                stats.record_exchange(
+                    publish_ns,
+                    telemetry.controller_rx_ns,
+                    telemetry.controller_tx_ns,
+                    telemetry.command_arrival_ns,
+                );
+            }
+        } else if arming {
+            fault = Some(first_answer_missing(
+                collected.cycle.missing(),
+                collected.publishers_gone.as_deref(),
+                run.startup_timeout_s,
+            ));
         } else {
             fault = lp.on_miss(seq, due_ns, &mut collected, &mut counters);
         }
@@ -657,11 +682,19 @@ pub fn run<S: Service>(
         telemetry.applied_ud_v = done.voltages.ud_v;
         telemetry.applied_uq_v = done.voltages.uq_v;
         telemetry.flags = collected.flags;
+        if arming {
+            telemetry.flags |= wire::TELEMETRY_CLOCK_START;
+        }
         lp.publish_telemetry(&telemetry, &mut progress)?;
         track(&mut tracking, &telemetry, info.n_encoders, info.sync_pair);
 
         sample_status = next_sample_status(collected.flags);
         cycles_done = seq + 1;
+        if arming {
+            // The clock starts now: cycle 1 is due one period after the answer.
+            wall_start = monotonic_ns();
+            pacer = Pacer::new(wall_start + period, period, spin_tail_ns);
+        }
         if stop.load(Ordering::Relaxed) {
             fault = Some(format!("stopped by signal after {cycles_done} cycles"));
             break;
@@ -802,6 +835,19 @@ fn track(
         let sync = (telemetry.position_m[a] - telemetry.position_m[b]).abs();
         tracking.max_sync_m = tracking.max_sync_m.max(sync);
     }
+}
+
+/// The fault of a realtime run whose cycle 0 was not answered under
+/// `run.start = "first-answer"`.
+fn first_answer_missing(missing: u32, gone: Option<&str>, timeout_s: f64) -> String {
+    let why = match gone {
+        Some(gone) => gone.to_string(),
+        None => format!("none within run.startup_timeout_s = {timeout_s} s"),
+    };
+    format!(
+        "realtime start (run.start = \"first-answer\"): no command for drives {missing:#b} of \
+         sample 0, so the clock never started: {why}"
+    )
 }
 
 /// Waits until every controller (and recorder) is connected, so cycle 0 is not missed.

@@ -248,8 +248,9 @@ pub struct LatencyRecord {
 impl LatencyRecord {
     /// The latencies of a cycle, from its Telemetry.
     pub fn new(t: &Telemetry) -> Self {
-        // As the plant-server's statistics: only cycles answered in time.
-        let answered = t.command_arrival_ns != 0 && t.flags & wire::TELEMETRY_DEADLINE_MISS == 0;
+        // As the plant-server's statistics: only cycles answered in time, on the clock.
+        let answered = t.command_arrival_ns != 0
+            && t.flags & (wire::TELEMETRY_DEADLINE_MISS | wire::TELEMETRY_CLOCK_START) == 0;
         let diff = |a: u64, b: u64| answered.then_some(a as i64 - b as i64);
         Self {
             seq: t.seq,

@@ -140,8 +140,15 @@ pub fn inspection(path: &Path, rec: &Recording) -> Inspection {
         .filter(|(k, _)| k.ends_with(".lost"))
         .filter_map(|(_, v)| v.parse::<u64>().ok())
         .sum();
+    // The cycle answered before the realtime clock started counts in no timing figure.
+    let off_clock: BTreeSet<u64> = rec
+        .telemetry
+        .iter()
+        .filter(|t| t.flags & wire::TELEMETRY_CLOCK_START != 0)
+        .map(|t| t.seq)
+        .collect();
     let mut histograms: [LatencyHistogram; 5] = Default::default();
-    for l in &rec.latency {
+    for l in rec.latency.iter().filter(|l| !off_clock.contains(&l.seq)) {
         let values = [
             l.round_trip_ns,
             l.sample_latency_ns,

@@ -219,6 +219,22 @@ pub enum ForeignPolicy {
     Reject,
 }
 
+/// Realtime: when the plant's wall clock starts (`run.start`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RunStart {
+    /// When every controller has answered the first Sample: cycle 0 is published as soon
+    /// as every controller is connected and waits for its Commands as lockstep does (up to
+    /// `run.startup_timeout_s`, dead processes detected); the clock starts at the answer,
+    /// cycle 1 one period later. A controller that connects and then initializes, or a CAN
+    /// master that still boots its drives, costs no deadlines. Cycle 0 counts in no timing
+    /// figure (round trip, tick lateness, deadline misses).
+    #[default]
+    FirstAnswer,
+    /// At once: cycle 0 is due 2 ms after every controller connected, with its deadline.
+    Immediately,
+}
+
 /// `[run]`: how the run is executed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -262,6 +278,9 @@ pub struct RunConfig {
     /// What to do with a Command from a process the run did not plan for.
     #[serde(default)]
     pub foreign_publisher: ForeignPolicy,
+    /// Realtime: when the wall clock starts.
+    #[serde(default)]
+    pub start: RunStart,
     /// Real-time settings applied to every process.
     #[serde(default)]
     pub rt: crate::clock::RtConfig,

@@ -84,6 +84,9 @@ pub const TELEMETRY_FAULT: u32 = 1 << 2;
 pub const TELEMETRY_REJECTED: u32 = 1 << 3;
 /// Telemetry flag: a rejected command came from a process the run did not plan for.
 pub const TELEMETRY_FOREIGN: u32 = 1 << 4;
+/// Telemetry flag: cycle 0 of a realtime run under `run.start = "first-answer"`, answered
+/// before the wall clock started; it counts in no timing figure (round trip, lateness).
+pub const TELEMETRY_CLOCK_START: u32 = 1 << 5;
 
 /// Per-cycle record the plant-server publishes for recorders and reports: ground truth
 /// and timing. Controllers never read it (a real drive has no such channel).
@@ -213,6 +216,9 @@ impl RunProgress {
     /// Takes one finished cycle's telemetry record into account.
     pub fn record(&mut self, telemetry: &Telemetry, realtime: bool) {
         self.cycles_done = telemetry.seq + 1;
+        if telemetry.flags & TELEMETRY_CLOCK_START != 0 {
+            return;
+        }
         let missed = telemetry.flags & TELEMETRY_DEADLINE_MISS != 0;
         if !missed && telemetry.command_arrival_ns != 0 {
             self.round_trip

@@ -82,10 +82,11 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
     assert_eq!(r["cycles"], 1000);
     let answered = r["round_trip_ns"]["count"].as_u64().unwrap();
     let misses = r["deadline_misses"].as_u64().unwrap();
+    // Cycle 0 starts the clock (`run.start = "first-answer"`) and is in no timing figure.
     assert_eq!(
         answered + misses,
-        1000,
-        "every cycle is either answered or a miss"
+        999,
+        "every cycle on the clock is either answered or a miss"
     );
     for key in ["p50", "p90", "p99", "p999", "max"] {
         assert!(
@@ -94,7 +95,7 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
         );
     }
     assert!(f64_at(&r, &["round_trip_ns", "p50"]) <= f64_at(&r, &["round_trip_ns", "max"]));
-    assert_eq!(r["tick_lateness_ns"]["count"], 1000);
+    assert_eq!(r["tick_lateness_ns"]["count"], 999);
     // Wall time of a 1 s realtime run is about 1 s (not lockstep speed).
     assert!(f64_at(&r, &["wall_s"]) > 0.9, "wall_s {}", r["wall_s"]);
     assert!(leftover_files(&inst).is_empty());

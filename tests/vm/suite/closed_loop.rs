@@ -56,11 +56,12 @@ const REALTIME_CYCLES: u64 = 600;
 
 fn realtime_scenario() -> String {
     // Waits that sleep and no CPU pinning: spinning processes on the VM's two emulated
-    // CPUs starve each other.
+    // CPUs starve each other. The plant's clock starts when the bus is up
+    // (`run.start = "first-answer"`); the emulated boot has taken over 20 s on a loaded host.
     SCENARIO
         .replace(
             "startup_timeout_s = 20.0",
-            "startup_timeout_s = 20.0\nplant_wait = \"block\"\ncontroller_wait = \"block\"\n\
+            "startup_timeout_s = 60.0\nplant_wait = \"block\"\ncontroller_wait = \"block\"\n\
              spin_tail_us = 0\ndeadline_fraction = 0.95\nrt = { pin = false }",
         )
         .replace("mode = \"lockstep\"", "mode = \"realtime\"")
