@@ -15,7 +15,7 @@ use runtime::scenario::Mode;
 use serde::Serialize;
 
 use crate::baseline::{run_baseline, BaselineConfig, BaselineRow};
-use crate::harness::table::{us, MarkdownTable};
+use crate::harness::table::{load_average, us, MarkdownTable};
 use launch::{resolve_scenario, run_scenario, Display, RunArgs, RunOptions};
 
 /// A miss rate below this counts as holding the rate.
@@ -244,12 +244,6 @@ fn validate(args: &LoopArgs) -> anyhow::Result<()> {
 fn miss_ratio(loop_rate: f64, baseline_rate: f64) -> (Option<f64>, bool) {
     let ratio = (baseline_rate > 0.0).then(|| loop_rate / baseline_rate);
     (ratio, loop_rate <= MAX_MISS_RATIO * baseline_rate)
-}
-
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_else(|e| format!("unknown ({e})"))
 }
 
 /// `hil bench loop`.

@@ -16,8 +16,8 @@ use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
 use runtime::iceoryx2::prelude::Service;
 use runtime::ipc::{
-    BoardWriter, CommandBoards, HilServices, IpcError, Origin, Receiver, Role, SamplePoster,
-    Sender, ServiceLimits,
+    BoardWriter, CommandBoards, HilServices, IpcError, Origin, PublisherInfo, Receiver, Role,
+    SamplePoster, Sender, ServiceLimits,
 };
 use runtime::report::RunReport;
 use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, RunStart, Scenario};
@@ -554,13 +554,12 @@ pub fn run<S: Service>(
         recorders: Vec::new(),
         recorder_window: (runtime::ipc::MAX_SUBSCRIBER_BUFFER / (2 * (n_controllers + 1))) as u64,
     };
-    wait_for_peers(&lp.services, scenario, options, stop)?;
+    let connected = wait_for_peers(&lp.services, scenario, options, stop)?;
 
     let mut counters = Counters::default();
     let mut fault: Option<String> = None;
     // The start handshake: the command publishers connected now are the ones that command.
-    let (authority, unplanned) =
-        Authority::handshake(lp.services.command_writers(), &options.expect_pids);
+    let (authority, unplanned) = Authority::handshake(connected, &options.expect_pids);
     lp.authority = authority;
     for foreign in &unplanned {
         counters.foreign(foreign);
@@ -850,21 +849,28 @@ fn first_answer_missing(missing: u32, gone: Option<&str>, timeout_s: f64) -> Str
     )
 }
 
-/// Waits until every controller (and recorder) is connected, so cycle 0 is not missed.
+/// Waits until every controller (and recorder) is connected, so cycle 0 is not missed;
+/// returns the command-board writers then connected (the start handshake's).
+///
+/// The writers are counted from their listing, not from iceoryx2's writer count: a port
+/// counts as soon as it takes its slot, before its details are written, so the count can
+/// see a writer that the listing does not show yet (and the handshake would then take its
+/// commands for a foreign publisher's).
 fn wait_for_peers<S: Service>(
     services: &HilServices<S>,
     scenario: &Scenario,
     options: &ServerOptions,
     stop: &AtomicBool,
-) -> Result<(), ServerError> {
+) -> Result<Vec<PublisherInfo>, ServerError> {
     let n_controllers = scenario.controllers.len();
     let timeout_s = scenario.run.startup_timeout_s;
     let give_up = monotonic_ns() + (timeout_s * 1e9) as u64;
     loop {
+        let writers = services.command_writers();
         let checks = [
             (
                 "command board writers (controllers)",
-                services.command_writer_count(),
+                writers.len(),
                 n_controllers,
             ),
             (
@@ -890,7 +896,7 @@ fn wait_for_peers<S: Service>(
         ];
         let missing = checks.iter().find(|(_, have, want)| have < want);
         match missing {
-            None => return Ok(()),
+            None => return Ok(writers),
             Some(&(what, have, want)) => {
                 let stopped = stop.load(Ordering::Relaxed);
                 if monotonic_ns() > give_up || stopped {

@@ -369,24 +369,25 @@ fn the_progress_board_ends_with_every_cycle_and_every_round_trip() {
     );
 }
 
-/// A realtime scenario at 1 kHz with `n_cycles` cycles and no fault stop on misses.
-fn realtime_1khz(n_cycles: u32, start: runtime::scenario::RunStart) -> Scenario {
+/// A realtime scenario at 100 Hz (a period long enough that a loaded machine misses almost
+/// nothing) with `n_cycles` cycles and no fault stop on misses.
+fn realtime_100hz(n_cycles: u32, start: runtime::scenario::RunStart) -> Scenario {
     let mut s = scenario(n_cycles, 20.0);
     s.run.mode = runtime::scenario::Mode::Realtime;
-    s.run.rate_hz = 1000.0;
-    s.run.duration_s = f64::from(n_cycles) / 1000.0;
+    s.run.rate_hz = 100.0;
+    s.run.duration_s = f64::from(n_cycles) / 100.0;
     s.run.fault_after_misses = 0;
     s.run.start = start;
     s
 }
 
 /// A controller script whose first answer (to whichever Sample it sees first) takes
-/// 300 ms: it connected, then initializes.
+/// 500 ms: it connected, then initializes.
 fn slow_first_answer() -> impl Fn(u64) -> Vec<Command> + Send + 'static {
     let initialized = std::sync::atomic::AtomicBool::new(false);
     move |_| {
         if !initialized.swap(true, std::sync::atomic::Ordering::Relaxed) {
-            thread::sleep(std::time::Duration::from_millis(300));
+            thread::sleep(std::time::Duration::from_millis(500));
         }
         vec![constant(0.0)]
     }
@@ -395,16 +396,16 @@ fn slow_first_answer() -> impl Fn(u64) -> Vec<Command> + Send + 'static {
 #[test]
 fn realtime_clock_starts_at_the_controllers_first_answer() {
     use runtime::scenario::RunStart;
-    let n = 500;
+    let n = 150;
     let first = run_with(
-        &realtime_1khz(n, RunStart::FirstAnswer),
+        &realtime_100hz(n, RunStart::FirstAnswer),
         "local-first-answer",
         slow_first_answer(),
     );
     assert_eq!(first.cycles, u64::from(n));
     assert_eq!(first.fault, None);
     // Cycle 0 is the start handshake: in no timing figure; every other cycle is answered
-    // or a miss, and the 300 ms wait is neither a round trip nor wall time.
+    // or a miss, and the 500 ms wait is neither a round trip nor wall time.
     assert_eq!(
         first.round_trip_ns.count + first.deadline_misses,
         u64::from(n) - 1
@@ -415,13 +416,13 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         "round trip max {} ns",
         first.round_trip_ns.max
     );
-    assert!(first.wall_s < 0.75, "wall {} s", first.wall_s);
+    assert!(first.wall_s < 1.75, "wall {} s (1.5 s of cycles)", first.wall_s);
 
-    // The same controller with the clock started at once: the 300 ms (300 cycles) are
+    // The same controller with the clock started at once: the 500 ms (50 cycles) are
     // missed deadlines. The other tests of this binary load the machine, and a loaded
-    // machine misses some deadlines in both runs: compared, not counted.
+    // machine may miss a few deadlines in both runs: compared, not counted.
     let at_once = run_with(
-        &realtime_1khz(n, RunStart::Immediately),
+        &realtime_100hz(n, RunStart::Immediately),
         "local-start-at-once",
         slow_first_answer(),
     );
@@ -430,7 +431,7 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         u64::from(n)
     );
     assert!(
-        at_once.deadline_misses >= 250 && first.deadline_misses + 150 < at_once.deadline_misses,
+        at_once.deadline_misses >= 40 && 4 * first.deadline_misses < at_once.deadline_misses,
         "deadline misses: {} when the clock starts at the first answer, {} when at once",
         first.deadline_misses,
         at_once.deadline_misses
@@ -439,7 +440,7 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
 
 #[test]
 fn realtime_run_whose_first_sample_is_never_answered_ends_with_a_fault() {
-    let mut s = realtime_1khz(100, runtime::scenario::RunStart::FirstAnswer);
+    let mut s = realtime_100hz(20, runtime::scenario::RunStart::FirstAnswer);
     s.run.startup_timeout_s = 0.5;
     let report = run_with(&s, "local-first-never", |seq| {
         if seq == 0 {

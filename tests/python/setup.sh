@@ -1,12 +1,13 @@
 #!/bin/sh
-# Makes the Python environment of the integration tests: target/py-venv with the pinned
-# packages of tests/python/requirements.txt, and a stamp of the requirements it was made
-# from (the tests use it as it is when the stamp matches). Run by .ci/run, and by the tests
-# themselves on first use when CI is not set.
+# Makes a Python environment of the tests: `setup.sh [REQUIREMENTS VENV]` makes the venv
+# VENV with the pinned packages of REQUIREMENTS (default: this folder's requirements.txt in
+# target/py-venv), and a stamp of the requirements it was made from (the tests use it as it
+# is when the stamp matches). Run by .ci/run, and by the tests themselves
+# (`tests::python::Env`) on first use when CI is not set.
 set -eu
 here="$(cd "$(dirname "$0")" && pwd)"
-venv="$here/../../target/py-venv"
-req="$here/requirements.txt"
+req="${1:-$here/requirements.txt}"
+venv="${2:-$here/../../target/py-venv}"
 if [ -f "$venv/requirements.stamp" ] && cmp -s "$req" "$venv/requirements.stamp"; then
     exit 0
 fi

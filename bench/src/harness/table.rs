@@ -9,8 +9,8 @@ pub(crate) fn us(value_ns: u64) -> String {
     format!("{:.1}", value_ns as f64 / 1000.0)
 }
 
-/// The 1, 5 and 15 minute load averages (`/proc/loadavg`), for the table headers; empty
-/// if unreadable.
+/// The 1, 5 and 15 minute load averages (`/proc/loadavg`), for the table headers;
+/// "unknown (why)" if unreadable.
 pub(crate) fn load_average() -> String {
     std::fs::read_to_string("/proc/loadavg")
         .map(|text| {
@@ -19,7 +19,7 @@ pub(crate) fn load_average() -> String {
                 .collect::<Vec<_>>()
                 .join(" ")
         })
-        .unwrap_or_default()
+        .unwrap_or_else(|e| format!("unknown ({e})"))
 }
 
 /// The latency figures of a table row, flattened into the row's JSON (`min_ns` ...
