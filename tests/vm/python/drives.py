@@ -104,6 +104,7 @@ class Drive:
         self.trace = []
         self.rpdo4_before_rpdo2 = True
         self.rpdo2_not_enabled = []  # cycles in which an RPDO2 came while not enabled
+        self.n_rpdo2_with_target = 0  # RPDO2 after the first RPDO4 (the controller answers)
         self.targets = set()
         self.dropped = 0             # RPDOs outside operational
         self.faulted_at = None
@@ -201,7 +202,9 @@ class Drive:
             self.sim.last_sync = time.monotonic()
             if self.state == OE:
                 self.n_enabled_cycles += 1
-            elif self.rpdo2_this_cycle:
+            elif self.rpdo2_this_cycle and not (self.trace and self.trace[-1] in "eE"):
+                # Not the SYNC right after the drive left operation enabled: the master
+                # learns of that from this SYNC's statusword, so one RPDO2 may be on its way.
                 self.rpdo2_not_enabled.append(self.n_syncs)
             # One letter per SYNC for failure messages: the state then, and whether the
             # cycle before it brought an RPDO2 (upper case) or not.
@@ -244,6 +247,8 @@ class Drive:
                 self.on_controlword(mapped(pdo_map, 0x6040).raw)
             elif number == 2:
                 self.n_rpdo2 += 1
+                if self.n_rpdo4:
+                    self.n_rpdo2_with_target += 1
                 self.rpdo2_this_cycle += 1
                 self.max_rpdo2_per_cycle = max(self.max_rpdo2_per_cycle, self.rpdo2_this_cycle)
                 if self.state == OE:
@@ -290,6 +295,23 @@ class Drive:
         self.events.append(f"fault {code:#06x}")
         self.sim.network.send_message(
             0x80 + self.id, struct.pack("<HB5s", code, self.error_register, b""))
+
+
+def enabled_gaps(trace):
+    """Per enabled episode of a drive's SYNC trace (a run of e/E), how many SYNCs came
+    before its first RPDO2; and the enabled SYNCs without one after it, in all."""
+    delays, gaps = [], 0
+    episode = ""
+    for letter in trace + ".":
+        if letter in "eE":
+            episode += letter
+            continue
+        if episode:
+            first = episode.find("E")
+            delays.append(len(episode) if first < 0 else first)
+            gaps += 0 if first < 0 else episode[first:].count("e")
+            episode = ""
+    return delays, gaps
 
 
 class Drives:
@@ -362,18 +384,25 @@ class Drives:
                                   not drive.rpdo2_not_enabled,
                                   f"at SYNCs {drive.rpdo2_not_enabled}; per SYNC (state, upper case: "
                                   f"an RPDO2 came before it): {trace}")
-                # The cycles in which a drive became enabled before its master saw it may go
-                # without one.
+                # Per enabled episode: the SYNCs before its first RPDO2 are the master's
+                # confirmation (it learns of the enabled state from a TPDO's statusword; on
+                # a slow emulated machine, while another node boots, that took up to 18 SYNCs),
+                # bounded; after it, every enabled SYNC brings one.
+                delays, gaps = enabled_gaps(trace)
                 self.checks.check(f"node {drive.id}: one RPDO2 per enabled cycle",
-                                  drive.max_rpdo2_per_cycle == 1
-                                  and drive.n_enabled_cycles - 3 <= drive.n_rpdo2 <= drive.n_enabled_cycles + 1,
+                                  drive.max_rpdo2_per_cycle == 1 and delays
+                                  and max(delays) <= 60 and gaps <= 3,
                                   f"{drive.n_rpdo2} RPDO2 in {drive.n_enabled_cycles} enabled cycles, "
-                                  f"at most {drive.max_rpdo2_per_cycle} in one; per SYNC: {trace}")
+                                  f"at most {drive.max_rpdo2_per_cycle} in one, SYNCs before the "
+                                  f"first per enabled episode {delays}, enabled without one after it "
+                                  f"{gaps}; per SYNC: {trace}")
                 # Once the controller answers (during the boot the voltages are zero and
-                # there is no reference yet).
+                # there is no reference yet), a target with every voltage.
                 self.checks.check(f"node {drive.id}: RPDO4 (target) before RPDO2 (voltage)",
-                                  drive.rpdo4_before_rpdo2 and drive.n_rpdo4 >= drive.n_rpdo2 - 5,
-                                  f"{drive.n_rpdo4} RPDO4, {drive.n_rpdo2} RPDO2")
+                                  drive.rpdo4_before_rpdo2 and drive.n_rpdo4 > 0
+                                  and drive.n_rpdo4 >= drive.n_rpdo2_with_target,
+                                  f"{drive.n_rpdo4} RPDO4, {drive.n_rpdo2_with_target} RPDO2 "
+                                  f"after the first RPDO4 ({drive.n_rpdo2} in all)")
                 self.checks.equal(f"node {drive.id}: 0x607A carries the 1 mm reference",
                                   sorted(drive.targets), [10000])
                 self.checks.equal(f"node {drive.id}: no RPDO outside operational", drive.dropped, 0)
