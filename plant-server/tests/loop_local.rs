@@ -416,7 +416,11 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         "round trip max {} ns",
         first.round_trip_ns.max
     );
-    assert!(first.wall_s < 1.75, "wall {} s (1.5 s of cycles)", first.wall_s);
+    assert!(
+        first.wall_s < 1.75,
+        "wall {} s (1.5 s of cycles)",
+        first.wall_s
+    );
 
     // The same controller with the clock started at once: the 500 ms (50 cycles) are
     // missed deadlines. The other tests of this binary load the machine, and a loaded

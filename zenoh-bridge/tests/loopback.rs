@@ -184,11 +184,13 @@ fn realtime_over_zenoh_on_loopback_completes_and_reports_the_round_trip() {
     let report = json(&run);
     assert_eq!(counter(&report, "cycles"), 2000);
     assert_eq!(counter(&report, "undelivered_messages"), 0);
-    // The round trip through both bridges is measured for the cycles answered in time.
+    // The round trip through both bridges is measured for the cycles answered in time; the
+    // clock starts at the answer to cycle 0 (`run.start = "first-answer"`), which counts in
+    // neither figure.
     let answered = counter(&report["round_trip_ns"], "count");
     assert_eq!(
         answered + counter(&report, "deadline_misses"),
-        2000,
+        1999,
         "{report}"
     );
     assert!(answered > 0, "{report}");
@@ -219,12 +221,12 @@ fn wait_connected(side: &mut Child) -> std::sync::mpsc::Receiver<String> {
     }
 }
 
-#[test]
-fn a_remote_controller_that_disappears_ends_the_run_with_a_fault_naming_it() {
-    let inst = instance("zk");
+/// A realtime run at 1 kHz for `duration_s` with controller 1 remote, once its controller
+/// side is connected and has run for 0.5 s: (`hil run`, the controller side).
+fn realtime_remote_run(inst: &str, duration_s: &str) -> (Child, Child) {
     let port = free_port();
     let run = start_remote_run(
-        &inst,
+        inst,
         port,
         &[
             "--mode",
@@ -232,12 +234,19 @@ fn a_remote_controller_that_disappears_ends_the_run_with_a_fault_naming_it() {
             "--rate-hz",
             "1000",
             "--duration-s",
-            "30",
+            duration_s,
         ],
     );
-    let mut side = start_controller_side(&inst, port);
+    let mut side = start_controller_side(inst, port);
     let _lines = wait_connected(&mut side);
     std::thread::sleep(Duration::from_millis(500));
+    (run, side)
+}
+
+#[test]
+fn a_remote_controller_that_disappears_ends_the_run_with_a_fault_naming_it() {
+    let inst = instance("zk");
+    let (run, mut side) = realtime_remote_run(&inst, "30");
     let killed_at = Instant::now();
     side.kill().expect("kill the controller side");
     side.wait().expect("reap it");
@@ -263,22 +272,7 @@ fn a_remote_controller_that_disappears_ends_the_run_with_a_fault_naming_it() {
 #[test]
 fn a_stalled_link_is_a_run_of_deadline_misses_under_the_miss_policy() {
     let inst = instance("zs");
-    let port = free_port();
-    let run = start_remote_run(
-        &inst,
-        port,
-        &[
-            "--mode",
-            "realtime",
-            "--rate-hz",
-            "1000",
-            "--duration-s",
-            "6",
-        ],
-    );
-    let mut side = start_controller_side(&inst, port);
-    let _lines = wait_connected(&mut side);
-    std::thread::sleep(Duration::from_millis(500));
+    let (run, mut side) = realtime_remote_run(&inst, "6");
     let pid = side.id() as i32;
     // SAFETY: signals to our own child.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
