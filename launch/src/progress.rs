@@ -22,7 +22,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle, TermLike};
 use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::service::ipc;
-use runtime::ipc::{create_node, HilServices};
+use runtime::ipc::{create_node, open_run_progress_reader};
 use runtime::wire::{LiveStats, RunProgress};
 
 /// How often the bar and the lines are redrawn (and the progress board read).
@@ -210,11 +210,10 @@ fn display(
 ) -> anyhow::Result<()> {
     let opened = (|| -> anyhow::Result<_> {
         let node = create_node::<ipc::Service>(instance, "progress")?;
-        let services = HilServices::open(&node, instance, startup)?;
-        let reader = services.run_progress_reader()?;
-        Ok((reader, services, node))
+        let reader = open_run_progress_reader(&node, instance, startup)?;
+        Ok((reader, node))
     })();
-    let (mut reader, _services, _node) = match opened {
+    let (mut reader, _node) = match opened {
         Ok(ports) => {
             let _ = ready.send(Ok(()));
             ports

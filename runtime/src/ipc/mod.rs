@@ -531,6 +531,36 @@ pub fn reap_dead_nodes<S: Service>(node: &Node<S>) -> Vec<DeadNode> {
     dead
 }
 
+/// A reader of `instance`'s progress board alone (a display), waiting up to `timeout` for
+/// the plant to create it: one service opened, not the instance's every one.
+pub fn open_run_progress_reader<S: Service>(
+    node: &Node<S>,
+    instance: &str,
+    timeout: Duration,
+) -> Result<BoardReader<S, PostedProgress>, IpcError> {
+    let names = InstanceNames::new(instance);
+    let started_ns = crate::clock::monotonic_ns();
+    let deadline_ns =
+        started_ns.saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
+    loop {
+        match board_service::<S, PostedProgress>(node, &names.run_progress, None) {
+            Ok(board) => return BoardReader::new(&board, &names.run_progress, None),
+            Err(Attempt::Missing) => {
+                let now = crate::clock::monotonic_ns();
+                if now >= deadline_ns {
+                    return Err(IpcError::NotServed {
+                        instance: instance.to_string(),
+                        waited_s: (now - started_ns) as f64 * 1e-9,
+                    });
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            Err(Attempt::Failed(e)) => return Err(e),
+            Err(Attempt::Exists) => unreachable!("an opener never finds a service existing"),
+        }
+    }
+}
+
 impl<S: Service> HilServices<S> {
     /// Creates (owner) or opens (participant) all services of `instance`. An owner that finds
     /// them existing removes what dead processes left and tries again once; if a live process
