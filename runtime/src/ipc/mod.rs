@@ -531,6 +531,20 @@ pub fn reap_dead_nodes<S: Service>(node: &Node<S>) -> Vec<DeadNode> {
     dead
 }
 
+/// A participant found a service of `instance` missing: waits 10 ms for its owner to
+/// create it, or fails when `deadline_ns` has passed (waiting since `started_ns`).
+fn wait_for_owner(instance: &str, started_ns: u64, deadline_ns: u64) -> Result<(), IpcError> {
+    let now = crate::clock::monotonic_ns();
+    if now >= deadline_ns {
+        return Err(IpcError::NotServed {
+            instance: instance.to_string(),
+            waited_s: (now - started_ns) as f64 * 1e-9,
+        });
+    }
+    std::thread::sleep(Duration::from_millis(10));
+    Ok(())
+}
+
 /// A reader of `instance`'s progress board alone (a display), waiting up to `timeout` for
 /// the plant to create it: one service opened, not the instance's every one.
 pub fn open_run_progress_reader<S: Service>(
@@ -545,16 +559,7 @@ pub fn open_run_progress_reader<S: Service>(
     loop {
         match board_service::<S, PostedProgress>(node, &names.run_progress, None) {
             Ok(board) => return BoardReader::new(&board, &names.run_progress, None),
-            Err(Attempt::Missing) => {
-                let now = crate::clock::monotonic_ns();
-                if now >= deadline_ns {
-                    return Err(IpcError::NotServed {
-                        instance: instance.to_string(),
-                        waited_s: (now - started_ns) as f64 * 1e-9,
-                    });
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
+            Err(Attempt::Missing) => wait_for_owner(instance, started_ns, deadline_ns)?,
             Err(Attempt::Failed(e)) => return Err(e),
             Err(Attempt::Exists) => unreachable!("an opener never finds a service existing"),
         }
@@ -587,14 +592,7 @@ impl<S: Service> HilServices<S> {
                     let Role::Participant { deadline_ns } = role else {
                         unreachable!("an owner creates, it never finds a service missing");
                     };
-                    let now = crate::clock::monotonic_ns();
-                    if now >= deadline_ns {
-                        return Err(IpcError::NotServed {
-                            instance: instance.to_string(),
-                            waited_s: (now - started_ns) as f64 * 1e-9,
-                        });
-                    }
-                    std::thread::sleep(Duration::from_millis(10));
+                    wait_for_owner(instance, started_ns, deadline_ns)?;
                 }
             }
         }
