@@ -581,6 +581,12 @@ class Master:
         n_with_counter = 0
         ended = False
         since_start = self.recorder.mark()
+
+        def run_ended():
+            """Every node reported NMT stopped in a heartbeat since the cyclic phase began."""
+            return all(self.recorder.since(since_start, lambda c, d, i=i: c == i and d == b"\x04")
+                       for i in stopped_ids)
+
         k = 0
         while not ended and k < self.args.cycles + 20:
             start = self.recorder.mark()
@@ -594,18 +600,17 @@ class Master:
             got = {}
             deadline = time.monotonic() + 10.0
             while set(got) != want and time.monotonic() < deadline:
+                # The plant may have ended the run with the last cycle's RPDOs, before this
+                # SYNC went out: the drive-sim's NMT-stopped heartbeats then came before it.
+                if run_ended():
+                    ended = True
+                    break
                 frame = self.recorder.wait(lambda c, d: c in want or c in stopped_ids, start, 1.0,
                                            after=sent_at)
                 if frame is None:
                     continue
                 start = frame[3]
                 if frame[1] in stopped_ids:
-                    if frame[2] == b"\x04" and all(
-                        self.recorder.since(since_start, lambda c, d, i=i: c == i and d == b"\x04")
-                        for i in stopped_ids
-                    ):
-                        ended = True
-                        break
                     continue
                 got[frame[1]] = frame[2]
             if ended:
