@@ -131,6 +131,7 @@ fn measure_display_cost(pairs: usize, duration_s: f64, quiet: bool) -> anyhow::R
 #[derive(Debug, Clone, Serialize)]
 struct LoopRow {
     rate_hz: f64,
+    /// Cycles on the clock (`RunReport::timed_cycles`).
     cycles: u64,
     /// Cycles whose round trip was measured (a command answered the sample).
     samples: u64,
@@ -303,13 +304,14 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         let report =
             run_once(&scenario).with_context(|| format!("realtime run at {rate_hz} Hz"))?;
         let (rtt, late) = (report.round_trip_ns, report.tick_lateness_ns);
-        let miss_rate = report.deadline_misses as f64 / report.cycles.max(1) as f64;
+        let timed = report.timed_cycles();
+        let miss_rate = report.deadline_misses as f64 / timed.max(1) as f64;
         let (miss_rate_ratio, meets_miss_ratio) = miss_ratio(miss_rate, baseline.miss_rate);
         rows.push(LoopRow {
             rate_hz,
-            cycles: report.cycles,
+            cycles: timed,
             samples: rtt.count,
-            lost: report.cycles.saturating_sub(rtt.count),
+            lost: timed.saturating_sub(rtt.count),
             deadline_misses: report.deadline_misses,
             late_commands: report.late_commands,
             miss_rate,

@@ -411,6 +411,17 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         u64::from(n) - 1
     );
     assert_eq!(first.tick_lateness_ns.count, u64::from(n) - 1);
+    // The report counts what was missed against the cycles on the clock: no cycle "lost"
+    // for the start handshake.
+    assert_eq!(first.timed_cycles(), u64::from(n) - 1);
+    let text = first.render_text();
+    let line = format!(
+        "samples {}/{}, lost {} (cycle 0 started the clock",
+        first.round_trip_ns.count,
+        n - 1,
+        first.deadline_misses
+    );
+    assert!(text.contains(&line), "want {line:?} in\n{text}");
     assert!(
         first.round_trip_ns.max < 100_000_000,
         "round trip max {} ns",
@@ -434,6 +445,7 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         at_once.round_trip_ns.count + at_once.deadline_misses,
         u64::from(n)
     );
+    assert_eq!(at_once.timed_cycles(), u64::from(n));
     assert!(
         at_once.deadline_misses >= 40 && 4 * first.deadline_misses < at_once.deadline_misses,
         "deadline misses: {} when the clock starts at the first answer, {} when at once",

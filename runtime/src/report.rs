@@ -74,6 +74,17 @@ pub struct RunReport {
 }
 
 impl RunReport {
+    /// The cycles measured against a deadline: in lockstep every cycle; in realtime those on
+    /// the clock, each of which records its tick lateness once (cycle 0 under
+    /// `run.start = "first-answer"` starts the clock and is in no timing figure).
+    pub fn timed_cycles(&self) -> u64 {
+        if self.mode == "realtime" {
+            self.tick_lateness_ns.count
+        } else {
+            self.cycles
+        }
+    }
+
     /// Human-readable rendering.
     pub fn render_text(&self) -> String {
         let mut out = String::new();
@@ -128,11 +139,17 @@ impl RunReport {
                 self.foreign_publishers.join("; ")
             ));
         }
+        let timed = self.timed_cycles();
         line(format!(
-            "samples {}/{}, lost {}",
+            "samples {}/{}, lost {}{}",
             self.round_trip_ns.count,
-            self.cycles,
-            self.cycles.saturating_sub(self.round_trip_ns.count)
+            timed,
+            timed.saturating_sub(self.round_trip_ns.count),
+            if timed < self.cycles {
+                " (cycle 0 started the clock: run.start = \"first-answer\")"
+            } else {
+                ""
+            }
         ));
         for (name, p) in [
             ("round trip", &self.round_trip_ns),
