@@ -100,14 +100,10 @@ fn gaps(seqs: impl Iterator<Item = u64>) -> u64 {
 
 /// The summary of a recording.
 pub fn inspection(path: &Path, rec: &Recording) -> Inspection {
-    let flag_count =
-        |flag: u32| rec.telemetry.iter().filter(|t| t.flags & flag != 0).count() as u64;
-    let miss_cycles: BTreeSet<u64> = rec
-        .telemetry
-        .iter()
-        .filter(|t| t.flags & wire::TELEMETRY_DEADLINE_MISS != 0)
-        .map(|t| t.seq)
-        .collect();
+    let flagged = |flag: u32| rec.telemetry.iter().filter(move |t| t.flags & flag != 0);
+    let flag_count = |flag: u32| flagged(flag).count() as u64;
+    let flagged_cycles = |flag: u32| flagged(flag).map(|t| t.seq).collect::<BTreeSet<u64>>();
+    let miss_cycles = flagged_cycles(wire::TELEMETRY_DEADLINE_MISS);
     // A controller may skip a sample only in a cycle that missed its deadline.
     let mut command_seqs: BTreeMap<u32, Vec<u64>> = BTreeMap::new();
     for c in &rec.commands {
@@ -141,12 +137,7 @@ pub fn inspection(path: &Path, rec: &Recording) -> Inspection {
         .filter_map(|(_, v)| v.parse::<u64>().ok())
         .sum();
     // The cycle answered before the realtime clock started counts in no timing figure.
-    let off_clock: BTreeSet<u64> = rec
-        .telemetry
-        .iter()
-        .filter(|t| t.flags & wire::TELEMETRY_CLOCK_START != 0)
-        .map(|t| t.seq)
-        .collect();
+    let off_clock = flagged_cycles(wire::TELEMETRY_CLOCK_START);
     let mut histograms: [LatencyHistogram; 5] = Default::default();
     for l in rec.latency.iter().filter(|l| !off_clock.contains(&l.seq)) {
         let values = [
