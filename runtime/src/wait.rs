@@ -123,6 +123,7 @@ const MAX_BLOCK: Duration = Duration::from_millis(20);
 
 /// Receives the next message with `strategy`, giving up at `deadline_ns` (CLOCK_MONOTONIC;
 /// `u64::MAX` waits forever). `expected_ns` is when the message is expected (predictive only).
+#[inline]
 pub fn receive_next<I: Inbox>(
     rx: &mut I,
     strategy: WaitStrategy,
@@ -133,6 +134,7 @@ pub fn receive_next<I: Inbox>(
 }
 
 /// [`receive_next`], with where the message came from.
+#[inline]
 pub fn receive_next_from<I: Inbox>(
     rx: &mut I,
     strategy: WaitStrategy,
@@ -189,6 +191,7 @@ pub fn receive_next_from<I: Inbox>(
 const POLLS_PER_CLOCK_READ: u32 = 32;
 
 /// Busy-polls `rx` until a message arrives or `until_ns` passes (then `None`).
+#[inline]
 fn spin<I: Inbox>(rx: &mut I, until_ns: u64) -> Result<Option<(I::Item, Origin)>, IpcError> {
     if monotonic_ns() >= until_ns {
         // No spin (`block`, or a spin that ended already): the caller has just looked.

@@ -153,8 +153,7 @@ impl Endpoint<Command, Sample> for HilPeer {
     }
 
     fn receive(&mut self) -> anyhow::Result<Sample> {
-        let service = self.reader.service().to_string();
-        let sample = receive_within(&mut self.reader, self.strategy, &service)?;
+        let sample = receive_within(&mut self.reader, self.strategy, "sample board")?;
         if self.reader.n_skipped > 0 {
             bail!(
                 "{}: {} samples were replaced before they were read",

@@ -62,6 +62,7 @@ impl<S: Service, P: Posted> BoardWriter<S, P> {
     }
 
     /// Posts `value`: readers see it (and its post count) from now on.
+    #[inline]
     pub fn post(&mut self, value: &P::Value) {
         self.n_posted += 1;
         self.entry.update_with_copy(P::new(*value, self.n_posted));
@@ -134,6 +135,7 @@ impl<S: Service, P: Posted> BoardReader<S, P> {
 
     /// The newest value, if it is one this reader has not taken yet, and how it was
     /// posted. One atomic load when nothing changed.
+    #[inline]
     pub fn try_take_posted(&mut self) -> Option<(P::Value, Posting)> {
         if self.entry.is_up_to_date(&self.latest) {
             return None;
@@ -163,6 +165,7 @@ impl<S: Service, P: Posted> BoardReader<S, P> {
     }
 
     /// The newest value, if not taken yet.
+    #[inline]
     pub fn try_receive(&mut self) -> Option<P::Value> {
         self.try_take_posted().map(|(value, _)| value)
     }
@@ -223,6 +226,7 @@ impl<S: Service, P: Posted> Inbox for BoardReader<S, P> {
     type Item = P::Value;
 
     /// The origin of a sample-board value is not looked up (one writer: the owner).
+    #[inline]
     fn try_take(&mut self) -> Result<Option<(P::Value, Origin)>, IpcError> {
         Ok(self
             .try_receive()
@@ -254,6 +258,7 @@ impl<S: Service> SamplePoster<S> {
     /// Posts `sample` on the board, wakes the controllers that block, and streams it to
     /// `stream_subscribers` subscribers (fewer delivered is counted in
     /// [`SamplePoster::n_undelivered`]; with none, nothing is streamed).
+    #[inline]
     pub fn post(&mut self, sample: &Sample, stream_subscribers: usize) -> Result<(), IpcError> {
         self.post_reaching(sample, stream_subscribers, stream_subscribers)
     }
@@ -261,6 +266,7 @@ impl<S: Service> SamplePoster<S> {
     /// [`SamplePoster::post`] when not every stream subscriber must get the Sample: it is
     /// streamed if any of `stream_subscribers` are connected, and counted undelivered only if
     /// it reached fewer than `must_reach` (the plant's recorders, not its monitors).
+    #[inline]
     pub fn post_reaching(
         &mut self,
         sample: &Sample,
@@ -302,6 +308,7 @@ pub struct CommandPoster<S: Service> {
 impl<S: Service> CommandPoster<S> {
     /// Posts `command` on this controller's board and wakes the plant. The command's
     /// `controller_id` should be the board's; the plant rejects it otherwise.
+    #[inline]
     pub fn post(&mut self, command: &Command) -> Result<(), IpcError> {
         self.writer.post(command);
         self.notifier.notify().map_err(|e| IpcError::Transfer {
