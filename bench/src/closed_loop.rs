@@ -138,8 +138,16 @@ struct LoopRow {
     /// Cycles without a measured round trip.
     lost: u64,
     deadline_misses: u64,
+    /// Of the misses, those whose tick woke after the command deadline (the timer's, by the
+    /// baseline's criterion: `RunReport::late_tick_misses`).
+    late_tick_misses: u64,
     late_commands: u64,
     miss_rate: f64,
+    /// `late_tick_misses` per cycle: the loop's wake-ups as the baseline counts its own.
+    late_tick_miss_rate: f64,
+    /// The other misses per cycle: the plant woke in time and the command came late (IPC,
+    /// the controller, or its CPU taken).
+    answer_miss_rate: f64,
     tick_lateness_p50_ns: u64,
     tick_lateness_p99_ns: u64,
     tick_lateness_p999_ns: u64,
@@ -313,8 +321,12 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             samples: rtt.count,
             lost: timed.saturating_sub(rtt.count),
             deadline_misses: report.deadline_misses,
+            late_tick_misses: report.late_tick_misses,
             late_commands: report.late_commands,
             miss_rate,
+            late_tick_miss_rate: report.late_tick_misses as f64 / timed.max(1) as f64,
+            answer_miss_rate: (report.deadline_misses - report.late_tick_misses) as f64
+                / timed.max(1) as f64,
             tick_lateness_p50_ns: late.p50,
             tick_lateness_p99_ns: late.p99,
             tick_lateness_p999_ns: late.p999,
@@ -393,13 +405,14 @@ fn render(table: &LoopTable) -> String {
     ));
     for row in &table.rows {
         out.push_str(&format!(
-            "{:>6.0} Hz: samples {}/{}, lost {}, deadline misses {} (rate {:.1e}){}\n",
+            "{:>6.0} Hz: samples {}/{}, lost {}, deadline misses {} (rate {:.1e}; {} woken past the deadline){}\n",
             row.rate_hz,
             row.samples,
             row.cycles,
             row.lost,
             row.deadline_misses,
             row.miss_rate,
+            row.late_tick_misses,
             row.fault
                 .as_ref()
                 .map_or(String::new(), |f| format!(", FAULT: {f}"))
@@ -437,12 +450,17 @@ fn render(table: &LoopTable) -> String {
     out.push_str(&rates.into_text());
     out.push_str(&format!(
         "\nLoop against the baseline (the plant's pacing alone, same run; loop / baseline; \
-         target: miss rate at most {}x the baseline's)\n\n",
+         target: miss rate at most {}x the baseline's). The loop's misses split in two: \
+         `tick late`, the plant woke after the command deadline (what the baseline counts, \
+         so the machine's timer as the loop's load leaves it), and `answer late`, the plant \
+         woke in time and the command did not (IPC, the controller, its CPU taken)\n\n",
         table.max_miss_ratio
     ));
     let mut against = MarkdownTable::new(&[
         "rate Hz",
         "miss rate loop",
+        "tick late",
+        "answer late",
         "baseline",
         "ratio",
         "meets",
@@ -458,6 +476,8 @@ fn render(table: &LoopTable) -> String {
         against.row([
             format!("{:.0}", row.rate_hz),
             format!("{:.1e}", row.miss_rate),
+            format!("{:.1e}", row.late_tick_miss_rate),
+            format!("{:.1e}", row.answer_miss_rate),
             format!("{:.1e}", base.miss_rate),
             match row.miss_rate_ratio {
                 Some(r) => format!("{r:.2}"),

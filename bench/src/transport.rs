@@ -42,6 +42,7 @@ use crate::harness::raw::{RawPorts, RawQos};
 use crate::harness::round_trip::{ping_pong, pong, Measured};
 use crate::harness::table::{load_average, Latency, MarkdownTable};
 use crate::seqlock::{SeqlockEndpoint, Side};
+use runtime::stats::LatencyHistogram;
 
 /// `hil bench transport` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -49,9 +50,14 @@ pub struct TransportArgs {
     /// Recorded round trips per transport.
     #[arg(long, default_value_t = 20_000)]
     pub iterations: u64,
-    /// Round trips per transport before recording starts.
+    /// Round trips before each round's recording starts.
     #[arg(long, default_value_t = 2_000)]
     pub warmup: u64,
+    /// Rounds: each row's round trips are measured in this many parts, the rows taking
+    /// turns (round 1 of every row, then round 2 ...), so that a host whose speed drifts
+    /// within seconds (a VM) slows every row alike and the ratios between rows hold.
+    #[arg(long, default_value_t = 5)]
+    pub rounds: u64,
     /// Pin the measuring process to CPU A and the peer to CPU B (`A,B`); by default the
     /// scheduler places both. Placement matters: a blocking wake-up tends to pull the woken
     /// process onto the waker's CPU, where a spinning receiver then waits for a sender that
@@ -505,6 +511,56 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
     }
 }
 
+/// What a row measured over the rounds so far.
+struct RowRounds {
+    transport: Transport,
+    histogram: LatencyHistogram,
+    /// Each round's median [ns].
+    p50_ns: Vec<u64>,
+    cpu_parent_ns: u64,
+    cpu_peer_ns: u64,
+    wall_ns: u64,
+}
+
+impl RowRounds {
+    fn new(transport: Transport) -> Self {
+        Self {
+            transport,
+            histogram: LatencyHistogram::new(),
+            p50_ns: Vec::new(),
+            cpu_parent_ns: 0,
+            cpu_peer_ns: 0,
+            wall_ns: 0,
+        }
+    }
+
+    fn add(&mut self, measured: &Measured) {
+        self.histogram.merge(&measured.histogram);
+        self.p50_ns.push(measured.round_trip.p50);
+        self.cpu_parent_ns += measured.cpu_parent_ns;
+        self.cpu_peer_ns += measured.cpu_peer_ns;
+        self.wall_ns += measured.wall_ns;
+    }
+}
+
+/// The median of `values` (the mean of the middle two for an even count); `None` if empty.
+fn median(values: &[f64]) -> Option<f64> {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let n = sorted.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(sorted[n / 2]),
+        _ => Some((sorted[n / 2 - 1] + sorted[n / 2]) / 2.0),
+    }
+}
+
+/// Round trips recorded in round `round` of `rounds`: `iterations` shared out, the first
+/// rounds taking one more when it does not divide.
+fn round_share(iterations: u64, rounds: u64, round: u64) -> u64 {
+    iterations / rounds + u64::from(round < iterations % rounds)
+}
+
 /// One row of the transport table.
 #[derive(Debug, Clone, Serialize)]
 struct TransportRow {
@@ -524,8 +580,14 @@ struct TransportRow {
     wall_s: f64,
     /// CPU time per round trip, both processes [ns].
     cpu_ns_per_round_trip: f64,
-    /// p50 divided by the seqlock's p50.
+    /// Each round's median [ns].
+    round_p50_ns: Vec<u64>,
+    /// p50 divided by the seqlock's p50: the median over the rounds of that ratio within
+    /// one round (a host that changed its speed between rounds skews pooled medians, not
+    /// the ratios of one round).
     p50_over_seqlock: Option<f64>,
+    /// The same ratio in each round (this row's median over the seqlock's of that round).
+    p50_over_seqlock_rounds: Vec<f64>,
     /// p99.9 divided by the Unix socket's p99.9.
     p999_over_uds: Option<f64>,
 }
@@ -534,6 +596,7 @@ struct TransportRow {
 struct TransportTable {
     iterations: u64,
     warmup: u64,
+    rounds: u64,
     /// CPUs of the measuring process and the peer, if pinned.
     pin: Vec<usize>,
     /// /proc/loadavg (1, 5, 15 min) when the run started: other load skews every row.
@@ -550,6 +613,13 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
     if args.iterations == 0 {
         bail!("--iterations must be at least 1");
     }
+    if args.rounds == 0 || args.rounds > args.iterations {
+        bail!(
+            "--rounds must be between 1 and --iterations ({}), got {}",
+            args.iterations,
+            args.rounds
+        );
+    }
     let peer_cpu = match args.pin.as_slice() {
         [] => None,
         [parent_cpu, peer_cpu] => {
@@ -558,61 +628,88 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
         }
         _ => bail!("--pin takes two CPUs: PARENT,PEER"),
     };
-    let plan = Plan {
-        warmup: args.warmup,
-        iterations: args.iterations,
-        peer_cpu,
-    };
     let load_average = load_average();
-    let transports: Vec<Transport> = ALL_TRANSPORTS
+    let mut measured_rows = Vec::new();
+    for transport in ALL_TRANSPORTS
         .into_iter()
         .filter(|t| args.only.is_empty() || args.only.contains(t))
-        .collect();
-    let default_wait = default_controller_wait();
-    let mut rows = Vec::new();
-    for transport in transports {
+    {
         if transport == Transport::Zenoh && args.only.is_empty() {
             if let Err(missing) = crate::zenoh::bridge_program() {
                 eprintln!("hil bench transport: zenoh row left out: {missing}");
                 continue;
             }
         }
-        if !args.json {
-            eprintln!(
-                "hil bench transport: {} ({} + {} round trips)",
-                transport.name(),
-                args.warmup,
-                args.iterations
-            );
-        }
-        let measured =
-            measure(transport, plan).with_context(|| format!("transport {}", transport.name()))?;
-        let wait = transport.wait_strategy();
-        let p = measured.round_trip;
-        let cpu_ns = measured.cpu_ns();
-        rows.push(TransportRow {
-            transport: transport.name(),
-            wait: wait.map(|w| w.to_string()),
-            default: wait.is_some_and(|w| {
-                std::mem::discriminant(&w) == std::mem::discriminant(&default_wait)
-            }),
-            samples: p.count,
-            latency: Latency::new(&p),
-            cpu_s: cpu_ns as f64 / 1e9,
-            cpu_parent_s: measured.cpu_parent_ns as f64 / 1e9,
-            cpu_peer_s: measured.cpu_peer_ns as f64 / 1e9,
-            wall_s: measured.wall_ns as f64 / 1e9,
-            cpu_ns_per_round_trip: cpu_ns as f64 / p.count.max(1) as f64,
-            p50_over_seqlock: None,
-            p999_over_uds: None,
-        });
+        measured_rows.push(RowRounds::new(transport));
     }
+    for round in 0..args.rounds {
+        let plan = Plan {
+            warmup: args.warmup,
+            iterations: round_share(args.iterations, args.rounds, round),
+            peer_cpu,
+        };
+        for row in &mut measured_rows {
+            let name = row.transport.name();
+            if !args.json {
+                eprintln!(
+                    "hil bench transport: round {}/{}: {name} ({} + {} round trips)",
+                    round + 1,
+                    args.rounds,
+                    plan.warmup,
+                    plan.iterations
+                );
+            }
+            let measured = measure(row.transport, plan)
+                .with_context(|| format!("transport {name}, round {}", round + 1))?;
+            if measured.histogram.len() != plan.iterations {
+                bail!(
+                    "transport {name}, round {}: {} round trips recorded, {} sent",
+                    round + 1,
+                    measured.histogram.len(),
+                    plan.iterations
+                );
+            }
+            row.add(&measured);
+        }
+    }
+    let default_wait = default_controller_wait();
+    let mut rows: Vec<TransportRow> = measured_rows
+        .iter()
+        .map(|row| {
+            let wait = row.transport.wait_strategy();
+            let p = row.histogram.summary();
+            let cpu_ns = row.cpu_parent_ns + row.cpu_peer_ns;
+            TransportRow {
+                transport: row.transport.name(),
+                wait: wait.map(|w| w.to_string()),
+                default: wait.is_some_and(|w| {
+                    std::mem::discriminant(&w) == std::mem::discriminant(&default_wait)
+                }),
+                samples: p.count,
+                latency: Latency::new(&p),
+                cpu_s: cpu_ns as f64 / 1e9,
+                cpu_parent_s: row.cpu_parent_ns as f64 / 1e9,
+                cpu_peer_s: row.cpu_peer_ns as f64 / 1e9,
+                wall_s: row.wall_ns as f64 / 1e9,
+                cpu_ns_per_round_trip: cpu_ns as f64 / p.count.max(1) as f64,
+                round_p50_ns: row.p50_ns.clone(),
+                p50_over_seqlock: None,
+                p50_over_seqlock_rounds: Vec::new(),
+                p999_over_uds: None,
+            }
+        })
+        .collect();
     let find = |name: &str| rows.iter().find(|r| r.transport == name).cloned();
     let (seqlock, uds) = (find("seqlock"), find("uds"));
     for row in &mut rows {
-        row.p50_over_seqlock = seqlock
-            .as_ref()
-            .map(|s| row.latency.p50_ns as f64 / s.latency.p50_ns.max(1) as f64);
+        row.p50_over_seqlock_rounds = seqlock.as_ref().map_or_else(Vec::new, |s| {
+            row.round_p50_ns
+                .iter()
+                .zip(&s.round_p50_ns)
+                .map(|(&p50, &seqlock_p50)| p50 as f64 / seqlock_p50.max(1) as f64)
+                .collect()
+        });
+        row.p50_over_seqlock = median(&row.p50_over_seqlock_rounds);
         row.p999_over_uds = uds
             .as_ref()
             .map(|u| row.latency.p999_ns as f64 / u.latency.p999_ns.max(1) as f64);
@@ -626,6 +723,7 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
     let table = TransportTable {
         iterations: args.iterations,
         warmup: args.warmup,
+        rounds: args.rounds,
         pin: args.pin.clone(),
         load_average,
         best_p50_wait: best_by(|r| r.latency.p50_ns),
@@ -637,12 +735,23 @@ pub fn run_transport(args: &TransportArgs) -> anyhow::Result<i32> {
 }
 
 fn render(table: &TransportTable) -> String {
-    let ratio = |r: Option<f64>| r.map_or("-".to_string(), |r| format!("{r:.1}"));
+    let ratio = |r: Option<f64>| r.map_or("-".to_string(), |r| format!("{r:.2}"));
+    let spread = |rounds: &[f64]| {
+        let lowest = rounds.iter().copied().reduce(f64::min);
+        let highest = rounds.iter().copied().reduce(f64::max);
+        match (lowest, highest) {
+            (Some(lo), Some(hi)) => format!("{lo:.2}-{hi:.2}"),
+            _ => "-".to_string(),
+        }
+    };
     let mut out = format!(
-        "Round trip Sample -> Command between two processes, {} recorded after {} warm-up \
-         (us; CPU = both processes over the recorded part, cores = CPU s / wall s)\n\
+        "Round trip Sample -> Command between two processes, {} recorded per row in {} rounds \
+         taken in turn by every row, each after {} warm-up (us; CPU = both processes over the \
+         recorded part, cores = CPU s / wall s; p50 / seqlock = the median over the rounds of \
+         that ratio within one round, per round = its lowest and highest)\n\
          load average at start {}; {}\n\n",
         table.iterations,
+        table.rounds,
         table.warmup,
         table.load_average,
         match table.pin.as_slice() {
@@ -662,6 +771,7 @@ fn render(table: &TransportTable) -> String {
         "CPU cores",
         "CPU us/rt",
         "p50 / seqlock",
+        "per round",
         "p99.9 / uds",
     ]);
     for row in &table.rows {
@@ -679,6 +789,7 @@ fn render(table: &TransportTable) -> String {
                     format!("{:.2}", row.cpu_s / row.wall_s.max(1e-9)),
                     format!("{:.2}", row.cpu_ns_per_round_trip / 1000.0),
                     ratio(row.p50_over_seqlock),
+                    spread(&row.p50_over_seqlock_rounds),
                     ratio(row.p999_over_uds),
                 ]),
         );
@@ -724,6 +835,16 @@ mod tests {
             .to_string();
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(err.contains("received 12 bytes"), "{err}");
+    }
+
+    #[test]
+    fn rounds_share_the_round_trips_and_the_ratio_is_the_median_round() {
+        let shares: Vec<u64> = (0..3).map(|r| round_share(301, 3, r)).collect();
+        assert_eq!(shares, [101, 100, 100]);
+        assert_eq!(shares.iter().sum::<u64>(), 301);
+        assert_eq!(median(&[]), None);
+        assert_eq!(median(&[3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), Some(2.5));
     }
 
     #[test]

@@ -156,6 +156,7 @@ struct Tracking {
 #[derive(Default)]
 struct Counters {
     deadline_misses: u64,
+    late_tick_misses: u64,
     late_commands: u64,
     rejected: u64,
     saturated_cycles: u64,
@@ -395,6 +396,7 @@ impl<S: Service> Loop<'_, S> {
         &self,
         seq: u64,
         due_ns: u64,
+        lateness_ns: i64,
         collected: &mut Collected,
         counters: &mut Counters,
     ) -> Option<String> {
@@ -413,6 +415,11 @@ impl<S: Service> Loop<'_, S> {
             None
         };
         counters.deadline_misses += 1;
+        if run.mode == Mode::Realtime
+            && woke_past_deadline(lateness_ns, due_ns, collected.deadline_ns)
+        {
+            counters.late_tick_misses += 1;
+        }
         counters.consecutive_misses += 1;
         collected.flags |= wire::TELEMETRY_DEADLINE_MISS;
         if run.miss_policy == MissPolicy::ZeroVoltage {
@@ -658,7 +665,7 @@ pub fn run<S: Service>(
                 run.startup_timeout_s,
             ));
         } else {
-            fault = lp.on_miss(seq, due_ns, &mut collected, &mut counters);
+            fault = lp.on_miss(seq, due_ns, lateness_ns, &mut collected, &mut counters);
         }
         if fault.is_none() {
             fault = collected.foreign_fault.take();
@@ -799,6 +806,7 @@ fn report(
         max_sync_error_mm: info.sync_pair.map(|_| tracking.max_sync_m * 1e3),
         final_position_m: final_position[..n_enc].to_vec(),
         deadline_misses: counters.deadline_misses,
+        late_tick_misses: counters.late_tick_misses,
         late_commands: counters.late_commands,
         overwritten_commands: overwritten,
         rejected_commands: counters.rejected,
@@ -813,6 +821,13 @@ fn report(
         command_latency_ns: latency.command_latency_ns,
         tick_lateness_ns: latency.tick_lateness_ns,
     }
+}
+
+/// Whether a tick due at `due_ns` that woke `lateness_ns` late woke after its command
+/// deadline: then no answer could have been in time, and the miss is the timer's (the
+/// criterion of `hil bench loop`'s baseline, which paces alone).
+fn woke_past_deadline(lateness_ns: i64, due_ns: u64, deadline_ns: u64) -> bool {
+    u64::try_from(lateness_ns).is_ok_and(|late| late > deadline_ns.saturating_sub(due_ns))
 }
 
 fn track(
@@ -915,5 +930,24 @@ fn wait_for_peers<S: Service>(
             }
         }
         std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::woke_past_deadline;
+
+    #[test]
+    fn a_miss_is_the_timers_only_when_the_tick_woke_after_the_command_deadline() {
+        // 10 kHz, deadline_fraction 0.8: due at 1 ms, the command is wanted by 1.08 ms.
+        let (due, deadline) = (1_000_000, 1_080_000);
+        assert!(!woke_past_deadline(0, due, deadline));
+        assert!(!woke_past_deadline(-5, due, deadline), "early wake-up");
+        assert!(
+            !woke_past_deadline(80_000, due, deadline),
+            "woke at the deadline"
+        );
+        assert!(woke_past_deadline(80_001, due, deadline));
+        assert!(woke_past_deadline(5_000_000, due, deadline));
     }
 }

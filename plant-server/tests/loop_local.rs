@@ -452,6 +452,15 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         first.deadline_misses,
         at_once.deadline_misses
     );
+    // The plant itself woke in time for those cycles (the controller was slow): they are
+    // not misses of the timer's.
+    assert!(
+        at_once.deadline_misses - at_once.late_tick_misses >= 40,
+        "{} deadline misses, {} of them woken past the deadline",
+        at_once.deadline_misses,
+        at_once.late_tick_misses
+    );
+    assert!(first.late_tick_misses <= first.deadline_misses);
 }
 
 #[test]

@@ -41,6 +41,12 @@ pub struct RunReport {
     pub final_position_m: Vec<f64>,
     /// Cycles whose command did not arrive before the deadline.
     pub deadline_misses: u64,
+    /// Of the deadline misses, those whose tick itself woke after the command deadline
+    /// (realtime): the machine's timer alone explains them, by the criterion `hil bench
+    /// loop`'s baseline counts its misses with. The others woke in time and the command still
+    /// came late (IPC, the controller, or the controller's CPU being taken).
+    #[serde(default)]
+    pub late_tick_misses: u64,
     /// Commands that arrived after their cycle was over (counted, then held as "last").
     pub late_commands: u64,
     /// Commands a controller posted that the plant never read: the same controller posted a
@@ -124,8 +130,9 @@ impl RunReport {
             line(format!("max |y1 - y2| synchronization error: {sync:.6} mm"));
         }
         line(format!(
-            "deadline misses {}  late commands {}  overwritten commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
+            "deadline misses {} ({} woken past the deadline)  late commands {}  overwritten commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
             self.deadline_misses,
+            self.late_tick_misses,
             self.late_commands,
             self.overwritten_commands,
             self.rejected_commands,

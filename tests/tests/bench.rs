@@ -92,3 +92,90 @@ fn scaling_bench_rejects_bad_flags_naming_them() {
         );
     }
 }
+
+#[test]
+fn transport_bench_measures_every_round_trip_in_rounds_and_its_ratios_are_those_rounds() {
+    let out = hil_ok(&[
+        "bench",
+        "transport",
+        "--json",
+        "--only",
+        "seqlock,iceoryx2-blackboard,hil-spin",
+        "--iterations",
+        "301",
+        "--warmup",
+        "20",
+        "--rounds",
+        "3",
+    ]);
+    let table = json(&out);
+    assert_eq!(table["rounds"], 3);
+    let rows = table["rows"].as_array().expect("rows");
+    let names: Vec<&str> = rows
+        .iter()
+        .map(|r| r["transport"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["seqlock", "iceoryx2-blackboard", "hil-spin"]);
+    let round_p50 = |row: &serde_json::Value| -> Vec<f64> {
+        row["round_p50_ns"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let seqlock = round_p50(&rows[0]);
+    for row in rows {
+        assert_eq!(row["samples"], 301, "every round trip recorded: {row}");
+        let p50s = round_p50(row);
+        assert_eq!(p50s.len(), 3, "one median per round: {row}");
+        let ratios: Vec<f64> = row["p50_over_seqlock_rounds"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        for ((ratio, p50), seqlock_p50) in ratios.iter().zip(&p50s).zip(&seqlock) {
+            assert!((ratio - p50 / seqlock_p50).abs() < 1e-9, "{row}");
+        }
+        let mut sorted = ratios.clone();
+        sorted.sort_by(f64::total_cmp);
+        assert_eq!(
+            row["p50_over_seqlock"].as_f64().unwrap(),
+            sorted[1],
+            "the median round's ratio: {row}"
+        );
+        assert!(row["cpu_s"].as_f64().unwrap() > 0.0, "CPU counted: {row}");
+    }
+}
+
+#[test]
+fn loop_bench_splits_its_misses_into_late_ticks_and_late_answers() {
+    let out = hil_ok(&[
+        "bench",
+        "loop",
+        "--json",
+        "--rates-hz",
+        "1000",
+        "--duration-s",
+        "0.3",
+        "--display-pairs",
+        "0",
+    ]);
+    let table = json(&out);
+    let row = &table["rows"][0];
+    assert_eq!(row["cycles"], 299, "cycle 0 starts the clock: {row}");
+    let misses = row["deadline_misses"].as_u64().unwrap();
+    let late_ticks = row["late_tick_misses"].as_u64().unwrap();
+    assert!(late_ticks <= misses, "{row}");
+    let rate = |key: &str| row[key].as_f64().unwrap();
+    assert!(
+        (rate("late_tick_miss_rate") + rate("answer_miss_rate") - rate("miss_rate")).abs() < 1e-12,
+        "{row}"
+    );
+    assert!(
+        (rate("late_tick_miss_rate") - late_ticks as f64 / 299.0).abs() < 1e-12,
+        "{row}"
+    );
+    assert_eq!(row["baseline"]["cycles"], 300, "{row}");
+}

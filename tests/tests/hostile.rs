@@ -62,6 +62,8 @@ const CASES: &[(&str, &str)] = &[
     ("bench model --steps 0", "steps"),
     ("bench transport --iterations 0", "--iterations"),
     ("bench transport --pin 99,99", "99"),
+    ("bench transport --rounds 0", "--rounds"),
+    ("bench transport --iterations 3 --rounds 4", "--rounds"),
     ("bench loop --rates-hz nan", "rate"),
     ("bench loop --rates-hz 0", "rate"),
     ("bench loop --duration-s inf", "duration"),

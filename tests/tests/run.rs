@@ -88,6 +88,10 @@ fn realtime_mode_at_1khz_reports_latency_and_tick_lateness() {
         999,
         "every cycle on the clock is either answered or a miss"
     );
+    assert!(
+        r["late_tick_misses"].as_u64().unwrap() <= misses,
+        "the misses woken past the deadline are among the misses"
+    );
     for key in ["p50", "p90", "p99", "p999", "max"] {
         assert!(
             f64_at(&r, &["round_trip_ns", key]) > 0.0,

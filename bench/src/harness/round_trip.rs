@@ -12,6 +12,8 @@ use super::peer::{serve, Answering, Peer};
 /// What the measuring process saw of the recorded round trips.
 pub(crate) struct Recorded {
     pub(crate) round_trip: Percentiles,
+    /// Every recorded round trip, for rows measured in several rounds.
+    pub(crate) histogram: LatencyHistogram,
     /// This process's CPU time over the recorded round trips [ns].
     pub(crate) cpu_ns: u64,
     /// Wall time of the recorded round trips [ns].
@@ -43,6 +45,7 @@ pub(crate) fn record_round_trips(
     let cpu_ns = process_cpu_ns() - cpu_start_ns;
     Ok(Recorded {
         round_trip: histogram.summary(),
+        histogram,
         cpu_ns,
         wall_ns,
     })
@@ -51,6 +54,7 @@ pub(crate) fn record_round_trips(
 /// What one row measured, with the peers' CPU time.
 pub(crate) struct Measured {
     pub(crate) round_trip: Percentiles,
+    pub(crate) histogram: LatencyHistogram,
     pub(crate) cpu_parent_ns: u64,
     /// CPU time of all peers over the recorded round trips [ns].
     pub(crate) cpu_peer_ns: u64,
@@ -62,6 +66,7 @@ impl Measured {
     pub(crate) fn new(recorded: Recorded, cpu_peer_ns: u64) -> Self {
         Self {
             round_trip: recorded.round_trip,
+            histogram: recorded.histogram,
             cpu_parent_ns: recorded.cpu_ns,
             cpu_peer_ns,
             wall_ns: recorded.wall_ns,
