@@ -23,8 +23,9 @@
 //!
 //! ```text
 //! scaling     -> transport, harness
-//! transport   -> seqlock, zenoh, harness
+//! transport   -> chunk_seqlock, seqlock, zenoh, harness
 //! zenoh       -> transport (its peer), harness
+//! chunk_seqlock -> seqlock, harness
 //! seqlock     -> harness
 //! can         -> harness
 //! closed_loop -> baseline, harness
@@ -40,12 +41,13 @@
 //! Sample/Command ping-pong, table cells. `transport` owns the transports compared and the
 //! `hil bench peer` process; `scaling` reuses that peer for its controller fan-out (its
 //! `--wait` is a `hil-*` transport). `seqlock` is the transport benchmark's shared-memory
-//! baseline. `model` uses only the `models` crate.
+//! baseline; `chunk_seqlock` puts its slot inside iceoryx2 chunks. `model` uses only the `models` crate.
 #![deny(missing_docs)]
 
 mod baseline;
 mod breakdown;
 mod can;
+mod chunk_seqlock;
 mod closed_loop;
 mod harness;
 mod model;

@@ -50,18 +50,19 @@ use std::sync::atomic::{fence, AtomicU64, Ordering};
 use anyhow::{bail, Context};
 use bytemuck::Pod;
 
-use crate::harness::endpoint::{Endpoint, RECEIVE_TIMEOUT_NS};
+use crate::harness::endpoint::{poll_until, Endpoint};
 
 /// Room for one message of up to 128 bytes (Sample and Command are 128 bytes).
-const PAYLOAD_WORDS: usize = 16;
+pub(crate) const PAYLOAD_WORDS: usize = 16;
 
 /// A message as the words a slot stores.
 type Words = [u64; PAYLOAD_WORDS];
 
 /// One direction: the sequence counter and the payload share the first cache lines, so a
 /// reader that sees the new counter usually has the payload's first line as well.
+#[derive(Debug)]
 #[repr(C, align(64))]
-struct Slot {
+pub(crate) struct Slot {
     /// Even: the payload holds message `seq / 2` (0: nothing written yet). Odd: a write is
     /// under way.
     seq: AtomicU64,
@@ -69,9 +70,17 @@ struct Slot {
 }
 
 impl Slot {
+    /// A slot with nothing written yet.
+    pub(crate) fn new() -> Self {
+        Self {
+            seq: AtomicU64::new(0),
+            payload: std::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+
     /// Stores the first `words.len()` payload words as the message after `seq` (even);
     /// returns the new counter value. Only one thread or process may write a slot.
-    fn write(&self, seq: u64, words: &[u64]) -> u64 {
+    pub(crate) fn write(&self, seq: u64, words: &[u64]) -> u64 {
         self.seq.store(seq + 1, Ordering::Relaxed);
         fence(Ordering::Release);
         for (slot_word, &word) in self.payload.iter().zip(words) {
@@ -104,7 +113,7 @@ impl Slot {
 
     /// One attempt to read a message newer than `newer_than` into `words`: its counter, or
     /// `None` if there is none or a write overlapped the copy.
-    fn try_read(&self, newer_than: u64, words: &mut [u64]) -> Option<u64> {
+    pub(crate) fn try_read(&self, newer_than: u64, words: &mut [u64]) -> Option<u64> {
         let seq = self.begin_read(newer_than)?;
         self.load_words(words);
         self.end_read(seq).then_some(seq)
@@ -205,6 +214,26 @@ const fn n_words<T>() -> usize {
     size_of::<T>().div_ceil(8)
 }
 
+/// Writes `value` (at most [`PAYLOAD_WORDS`] words) into `slot` as the message after
+/// counter `seq`; returns the new counter.
+pub(crate) fn write_message<T: Pod>(slot: &Slot, seq: u64, value: &T) -> u64 {
+    let mut words: Words = [0; PAYLOAD_WORDS];
+    bytemuck::bytes_of_mut(&mut words)[..size_of::<T>()]
+        .copy_from_slice(runtime::wire::as_bytes(value));
+    slot.write(seq, &words[..n_words::<T>()])
+}
+
+/// One attempt to read a message newer than counter `newer_than` from `slot`: the value
+/// and its counter, or `None` (nothing new, or a write overlapped the copy).
+pub(crate) fn read_message<T: Pod>(slot: &Slot, newer_than: u64) -> Option<(T, u64)> {
+    let mut words: Words = [0; PAYLOAD_WORDS];
+    let seq = slot.try_read(newer_than, &mut words[..n_words::<T>()])?;
+    Some((
+        bytemuck::pod_read_unaligned(&bytemuck::bytes_of(&words)[..size_of::<T>()]),
+        seq,
+    ))
+}
+
 /// One side of the seqlock channel, sending `Tx` and receiving `Rx`.
 pub struct SeqlockEndpoint<Tx, Rx> {
     mapping: Mapping,
@@ -237,45 +266,21 @@ impl<Tx: Pod, Rx: Pod> SeqlockEndpoint<Tx, Rx> {
     /// One attempt to receive: the next message if a complete one is there.
     fn try_receive(&mut self) -> Option<Rx> {
         let slot = &self.mapping.region().slots[1 - self.tx_idx];
-        let mut words: Words = [0; PAYLOAD_WORDS];
-        let seq = slot.try_read(self.rx_seq, &mut words[..n_words::<Rx>()])?;
+        let (value, seq) = read_message(slot, self.rx_seq)?;
         self.rx_seq = seq;
-        Some(bytemuck::pod_read_unaligned(
-            &bytemuck::bytes_of(&words)[..size_of::<Rx>()],
-        ))
+        Some(value)
     }
 }
 
 impl<Tx: Pod, Rx: Pod> Endpoint<Tx, Rx> for SeqlockEndpoint<Tx, Rx> {
     fn send(&mut self, value: &Tx) -> anyhow::Result<()> {
-        let mut words: Words = [0; PAYLOAD_WORDS];
-        bytemuck::bytes_of_mut(&mut words)[..size_of::<Tx>()]
-            .copy_from_slice(runtime::wire::as_bytes(value));
         let slot = &self.mapping.region().slots[self.tx_idx];
-        self.tx_seq = slot.write(self.tx_seq, &words[..n_words::<Tx>()]);
+        self.tx_seq = write_message(slot, self.tx_seq, value);
         Ok(())
     }
 
     fn receive(&mut self) -> anyhow::Result<Rx> {
-        let mut n_polls = 0u32;
-        let mut give_up_ns = None;
-        loop {
-            if let Some(value) = self.try_receive() {
-                return Ok(value);
-            }
-            n_polls = n_polls.wrapping_add(1);
-            if n_polls & 4095 == 0 {
-                let now = runtime::clock::monotonic_ns();
-                let give_up = *give_up_ns.get_or_insert(now + RECEIVE_TIMEOUT_NS);
-                if now > give_up {
-                    bail!(
-                        "seqlock: no message within {} s",
-                        RECEIVE_TIMEOUT_NS / 1_000_000_000
-                    );
-                }
-            }
-            std::hint::spin_loop();
-        }
+        poll_until(|| "seqlock".to_string(), || Ok(self.try_receive()))
     }
 }
 
@@ -285,10 +290,7 @@ mod tests {
     use runtime::wire::{Command, Sample};
 
     fn zeroed_slot() -> Box<Slot> {
-        Box::new(Slot {
-            seq: AtomicU64::new(0),
-            payload: std::array::from_fn(|_| AtomicU64::new(0)),
-        })
+        Box::new(Slot::new())
     }
 
     #[test]

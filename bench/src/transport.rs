@@ -14,6 +14,9 @@
 //!   gets no expected arrival and behaves as spin-then-block with its spin budget.
 //! - `iceoryx2-poll`: a plain iceoryx2 publisher and subscriber per direction, busy polling,
 //!   no event notifier.
+//! - `iceoryx2-blackboard`: iceoryx2's blackboard, one per direction, busy polling.
+//! - `iceoryx2-chunk-seqlock`: a seqlock in one iceoryx2 chunk per direction that the
+//!   other side holds for the run (`crate::chunk_seqlock`), busy polling.
 //! - `uds`: a blocking Unix datagram socket pair (named sockets).
 //! - `udp`: blocking UDP sockets on 127.0.0.1.
 //! - `seqlock`: two cache-line slots in a shared file, busy polling a sequence counter.
@@ -33,6 +36,7 @@ use runtime::wait::WaitStrategy;
 use runtime::wire::{as_bytes, from_bytes, Command, Sample};
 use serde::Serialize;
 
+use crate::chunk_seqlock::ChunkSeqlockEndpoint;
 use crate::harness::blackboard::BlackboardEndpoint;
 use crate::harness::endpoint::{
     default_controller_wait, Endpoint, HilParent, HilPeer, RECEIVE_TIMEOUT_NS,
@@ -103,6 +107,9 @@ pub enum Transport {
     Iceoryx2Small,
     /// iceoryx2's blackboard (latest value per key), busy polling the entry's generation.
     Iceoryx2Blackboard,
+    /// A seqlock inside an iceoryx2 publish-subscribe chunk that the other side holds,
+    /// busy polling: what iceoryx2's shared memory can carry beyond its blackboard.
+    Iceoryx2ChunkSeqlock,
     /// Our runtime, wait strategy `spin`.
     HilSpin,
     /// Our runtime, wait strategy `spin-then-block:50`.
@@ -119,11 +126,12 @@ pub enum Transport {
     Zenoh,
 }
 
-const ALL_TRANSPORTS: [Transport; 11] = [
+const ALL_TRANSPORTS: [Transport; 12] = [
     Transport::Seqlock,
     Transport::Iceoryx2Poll,
     Transport::Iceoryx2Small,
     Transport::Iceoryx2Blackboard,
+    Transport::Iceoryx2ChunkSeqlock,
     Transport::HilSpin,
     Transport::HilSpinThenBlock,
     Transport::HilBlock,
@@ -141,6 +149,7 @@ impl Transport {
             Self::Iceoryx2Poll => "iceoryx2-poll",
             Self::Iceoryx2Small => "iceoryx2-small",
             Self::Iceoryx2Blackboard => "iceoryx2-blackboard",
+            Self::Iceoryx2ChunkSeqlock => "iceoryx2-chunk-seqlock",
             Self::HilSpin => "hil-spin",
             Self::HilSpinThenBlock => "hil-spin-then-block",
             Self::HilBlock => "hil-block",
@@ -378,6 +387,9 @@ pub fn run_peer(args: &PeerArgs) -> anyhow::Result<i32> {
         Transport::Iceoryx2Blackboard => {
             pong(BlackboardEndpoint::peer(rendezvous)?, args.warmup, "")
         }
+        Transport::Iceoryx2ChunkSeqlock => {
+            pong(ChunkSeqlockEndpoint::peer(rendezvous)?, args.warmup, "")
+        }
         Transport::HilSpin
         | Transport::HilSpinThenBlock
         | Transport::HilBlock
@@ -474,6 +486,12 @@ fn measure(transport: Transport, plan: Plan) -> anyhow::Result<Measured> {
         }
         Transport::Iceoryx2Blackboard => {
             let result = BlackboardEndpoint::parent(&instance)
+                .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
+            runtime::ipc::cleanup_instance(&instance)?;
+            result
+        }
+        Transport::Iceoryx2ChunkSeqlock => {
+            let result = ChunkSeqlockEndpoint::parent(&instance)
                 .and_then(|endpoint| ping(endpoint, transport, &instance, plan));
             runtime::ipc::cleanup_instance(&instance)?;
             result

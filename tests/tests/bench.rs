@@ -100,7 +100,7 @@ fn transport_bench_measures_every_round_trip_in_rounds_and_its_ratios_are_those_
         "transport",
         "--json",
         "--only",
-        "seqlock,iceoryx2-blackboard,hil-spin",
+        "seqlock,iceoryx2-blackboard,iceoryx2-chunk-seqlock,hil-spin",
         "--iterations",
         "301",
         "--warmup",
@@ -115,7 +115,15 @@ fn transport_bench_measures_every_round_trip_in_rounds_and_its_ratios_are_those_
         .iter()
         .map(|r| r["transport"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["seqlock", "iceoryx2-blackboard", "hil-spin"]);
+    assert_eq!(
+        names,
+        [
+            "seqlock",
+            "iceoryx2-blackboard",
+            "iceoryx2-chunk-seqlock",
+            "hil-spin"
+        ]
+    );
     let round_p50 = |row: &serde_json::Value| -> Vec<f64> {
         row["round_p50_ns"]
             .as_array()

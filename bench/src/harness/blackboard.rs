@@ -14,7 +14,7 @@ use runtime::iceoryx2::service::port_factory::blackboard::PortFactory;
 use runtime::ipc::create_node;
 use runtime::wire::{Command, Sample};
 
-use super::endpoint::{Endpoint, RECEIVE_TIMEOUT_NS};
+use super::endpoint::{poll_until, Endpoint, RECEIVE_TIMEOUT_NS};
 
 /// The key of the one entry of each service.
 const KEY: u64 = 0;
@@ -155,30 +155,20 @@ impl<Tx: Sequenced, Rx: Sequenced> Endpoint<Tx, Rx> for BlackboardEndpoint<Tx, R
     }
 
     fn receive(&mut self) -> anyhow::Result<Rx> {
-        let mut n_polls = 0u32;
-        let mut give_up_ns = None;
-        loop {
-            // One atomic load per poll; the 128 bytes are copied only when it moved.
-            if !self.rx_entry.is_up_to_date(&self.latest) {
-                self.latest = self.rx_entry.get();
-                let seq = self.latest.seq();
-                if self.last_rx != Some(seq) {
-                    self.last_rx = Some(seq);
-                    return Ok(*self.latest);
+        poll_until(
+            || "blackboard".to_string(),
+            || {
+                // One atomic load per poll; the 128 bytes are copied only when it moved.
+                if !self.rx_entry.is_up_to_date(&self.latest) {
+                    self.latest = self.rx_entry.get();
+                    let seq = self.latest.seq();
+                    if self.last_rx != Some(seq) {
+                        self.last_rx = Some(seq);
+                        return Ok(Some(*self.latest));
+                    }
                 }
-            }
-            n_polls = n_polls.wrapping_add(1);
-            if n_polls & 4095 == 0 {
-                let now = monotonic_ns();
-                let give_up = *give_up_ns.get_or_insert(now + RECEIVE_TIMEOUT_NS);
-                if now > give_up {
-                    anyhow::bail!(
-                        "blackboard: no message within {} s",
-                        RECEIVE_TIMEOUT_NS / 1_000_000_000
-                    );
-                }
-            }
-            std::hint::spin_loop();
-        }
+                Ok(None)
+            },
+        )
     }
 }

@@ -28,6 +28,39 @@ pub(crate) trait Endpoint<Tx, Rx> {
     }
 }
 
+/// Busy-polls `try_receive` until it yields a value, with a pause between polls; after
+/// [`RECEIVE_TIMEOUT_NS`] without one, an error naming `what` (built only then: nothing is
+/// allocated while measuring). The clock is read once every 1024 polls, so a poll is the
+/// transport's own check and nothing else.
+pub(crate) fn poll_until<T>(
+    what: impl Fn() -> String,
+    mut try_receive: impl FnMut() -> anyhow::Result<Option<T>>,
+) -> anyhow::Result<T> {
+    let mut give_up_ns = None;
+    let mut n_polls = 0u32;
+    loop {
+        if let Some(value) = try_receive()? {
+            return Ok(value);
+        }
+        n_polls = n_polls.wrapping_add(1);
+        if n_polls & 1023 != 0 {
+            std::hint::spin_loop();
+            continue;
+        }
+        // The timeout counts from the first check: a receive answered within 1024 polls
+        // never reads the clock.
+        let now = monotonic_ns();
+        if now > *give_up_ns.get_or_insert(now + RECEIVE_TIMEOUT_NS) {
+            bail!(
+                "{}: no message within {} s",
+                what(),
+                RECEIVE_TIMEOUT_NS / 1_000_000_000
+            );
+        }
+        std::hint::spin_loop();
+    }
+}
+
 /// The wait strategy a single controller uses unless a scenario says otherwise (the
 /// default scenario's one controller on at least two CPUs, as the benchmarks measure).
 pub(crate) fn default_controller_wait() -> WaitStrategy {

@@ -5,7 +5,6 @@
 use std::mem::MaybeUninit;
 
 use anyhow::{anyhow, bail};
-use runtime::clock::monotonic_ns;
 use runtime::iceoryx2::port::publisher::Publisher;
 use runtime::iceoryx2::port::subscriber::Subscriber;
 use runtime::iceoryx2::prelude::*;
@@ -15,7 +14,7 @@ use runtime::iceoryx2::service::ipc;
 use runtime::iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use runtime::ipc::create_node;
 
-use super::endpoint::RECEIVE_TIMEOUT_NS;
+use super::endpoint::poll_until;
 
 /// How the services and ports are configured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -138,32 +137,22 @@ where
     }
 
     /// Busy-polls until a message arrives and returns `take(payload)`, read in place; an
-    /// error naming `what()` after [`RECEIVE_TIMEOUT_NS`] (the name is built only then: no
+    /// error naming `what()` after [`super::endpoint::RECEIVE_TIMEOUT_NS`] (the name is built only then: no
     /// allocation while measuring).
     pub(crate) fn poll<R>(
         &self,
         what: impl Fn() -> String,
         take: impl Fn(&Rx) -> anyhow::Result<R>,
     ) -> anyhow::Result<R> {
-        let give_up_ns = monotonic_ns() + RECEIVE_TIMEOUT_NS;
-        let mut n_polls = 0u32;
-        loop {
-            if let Some(sample) = self
+        poll_until(&what, || {
+            match self
                 .subscriber
                 .receive()
                 .map_err(|e| anyhow!("{} receive failed: {e:?}", what()))?
             {
-                return take(sample.payload());
+                Some(sample) => take(sample.payload()).map(Some),
+                None => Ok(None),
             }
-            n_polls = n_polls.wrapping_add(1);
-            if n_polls & 1023 == 0 && monotonic_ns() > give_up_ns {
-                bail!(
-                    "{}: no message within {} s",
-                    what(),
-                    RECEIVE_TIMEOUT_NS / 1_000_000_000
-                );
-            }
-            std::hint::spin_loop();
-        }
+        })
     }
 }
