@@ -7,7 +7,8 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use runtime::clock::period_ns;
-use runtime::ipc::{HilService, IpcError};
+use runtime::iceoryx2::prelude::Service;
+use runtime::ipc::IpcError;
 use runtime::scenario::Scenario;
 use runtime::wire;
 
@@ -103,7 +104,7 @@ pub fn build_for_scenario(
 
 /// Runs controller `index` of `scenario` against plant instance `instance` until the
 /// end-of-run sample, `stop`, or an error.
-pub fn run<S: HilService>(
+pub fn run<S: Service>(
     scenario: &Scenario,
     instance: &str,
     index: usize,
@@ -125,7 +126,7 @@ pub fn run<S: HilService>(
 /// sample's time, and its voltages (and the reference, for the report) are sent back. The
 /// built-in controllers run this way, and so can a user's own law written against
 /// [`ControlLaw`].
-pub fn run_law<S: HilService>(
+pub fn run_law<S: Service>(
     mut controller: hil_sdk::Controller<S>,
     mut law: Box<dyn ControlLaw>,
     reference: &Reference,
@@ -181,7 +182,7 @@ pub fn run_law<S: HilService>(
 
 /// After a wait without a sample: an error once the plant has been silent for the startup
 /// timeout.
-fn continue_or_silent<S: HilService>(
+fn continue_or_silent<S: Service>(
     controller: &hil_sdk::Controller<S>,
 ) -> Result<(), ControllerError> {
     if controller.silent_for() > controller.config().startup_timeout {

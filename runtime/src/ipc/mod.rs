@@ -29,30 +29,6 @@ mod board;
 mod stream;
 
 pub use board::{BoardReader, BoardWriter, CommandBoards, CommandPoster, Posting, SamplePoster};
-
-/// An iceoryx2 service kind whose event listeners wait on a file descriptor: what the
-/// control path needs to block for a bounded time with a high-resolution timeout
-/// (`board::block_on`). Both kinds the runtime uses are: `ipc` (between processes) and
-/// `local` (one process, in tests).
-pub trait HilService: Service {
-    /// The descriptor `listener` waits on: readable while a notification is pending.
-    fn listener_fd(listener: &Listener<Self>) -> i32;
-}
-
-impl HilService for iceoryx2::service::ipc::Service {
-    fn listener_fd(listener: &Listener<Self>) -> i32 {
-        // SAFETY: only read as a number, for ppoll; the listener keeps it open for as long
-        // as it lives, and the caller holds the listener while it waits.
-        unsafe { listener.file_descriptor().native_handle() }
-    }
-}
-
-impl HilService for iceoryx2::service::local::Service {
-    fn listener_fd(listener: &Listener<Self>) -> i32 {
-        // SAFETY: as for the ipc service.
-        unsafe { listener.file_descriptor().native_handle() }
-    }
-}
 pub use stream::{Receiver, Sender};
 
 /// Most processes that may attach to one instance (plant, controllers, bridges, recorder, bench).
@@ -207,7 +183,7 @@ pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
 
 /// Creates an iceoryx2 node for `instance`, named after the process role. Signal handling is
 /// left to the process (children exit through their loops on SIGINT/SIGTERM).
-pub fn create_node<S: HilService>(instance: &str, node_name: &str) -> Result<Node<S>, IpcError> {
+pub fn create_node<S: Service>(instance: &str, node_name: &str) -> Result<Node<S>, IpcError> {
     let err = |source: Iox2Error| IpcError::Node {
         node: node_name.to_string(),
         source,
@@ -318,7 +294,7 @@ pub type StreamMonitors<S> = (Receiver<S, Sample>, Receiver<S, Command>);
 /// wakes a blocked reader. Everything that must reach a recorder is on streams
 /// (publish-subscribe with deep buffers): the Samples, the Commands the plant received,
 /// Telemetry, and the recorders' progress.
-pub struct HilServices<S: HilService> {
+pub struct HilServices<S: Service> {
     /// Names of the services.
     pub names: InstanceNames,
     /// The owner's command boards, by controller id (empty for a participant, which opens
@@ -383,7 +359,7 @@ pub enum Role {
     },
 }
 
-fn pubsub<S: HilService, T: core::fmt::Debug + ZeroCopySend>(
+fn pubsub<S: Service, T: core::fmt::Debug + ZeroCopySend>(
     node: &Node<S>,
     name: &str,
     limits: Option<(usize, usize)>,
@@ -420,7 +396,7 @@ fn pubsub<S: HilService, T: core::fmt::Debug + ZeroCopySend>(
     }
 }
 
-fn events<S: HilService>(
+fn events<S: Service>(
     node: &Node<S>,
     name: &str,
     limits: Option<usize>,
@@ -452,7 +428,7 @@ fn events<S: HilService>(
 const BOARD_KEY: u64 = 0;
 
 /// Creates (with `max_readers`) or opens a board: a blackboard with one entry, of type `P`.
-fn board_service<S: HilService, P: Posted>(
+fn board_service<S: Service, P: Posted>(
     node: &Node<S>,
     name: &str,
     max_readers: Option<usize>,
@@ -538,7 +514,7 @@ pub struct DeadNode {
 
 /// Finds the nodes of `instance` whose process died (iceoryx2's dead-node detection: the
 /// node's monitor lock is free) and removes their resources, so their ports stop counting.
-pub fn reap_dead_nodes<S: HilService>(node: &Node<S>) -> Vec<DeadNode> {
+pub fn reap_dead_nodes<S: Service>(node: &Node<S>) -> Vec<DeadNode> {
     let mut dead = Vec::new();
     let _ = Node::<S>::list(node.config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -571,7 +547,7 @@ fn wait_for_owner(instance: &str, started_ns: u64, deadline_ns: u64) -> Result<(
 
 /// A reader of `instance`'s progress board alone (a display), waiting up to `timeout` for
 /// the plant to create it: one service opened, not the instance's every one.
-pub fn open_run_progress_reader<S: HilService>(
+pub fn open_run_progress_reader<S: Service>(
     node: &Node<S>,
     instance: &str,
     timeout: Duration,
@@ -590,7 +566,7 @@ pub fn open_run_progress_reader<S: HilService>(
     }
 }
 
-impl<S: HilService> HilServices<S> {
+impl<S: Service> HilServices<S> {
     /// Creates (owner) or opens (participant) all services of `instance`. An owner that finds
     /// them existing removes what dead processes left and tries again once; if a live process
     /// still holds them the instance is in use. A participant retries every 10 ms until the
@@ -892,9 +868,7 @@ impl<S: HilService> HilServices<S> {
 }
 
 /// The writers of a board: port id and pid of its node.
-fn board_writers<S: HilService>(
-    board: &blackboard::PortFactory<S, u64>,
-) -> Vec<(u128, Option<u32>)> {
+fn board_writers<S: Service>(board: &blackboard::PortFactory<S, u64>) -> Vec<(u128, Option<u32>)> {
     let mut writers = Vec::new();
     board.dynamic_config().list_writers(|details| {
         writers.push((
@@ -906,7 +880,7 @@ fn board_writers<S: HilService>(
     writers
 }
 
-fn notifier<S: HilService>(
+fn notifier<S: Service>(
     ready: &event::PortFactory<S>,
     service: &str,
 ) -> Result<Notifier<S>, IpcError> {
@@ -920,7 +894,7 @@ fn notifier<S: HilService>(
         })
 }
 
-fn listener<S: HilService>(
+fn listener<S: Service>(
     ready: &event::PortFactory<S>,
     service: &str,
 ) -> Result<Listener<S>, IpcError> {
