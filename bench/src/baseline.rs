@@ -48,15 +48,16 @@ pub struct BaselineRow {
 
 /// The tick counts as missed when it is later than this [ns] (the plant's command deadline
 /// after the tick, `due + deadline_fraction * period`, as plant-server computes it).
-pub fn miss_threshold_ns(rate_hz: f64, deadline_fraction: f64) -> i64 {
-    (deadline_fraction * period_ns(rate_hz) as f64) as i64
+pub fn miss_threshold_ns(rate_hz: f64, deadline_fraction: f64) -> u64 {
+    (deadline_fraction * period_ns(rate_hz) as f64) as u64
 }
 
-/// Counts the ticks later than `threshold_ns`.
-pub fn count_misses(lateness_ns: impl IntoIterator<Item = i64>, threshold_ns: i64) -> u64 {
+/// Counts the ticks later than `threshold_ns` (`runtime::clock::woke_past_deadline`, the
+/// plant's criterion for its `late_tick_misses`).
+pub fn count_misses(lateness_ns: impl IntoIterator<Item = i64>, threshold_ns: u64) -> u64 {
     lateness_ns
         .into_iter()
-        .filter(|&late| late > threshold_ns)
+        .filter(|&late| runtime::clock::woke_past_deadline(late, threshold_ns))
         .count() as u64
 }
 

@@ -614,8 +614,8 @@ pub fn run_can(args: &CanArgs) -> anyhow::Result<i32> {
             format!("shm Sample -> Command ({shm_wait})"),
             true,
             cycles,
-            cycles - shm.round_trip.count,
-            &shm.round_trip,
+            cycles - shm.round_trip().count,
+            &shm.round_trip(),
             Some(shm_cpu_s),
         ),
         row(

@@ -156,18 +156,16 @@ impl<Tx: Pod, Rx: Pod> ChunkSeqlockEndpoint<Tx, Rx> {
     /// The other side's slot: on first use, waits for its chunk and keeps it.
     fn rx_slot(&mut self) -> anyhow::Result<&Slot> {
         if self.rx.is_none() {
-            let give_up = monotonic_ns() + RECEIVE_TIMEOUT_NS;
-            loop {
-                match self.subscriber.receive() {
-                    Ok(Some(chunk)) => {
-                        self.rx = Some(chunk);
-                        break;
-                    }
-                    Ok(None) if monotonic_ns() <= give_up => std::hint::spin_loop(),
-                    Ok(None) => bail!("chunk seqlock: no chunk from the other side within 5 s"),
-                    Err(e) => bail!("chunk seqlock: cannot receive the chunk: {e:?}"),
-                }
-            }
+            let subscriber = &self.subscriber;
+            let chunk = poll_until(
+                || "chunk seqlock: the other side's chunk".to_string(),
+                || {
+                    subscriber
+                        .receive()
+                        .map_err(|e| anyhow!("chunk seqlock: cannot receive the chunk: {e:?}"))
+                },
+            )?;
+            self.rx = Some(chunk);
         }
         Ok(&self.rx.as_ref().expect("set above").payload().0)
     }

@@ -313,7 +313,8 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             run_once(&scenario).with_context(|| format!("realtime run at {rate_hz} Hz"))?;
         let (rtt, late) = (report.round_trip_ns, report.tick_lateness_ns);
         let timed = report.timed_cycles();
-        let miss_rate = report.deadline_misses as f64 / timed.max(1) as f64;
+        let per_cycle = |n: u64| n as f64 / timed.max(1) as f64;
+        let miss_rate = per_cycle(report.deadline_misses);
         let (miss_rate_ratio, meets_miss_ratio) = miss_ratio(miss_rate, baseline.miss_rate);
         rows.push(LoopRow {
             rate_hz,
@@ -324,9 +325,8 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             late_tick_misses: report.late_tick_misses,
             late_commands: report.late_commands,
             miss_rate,
-            late_tick_miss_rate: report.late_tick_misses as f64 / timed.max(1) as f64,
-            answer_miss_rate: (report.deadline_misses - report.late_tick_misses) as f64
-                / timed.max(1) as f64,
+            late_tick_miss_rate: per_cycle(report.late_tick_misses),
+            answer_miss_rate: per_cycle(report.deadline_misses - report.late_tick_misses),
             tick_lateness_p50_ns: late.p50,
             tick_lateness_p99_ns: late.p99,
             tick_lateness_p999_ns: late.p999,

@@ -422,7 +422,7 @@ struct Figures {
 
 impl Figures {
     fn new(measured: &Measured) -> Self {
-        let p = measured.round_trip;
+        let p = measured.round_trip();
         let cpu_ns = measured.cpu_ns();
         Self {
             samples: p.count,

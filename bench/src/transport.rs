@@ -554,7 +554,7 @@ impl RowRounds {
 
     fn add(&mut self, measured: &Measured) {
         self.histogram.merge(&measured.histogram);
-        self.p50_ns.push(measured.round_trip.p50);
+        self.p50_ns.push(measured.round_trip().p50);
         self.cpu_parent_ns += measured.cpu_parent_ns;
         self.cpu_peer_ns += measured.cpu_peer_ns;
         self.wall_ns += measured.wall_ns;

@@ -416,7 +416,10 @@ impl<S: Service> Loop<'_, S> {
         };
         counters.deadline_misses += 1;
         if run.mode == Mode::Realtime
-            && woke_past_deadline(lateness_ns, due_ns, collected.deadline_ns)
+            && runtime::clock::woke_past_deadline(
+                lateness_ns,
+                collected.deadline_ns.saturating_sub(due_ns),
+            )
         {
             counters.late_tick_misses += 1;
         }
@@ -823,13 +826,6 @@ fn report(
     }
 }
 
-/// Whether a tick due at `due_ns` that woke `lateness_ns` late woke after its command
-/// deadline: then no answer could have been in time, and the miss is the timer's (the
-/// criterion of `hil bench loop`'s baseline, which paces alone).
-fn woke_past_deadline(lateness_ns: i64, due_ns: u64, deadline_ns: u64) -> bool {
-    u64::try_from(lateness_ns).is_ok_and(|late| late > deadline_ns.saturating_sub(due_ns))
-}
-
 fn track(
     tracking: &mut Tracking,
     telemetry: &Telemetry,
@@ -930,24 +926,5 @@ fn wait_for_peers<S: Service>(
             }
         }
         std::thread::sleep(std::time::Duration::from_millis(2));
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::woke_past_deadline;
-
-    #[test]
-    fn a_miss_is_the_timers_only_when_the_tick_woke_after_the_command_deadline() {
-        // 10 kHz, deadline_fraction 0.8: due at 1 ms, the command is wanted by 1.08 ms.
-        let (due, deadline) = (1_000_000, 1_080_000);
-        assert!(!woke_past_deadline(0, due, deadline));
-        assert!(!woke_past_deadline(-5, due, deadline), "early wake-up");
-        assert!(
-            !woke_past_deadline(80_000, due, deadline),
-            "woke at the deadline"
-        );
-        assert!(woke_past_deadline(80_001, due, deadline));
-        assert!(woke_past_deadline(5_000_000, due, deadline));
     }
 }

@@ -88,6 +88,14 @@ pub fn wait_until_ns(deadline_ns: u64, spin_tail_ns: u64) {
     }
 }
 
+/// Whether a tick that woke `lateness_ns` late woke after the command deadline that lies
+/// `deadline_after_tick_ns` after it: then no answer could have been in time, and a miss
+/// is the timer's. The plant counts its `late_tick_misses` by it and `hil bench loop`'s
+/// baseline its misses, so both use one criterion.
+pub fn woke_past_deadline(lateness_ns: i64, deadline_after_tick_ns: u64) -> bool {
+    u64::try_from(lateness_ns).is_ok_and(|late| late > deadline_after_tick_ns)
+}
+
 /// Fixed-rate absolute-deadline pacer: tick k is due at `start + k * period`, so lateness in
 /// one cycle does not shift the following ones.
 #[derive(Debug, Clone)]
@@ -594,6 +602,20 @@ pub fn ns(value: u64) -> Duration {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_miss_is_the_timers_only_when_the_tick_woke_after_the_command_deadline() {
+        // 10 kHz, deadline_fraction 0.8: the command is wanted 80 us after the tick.
+        let deadline = 80_000;
+        assert!(!woke_past_deadline(0, deadline));
+        assert!(!woke_past_deadline(-5, deadline), "early wake-up");
+        assert!(
+            !woke_past_deadline(80_000, deadline),
+            "woke at the deadline"
+        );
+        assert!(woke_past_deadline(80_001, deadline));
+        assert!(woke_past_deadline(5_000_000, deadline));
+    }
     use super::*;
 
     #[test]

@@ -11,8 +11,7 @@ use super::peer::{serve, Answering, Peer};
 
 /// What the measuring process saw of the recorded round trips.
 pub(crate) struct Recorded {
-    pub(crate) round_trip: Percentiles,
-    /// Every recorded round trip, for rows measured in several rounds.
+    /// Every recorded round trip.
     pub(crate) histogram: LatencyHistogram,
     /// This process's CPU time over the recorded round trips [ns].
     pub(crate) cpu_ns: u64,
@@ -44,7 +43,6 @@ pub(crate) fn record_round_trips(
     let wall_ns = monotonic_ns() - wall_start_ns;
     let cpu_ns = process_cpu_ns() - cpu_start_ns;
     Ok(Recorded {
-        round_trip: histogram.summary(),
         histogram,
         cpu_ns,
         wall_ns,
@@ -53,7 +51,7 @@ pub(crate) fn record_round_trips(
 
 /// What one row measured, with the peers' CPU time.
 pub(crate) struct Measured {
-    pub(crate) round_trip: Percentiles,
+    /// Every recorded round trip.
     pub(crate) histogram: LatencyHistogram,
     pub(crate) cpu_parent_ns: u64,
     /// CPU time of all peers over the recorded round trips [ns].
@@ -65,12 +63,16 @@ impl Measured {
     /// Adds the peers' CPU time to what the measuring process recorded.
     pub(crate) fn new(recorded: Recorded, cpu_peer_ns: u64) -> Self {
         Self {
-            round_trip: recorded.round_trip,
             histogram: recorded.histogram,
             cpu_parent_ns: recorded.cpu_ns,
             cpu_peer_ns,
             wall_ns: recorded.wall_ns,
         }
+    }
+
+    /// Percentiles of the recorded round trips.
+    pub(crate) fn round_trip(&self) -> Percentiles {
+        self.histogram.summary()
     }
 
     /// CPU time of every process over the recorded round trips [ns].
