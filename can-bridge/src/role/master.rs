@@ -207,14 +207,26 @@ impl Bridge<'_> {
             // (not only in a complete cycle) keeps late TPDOs from being taken for the
             // next cycle's.
             let expected = self.started_nodes();
-            let tpdo_deadline = if self.plan.unpaced() {
-                start.saturating_add(self.plan.startup_timeout_ns)
+            let (tpdo_deadline, must_answer) = if self.plan.unpaced() && booting {
+                // Lockstep has no wall-clock cycle in the boot either: the next SYNC
+                // waits for the started drives' answers to this one. A SYNC sent before a
+                // drive answered the one before queues at the drive, which from then on
+                // answers each SYNC with the state of an earlier one (python drives on an
+                // emulated machine fell 14 SYNCs behind that way, and the master saw
+                // every state change 14 cycles late). At most a boot step's timeout: a
+                // drive whose NMT start was lost sends nothing until it is repeated.
+                (
+                    start.saturating_add(self.master.config().step_timeout_ns),
+                    false,
+                )
+            } else if self.plan.unpaced() {
+                (start.saturating_add(self.plan.startup_timeout_ns), true)
             } else if booting {
-                start + period.max(MIN_BOOT_CYCLE_NS) / 2
+                (start + period.max(MIN_BOOT_CYCLE_NS) / 2, false)
             } else {
-                start + period / 2
+                (start + period / 2, false)
             };
-            self.wait_tpdos(tpdo_deadline, expected)?;
+            self.wait_tpdos(tpdo_deadline, expected, must_answer)?;
             if self.run_over() {
                 eprintln!("can-bridge master: every drive reports NMT stopped: the run is over");
                 return Ok(());
@@ -353,11 +365,13 @@ impl Bridge<'_> {
     }
 
     /// Receives frames until each `expected` node's TPDO1 and TPDO2 of this cycle arrived
-    /// (or it dropped out), or `deadline_ns`.
+    /// (or it dropped out), or `deadline_ns`; then an error if they `must_answer` (the
+    /// lockstep run).
     fn wait_tpdos(
         &mut self,
         deadline_ns: u64,
         expected: [bool; MAX_DRIVES],
+        must_answer: bool,
     ) -> Result<(), RoleError> {
         loop {
             let cycle = self.master.cycle();
@@ -374,7 +388,7 @@ impl Bridge<'_> {
             }
             let now = monotonic_ns();
             if now >= deadline_ns {
-                if self.plan.unpaced() {
+                if must_answer {
                     return Err(RoleError::Timeout(format!(
                         "lockstep: the drives' TPDOs of bus cycle {cycle} did not arrive within {} s",
                         self.plan.startup_timeout_ns as f64 * 1e-9

@@ -385,13 +385,15 @@ class Drives:
                                   f"at SYNCs {drive.rpdo2_not_enabled}; per SYNC (state, upper case: "
                                   f"an RPDO2 came before it): {trace}")
                 # Per enabled episode: the SYNCs before its first RPDO2 are the master's
-                # confirmation (it learns of the enabled state from a TPDO's statusword; on
-                # a slow emulated machine, while another node boots, that took up to 18 SYNCs),
-                # bounded; after it, every enabled SYNC brings one.
+                # confirmation (it learns of the enabled state from the statusword in the
+                # TPDO answering the SYNC, so 1); after it, every enabled SYNC brings one.
+                # A master that sends SYNCs faster than a drive answers them has the drive
+                # answer each SYNC with an earlier one's state: our master in lockstep did
+                # that in the boot, 10-18 SYNCs behind, on an emulated machine.
                 delays, gaps = enabled_gaps(trace)
                 self.checks.check(f"node {drive.id}: one RPDO2 per enabled cycle",
                                   drive.max_rpdo2_per_cycle == 1 and delays
-                                  and max(delays) <= 60 and gaps <= 3,
+                                  and max(delays) <= 3 and gaps <= 3,
                                   f"{drive.n_rpdo2} RPDO2 in {drive.n_enabled_cycles} enabled cycles, "
                                   f"at most {drive.max_rpdo2_per_cycle} in one, SYNCs before the "
                                   f"first per enabled episode {delays}, enabled without one after it "
@@ -439,6 +441,9 @@ class Drives:
                 "rpdo4": {str(d.id): d.n_rpdo4 for d in self.drives},
                 "enabled_cycles": {str(d.id): d.n_enabled_cycles for d in self.drives},
                 "faults": sum(1 for d in self.drives if d.faulted_at is not None),
+                # Per node and enabled episode, the SYNCs before the master's first RPDO2:
+                # how far behind the drive's state the master is (1 when it keeps up).
+                "enabled_delays": {str(d.id): enabled_gaps("".join(d.trace))[0] for d in self.drives},
             }
         self.network.disconnect()
         finish(self.checks, summary)

@@ -313,7 +313,8 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
     println!(
         "our master with python canopen drives over vcan0: {} checks; {} SYNCs, RPDO2 {} and RPDO4 {} \
          (node 1/2) in {} enabled cycles, {} SDO writes, {} master heartbeats, {} fault recovered; \
-         master {n_exchanged} exchanged, {n_incomplete} incomplete, {n_recoveries} recoveries, in {:.1} s",
+         SYNCs before the master's first RPDO2 per enabled episode {}; master {n_exchanged} exchanged, \
+         {n_incomplete} incomplete, {n_recoveries} recoveries, in {:.1} s",
         report.n_ok,
         report.count(&["syncs"]),
         per_node("rpdo2"),
@@ -322,6 +323,7 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
         report.count(&["sdo_writes"]),
         report.count(&["master_heartbeats"]),
         report.count(&["faults"]),
+        report.summary["enabled_delays"],
         run.loop_time.as_secs_f64(),
     );
     let _ = std::fs::remove_dir_all(&run.dir);
