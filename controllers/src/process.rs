@@ -7,8 +7,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use runtime::clock::period_ns;
-use runtime::iceoryx2::prelude::Service;
-use runtime::ipc::IpcError;
+use runtime::ipc::{HilService, IpcError};
 use runtime::scenario::Scenario;
 use runtime::wire;
 
@@ -104,7 +103,7 @@ pub fn build_for_scenario(
 
 /// Runs controller `index` of `scenario` against plant instance `instance` until the
 /// end-of-run sample, `stop`, or an error.
-pub fn run<S: Service>(
+pub fn run<S: HilService>(
     scenario: &Scenario,
     instance: &str,
     index: usize,
@@ -126,7 +125,7 @@ pub fn run<S: Service>(
 /// sample's time, and its voltages (and the reference, for the report) are sent back. The
 /// built-in controllers run this way, and so can a user's own law written against
 /// [`ControlLaw`].
-pub fn run_law<S: Service>(
+pub fn run_law<S: HilService>(
     mut controller: hil_sdk::Controller<S>,
     mut law: Box<dyn ControlLaw>,
     reference: &Reference,
@@ -182,7 +181,7 @@ pub fn run_law<S: Service>(
 
 /// After a wait without a sample: an error once the plant has been silent for the startup
 /// timeout.
-fn continue_or_silent<S: Service>(
+fn continue_or_silent<S: HilService>(
     controller: &hil_sdk::Controller<S>,
 ) -> Result<(), ControllerError> {
     if controller.silent_for() > controller.config().startup_timeout {

@@ -56,6 +56,8 @@ pub enum Metric {
     FinalPosition,
     /// Cycles whose command missed its deadline.
     DeadlineMisses,
+    /// Of those, the cycles whose tick itself woke after the deadline (the timer's).
+    LateTickMisses,
     /// Cycles in which a voltage was clipped.
     SaturatedCycles,
     /// Commands that arrived after their cycle.
@@ -143,6 +145,13 @@ pub const METRICS: &[(&str, Metric, &str, Per, Source)] = &[
         "",
         Per::Run,
         Source::Report,
+    ),
+    (
+        "late_tick_misses",
+        Metric::LateTickMisses,
+        "",
+        Per::Run,
+        Source::ReportOnly,
     ),
     (
         "saturated_cycles",

@@ -176,6 +176,7 @@ pub fn measure(
             .copied()
             .ok_or_else(|| "the report has no such axis".into()),
         Metric::DeadlineMisses => count(report.deadline_misses),
+        Metric::LateTickMisses => count(report.late_tick_misses),
         Metric::SaturatedCycles => count(report.saturated_cycles),
         Metric::LateCommands => count(report.late_commands),
         Metric::RejectedCommands => count(report.rejected_commands),

@@ -14,10 +14,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use models::{DriveVoltages, Plant, PlantInfo, MAX_ENCODERS};
 use runtime::clock::{monotonic_ns, period_ns, Pacer};
-use runtime::iceoryx2::prelude::Service;
 use runtime::ipc::{
-    BoardWriter, CommandBoards, HilServices, IpcError, Origin, PublisherInfo, Receiver, Role,
-    SamplePoster, Sender, ServiceLimits,
+    BoardWriter, CommandBoards, HilService, HilServices, IpcError, Origin, PublisherInfo, Receiver,
+    Role, SamplePoster, Sender, ServiceLimits,
 };
 use runtime::report::RunReport;
 use runtime::scenario::{ForeignPolicy, MissPolicy, Mode, RunStart, Scenario};
@@ -199,7 +198,7 @@ impl Counters {
 const PEER_CHECK_NS: u64 = 100_000_000;
 
 /// The open ports and the fixed settings of a run.
-struct Loop<'a, S: Service> {
+struct Loop<'a, S: HilService> {
     scenario: &'a Scenario,
     options: &'a ServerOptions,
     stop: &'a AtomicBool,
@@ -231,14 +230,14 @@ struct Loop<'a, S: Service> {
 const RUN_PROGRESS_PERIOD_NS: u64 = 5_000_000;
 
 /// The run's running figures, posted on the progress board for displays.
-struct ProgressBoard<S: Service> {
+struct ProgressBoard<S: HilService> {
     board: BoardWriter<S, PostedProgress>,
     figures: RunProgress,
     realtime: bool,
     next_post_ns: u64,
 }
 
-impl<S: Service> ProgressBoard<S> {
+impl<S: HilService> ProgressBoard<S> {
     /// Takes a finished cycle into account; posts when the last post is old enough.
     fn record(&mut self, telemetry: &Telemetry) {
         if telemetry.seq == 0 {
@@ -277,7 +276,7 @@ struct Collected {
     stopped: bool,
 }
 
-impl<S: Service> Loop<'_, S> {
+impl<S: HilService> Loop<'_, S> {
     /// Receives the commands answering sample `seq` until each needed drive has one or the
     /// deadline passes, filling the reference and timestamps of `telemetry`. `arming`: the
     /// realtime run's cycle 0 under `run.start = "first-answer"`, waited for as in lockstep,
@@ -521,7 +520,7 @@ impl<S: Service> Loop<'_, S> {
 }
 
 /// Runs the plant-server until the scenario's duration, a fault, or `stop`.
-pub fn run<S: Service>(
+pub fn run<S: HilService>(
     scenario: &Scenario,
     options: &ServerOptions,
     stop: &AtomicBool,
@@ -867,7 +866,7 @@ fn first_answer_missing(missing: u32, gone: Option<&str>, timeout_s: f64) -> Str
 /// counts as soon as it takes its slot, before its details are written, so the count can
 /// see a writer that the listing does not show yet (and the handshake would then take its
 /// commands for a foreign publisher's).
-fn wait_for_peers<S: Service>(
+fn wait_for_peers<S: HilService>(
     services: &HilServices<S>,
     scenario: &Scenario,
     options: &ServerOptions,

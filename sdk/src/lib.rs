@@ -32,8 +32,8 @@ pub mod config;
 use std::time::Duration;
 
 use runtime::clock::monotonic_ns;
-use runtime::iceoryx2::prelude::{ipc, Service};
-use runtime::ipc::{BoardReader, CommandPoster, HilServices, IpcError};
+use runtime::iceoryx2::prelude::ipc;
+use runtime::ipc::{BoardReader, CommandPoster, HilService, HilServices, IpcError};
 use runtime::scenario::Mode;
 use runtime::wait::receive_next;
 pub use runtime::wire::{Command, Sample, MAX_DRIVES, MAX_ENCODERS};
@@ -98,7 +98,7 @@ pub struct CommandValues<'a> {
 }
 
 /// A controller connected to an instance.
-pub struct Controller<S: Service = ipc::Service> {
+pub struct Controller<S: HilService = ipc::Service> {
     config: Config,
     // Ports first: fields drop in order, ports before their services and node.
     rx: BoardReader<S, PostedSample>,
@@ -120,7 +120,7 @@ impl Controller<ipc::Service> {
     }
 }
 
-impl<S: Service> Controller<S> {
+impl<S: HilService> Controller<S> {
     /// [`Controller::connect`] over any iceoryx2 service variant (`local::Service` for
     /// in-process tests).
     pub fn connect_with(config: Config) -> Result<Self, SdkError> {

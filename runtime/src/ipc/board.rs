@@ -14,12 +14,14 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::blackboard;
 
 use super::stream::Sender;
-use super::{board_writers, instance_of, live_nodes, Inbox, IpcError, Origin, BOARD_KEY};
+use super::{
+    board_writers, instance_of, live_nodes, HilService, Inbox, IpcError, Origin, BOARD_KEY,
+};
 use crate::names::InstanceNames;
 use crate::wire::{Command, Posted, PostedCommand, PostedSample, Sample};
 
 /// The writer of a board.
-pub struct BoardWriter<S: Service, P: Posted> {
+pub struct BoardWriter<S: HilService, P: Posted> {
     // The entry handle borrows the writer's shared state: it drops first.
     entry: EntryHandleMut<S, u64, P>,
     _writer: Writer<S, u64>,
@@ -28,7 +30,7 @@ pub struct BoardWriter<S: Service, P: Posted> {
     pub n_posted: u64,
 }
 
-impl<S: Service, P: Posted> BoardWriter<S, P> {
+impl<S: HilService, P: Posted> BoardWriter<S, P> {
     pub(super) fn new(
         board: &blackboard::PortFactory<S, u64>,
         service: &str,
@@ -84,7 +86,7 @@ pub struct Posting {
 }
 
 /// A reader of a board with the last value it took.
-pub struct BoardReader<S: Service, P: Posted> {
+pub struct BoardReader<S: HilService, P: Posted> {
     // The entry handle borrows the reader's shared state: it drops first.
     entry: EntryHandle<S, u64, P>,
     latest: BlackboardValue<P>,
@@ -98,7 +100,7 @@ pub struct BoardReader<S: Service, P: Posted> {
     pub n_skipped: u64,
 }
 
-impl<S: Service, P: Posted> BoardReader<S, P> {
+impl<S: HilService, P: Posted> BoardReader<S, P> {
     pub(super) fn new(
         board: &blackboard::PortFactory<S, u64>,
         service: &str,
@@ -176,37 +178,56 @@ impl<S: Service, P: Posted> BoardReader<S, P> {
     }
 }
 
-/// The shortest block: iceoryx2's socket timeout has microsecond resolution, and zero is
-/// "forever".
-const MIN_BLOCK: Duration = Duration::from_micros(1);
-
-fn block_on<S: Service>(
+/// Blocks until `listener` has a notification or `timeout` passes (without a listener: sleeps
+/// `timeout`), whichever comes first; a signal ends it early (a spurious wake-up: the
+/// caller looks for a value and waits again).
+///
+/// Why not iceoryx2's `timed_wait`: it waits on its socket with `SO_RCVTIMEO`, which the
+/// kernel counts in scheduler ticks. Measured here (HZ = 250): every wait shorter than 4 ms
+/// took 8 ms and a 5 ms wait 12 ms, so a plant waiting for a command until its deadline
+/// overslept by milliseconds whenever the command came late, and its next ticks woke late
+/// (the `faults/late-controller` scenario showed 12 of 20 misses woken past the deadline).
+/// `ppoll` on the same descriptor takes a high-resolution timeout; the notification is
+/// then drained without blocking.
+fn block_on<S: HilService>(
     listener: Option<&Listener<S>>,
     service: &str,
     timeout: Duration,
 ) -> Result<(), IpcError> {
-    match listener {
-        // A signal (SIGCONT after a stop, a profiler's timer) interrupts the wait; that is a
-        // spurious wake-up, not an error: the caller checks for a value and waits again.
-        // iceoryx2 waits on a socket with SO_RCVTIMEO in whole microseconds, and a timeout of
-        // zero there means no timeout at all: a wait of under 1 us would block until the next
-        // notification, forever if its writer has stopped. So at least 1 us.
-        Some(listener) => match listener.timed_wait(|_| {}, timeout.max(MIN_BLOCK)) {
-            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(e) => Err(IpcError::Transfer {
-                op: "wait",
-                service: service.to_string(),
-                source: Box::new(e),
-            }),
-        },
-        None => {
-            std::thread::sleep(timeout);
-            Ok(())
+    let Some(listener) = listener else {
+        std::thread::sleep(timeout);
+        return Ok(());
+    };
+    let mut poll = libc::pollfd {
+        fd: S::listener_fd(listener),
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let timeout = libc::timespec {
+        tv_sec: timeout.as_secs().min(i64::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: one valid pollfd for the listener's descriptor (open while the listener, which
+    // the caller holds, lives), a valid timeout, no signal mask.
+    let ready = unsafe { libc::ppoll(&mut poll, 1, &timeout, std::ptr::null()) };
+    if ready < 0 {
+        let error = std::io::Error::last_os_error();
+        if error.kind() == std::io::ErrorKind::Interrupted {
+            return Ok(());
         }
+        return Err(IpcError::Transfer {
+            op: "wait",
+            service: service.to_string(),
+            source: Box::new(error),
+        });
     }
+    if ready > 0 {
+        drain(Some(listener), service)?;
+    }
+    Ok(())
 }
 
-fn drain<S: Service>(listener: Option<&Listener<S>>, service: &str) -> Result<(), IpcError> {
+fn drain<S: HilService>(listener: Option<&Listener<S>>, service: &str) -> Result<(), IpcError> {
     if let Some(listener) = listener {
         match listener.try_wait(|_| {}) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
@@ -222,7 +243,7 @@ fn drain<S: Service>(listener: Option<&Listener<S>>, service: &str) -> Result<()
     Ok(())
 }
 
-impl<S: Service, P: Posted> Inbox for BoardReader<S, P> {
+impl<S: HilService, P: Posted> Inbox for BoardReader<S, P> {
     type Item = P::Value;
 
     /// The origin of a sample-board value is not looked up (one writer: the owner).
@@ -248,13 +269,13 @@ impl<S: Service, P: Posted> Inbox for BoardReader<S, P> {
 
 /// The plant's poster of Samples: the sample board for the controllers, an event that wakes
 /// the blocked ones, and the sample stream for the recorders.
-pub struct SamplePoster<S: Service> {
+pub struct SamplePoster<S: HilService> {
     pub(super) board: BoardWriter<S, PostedSample>,
     pub(super) notifier: Notifier<S>,
     pub(super) stream: Sender<S, Sample>,
 }
 
-impl<S: Service> SamplePoster<S> {
+impl<S: HilService> SamplePoster<S> {
     /// Posts `sample` on the board, wakes the controllers that block, and streams it to
     /// `stream_subscribers` subscribers (fewer delivered is counted in
     /// [`SamplePoster::n_undelivered`]; with none, nothing is streamed).
@@ -298,14 +319,14 @@ impl<S: Service> SamplePoster<S> {
 
 /// A controller's poster of Commands: the writer of its command board and the event that
 /// wakes a blocked plant.
-pub struct CommandPoster<S: Service> {
+pub struct CommandPoster<S: HilService> {
     pub(super) writer: BoardWriter<S, PostedCommand>,
     pub(super) notifier: Notifier<S>,
     pub(super) controller_id: u32,
     pub(super) _board: blackboard::PortFactory<S, u64>,
 }
 
-impl<S: Service> CommandPoster<S> {
+impl<S: HilService> CommandPoster<S> {
     /// Posts `command` on this controller's board and wakes the plant. The command's
     /// `controller_id` should be the board's; the plant rejects it otherwise.
     #[inline]
@@ -342,7 +363,7 @@ impl<S: Service> CommandPoster<S> {
 }
 
 /// One command board as the plant reads it.
-struct CommandBoard<S: Service> {
+struct CommandBoard<S: HilService> {
     id: u32,
     reader: BoardReader<S, PostedCommand>,
     /// The board's writer when last looked up; refreshed on its first value and whenever
@@ -352,14 +373,14 @@ struct CommandBoard<S: Service> {
 }
 
 /// The plant's reader of every command board, round robin, with the event that wakes it.
-pub struct CommandBoards<S: Service> {
+pub struct CommandBoards<S: HilService> {
     boards: Vec<CommandBoard<S>>,
     next: usize,
     listener: Listener<S>,
     service: String,
 }
 
-impl<S: Service> CommandBoards<S> {
+impl<S: HilService> CommandBoards<S> {
     pub(super) fn new(
         boards: Vec<(u32, blackboard::PortFactory<S, u64>)>,
         names: &InstanceNames,
@@ -391,7 +412,7 @@ impl<S: Service> CommandBoards<S> {
     }
 }
 
-impl<S: Service> Inbox for CommandBoards<S> {
+impl<S: HilService> Inbox for CommandBoards<S> {
     type Item = Command;
 
     /// The next new Command of any board, taking the boards in turn so that none starves;
@@ -529,6 +550,59 @@ mod tests {
             done_rx.recv_timeout(STARTUP).is_ok(),
             "a block of under 1 us did not return ({inst})"
         );
+    }
+
+    #[test]
+    fn a_block_ends_at_its_timeout_not_at_a_later_scheduler_tick() {
+        // iceoryx2's own timed wait took 8 ms for every wait under 4 ms here (its socket
+        // timeout counts scheduler ticks): ten 1 ms blocks took 80 ms. With nothing posted,
+        // ten must come back in well under that, even on a loaded machine.
+        let inst = format!("board-block-timeout-{}", std::process::id());
+        let node = create_node::<iceoryx2::prelude::ipc::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1]).unwrap();
+        let commands = services.command_reader(&node).unwrap();
+        let samples = services.sample_reader().unwrap();
+        let start = std::time::Instant::now();
+        for _ in 0..10 {
+            commands.block(Duration::from_millis(1)).unwrap();
+            samples.block(Duration::from_millis(1)).unwrap();
+        }
+        let took = start.elapsed();
+        assert!(
+            took >= Duration::from_millis(20) && took < Duration::from_millis(60),
+            "twenty 1 ms blocks took {took:?}"
+        );
+    }
+
+    #[test]
+    fn a_block_ends_when_a_command_is_posted() {
+        let inst = format!("board-block-wake-{}", std::process::id());
+        let node = create_node::<iceoryx2::prelude::ipc::Service>(&inst, "plant").unwrap();
+        let services = HilServices::create(&node, &inst, &[1]).unwrap();
+        let mut boards = services.command_reader(&node).unwrap();
+        let (posted_tx, posted_rx) = std::sync::mpsc::channel();
+        let inst_in = inst.clone();
+        let poster = std::thread::spawn(move || {
+            let peer = create_node::<iceoryx2::prelude::ipc::Service>(&inst_in, "ctl").unwrap();
+            let opened = HilServices::open(&peer, &inst_in, STARTUP).unwrap();
+            let mut poster = opened.command_poster(&peer, 1).unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+            poster.post_with(|c| c.sample_seq = 7).unwrap();
+            posted_tx.send(()).unwrap();
+            // Keep the writer until the plant has read the command.
+            std::thread::sleep(Duration::from_millis(500));
+        });
+        let start = std::time::Instant::now();
+        boards.block(Duration::from_secs(10)).unwrap();
+        let took = start.elapsed();
+        assert!(posted_rx.try_recv().is_ok(), "woke before the post");
+        assert!(
+            took < Duration::from_secs(5),
+            "a 10 s block woke after {took:?}"
+        );
+        let (command, _) = boards.try_take().unwrap().expect("the posted command");
+        assert_eq!(command.sample_seq, 7);
+        poster.join().unwrap();
     }
 
     #[test]

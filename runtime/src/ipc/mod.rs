@@ -29,6 +29,30 @@ mod board;
 mod stream;
 
 pub use board::{BoardReader, BoardWriter, CommandBoards, CommandPoster, Posting, SamplePoster};
+
+/// An iceoryx2 service kind whose event listeners wait on a file descriptor: what the
+/// control path needs to block for a bounded time with a high-resolution timeout
+/// (`board::block_on`). Both kinds the runtime uses are: `ipc` (between processes) and
+/// `local` (one process, in tests).
+pub trait HilService: Service {
+    /// The descriptor `listener` waits on: readable while a notification is pending.
+    fn listener_fd(listener: &Listener<Self>) -> i32;
+}
+
+impl HilService for iceoryx2::service::ipc::Service {
+    fn listener_fd(listener: &Listener<Self>) -> i32 {
+        // SAFETY: only read as a number, for ppoll; the listener keeps it open for as long
+        // as it lives, and the caller holds the listener while it waits.
+        unsafe { listener.file_descriptor().native_handle() }
+    }
+}
+
+impl HilService for iceoryx2::service::local::Service {
+    fn listener_fd(listener: &Listener<Self>) -> i32 {
+        // SAFETY: as for the ipc service.
+        unsafe { listener.file_descriptor().native_handle() }
+    }
+}
 pub use stream::{Receiver, Sender};
 
 /// Most processes that may attach to one instance (plant, controllers, bridges, recorder, bench).
@@ -183,7 +207,7 @@ pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
 
 /// Creates an iceoryx2 node for `instance`, named after the process role. Signal handling is
 /// left to the process (children exit through their loops on SIGINT/SIGTERM).
-pub fn create_node<S: Service>(instance: &str, node_name: &str) -> Result<Node<S>, IpcError> {
+pub fn create_node<S: HilService>(instance: &str, node_name: &str) -> Result<Node<S>, IpcError> {
     let err = |source: Iox2Error| IpcError::Node {
         node: node_name.to_string(),
         source,
@@ -294,7 +318,7 @@ pub type StreamMonitors<S> = (Receiver<S, Sample>, Receiver<S, Command>);
 /// wakes a blocked reader. Everything that must reach a recorder is on streams
 /// (publish-subscribe with deep buffers): the Samples, the Commands the plant received,
 /// Telemetry, and the recorders' progress.
-pub struct HilServices<S: Service> {
+pub struct HilServices<S: HilService> {
     /// Names of the services.
     pub names: InstanceNames,
     /// The owner's command boards, by controller id (empty for a participant, which opens
@@ -359,7 +383,7 @@ pub enum Role {
     },
 }
 
-fn pubsub<S: Service, T: core::fmt::Debug + ZeroCopySend>(
+fn pubsub<S: HilService, T: core::fmt::Debug + ZeroCopySend>(
     node: &Node<S>,
     name: &str,
     limits: Option<(usize, usize)>,
@@ -396,7 +420,7 @@ fn pubsub<S: Service, T: core::fmt::Debug + ZeroCopySend>(
     }
 }
 
-fn events<S: Service>(
+fn events<S: HilService>(
     node: &Node<S>,
     name: &str,
     limits: Option<usize>,
@@ -428,7 +452,7 @@ fn events<S: Service>(
 const BOARD_KEY: u64 = 0;
 
 /// Creates (with `max_readers`) or opens a board: a blackboard with one entry, of type `P`.
-fn board_service<S: Service, P: Posted>(
+fn board_service<S: HilService, P: Posted>(
     node: &Node<S>,
     name: &str,
     max_readers: Option<usize>,
@@ -514,7 +538,7 @@ pub struct DeadNode {
 
 /// Finds the nodes of `instance` whose process died (iceoryx2's dead-node detection: the
 /// node's monitor lock is free) and removes their resources, so their ports stop counting.
-pub fn reap_dead_nodes<S: Service>(node: &Node<S>) -> Vec<DeadNode> {
+pub fn reap_dead_nodes<S: HilService>(node: &Node<S>) -> Vec<DeadNode> {
     let mut dead = Vec::new();
     let _ = Node::<S>::list(node.config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -547,7 +571,7 @@ fn wait_for_owner(instance: &str, started_ns: u64, deadline_ns: u64) -> Result<(
 
 /// A reader of `instance`'s progress board alone (a display), waiting up to `timeout` for
 /// the plant to create it: one service opened, not the instance's every one.
-pub fn open_run_progress_reader<S: Service>(
+pub fn open_run_progress_reader<S: HilService>(
     node: &Node<S>,
     instance: &str,
     timeout: Duration,
@@ -566,7 +590,7 @@ pub fn open_run_progress_reader<S: Service>(
     }
 }
 
-impl<S: Service> HilServices<S> {
+impl<S: HilService> HilServices<S> {
     /// Creates (owner) or opens (participant) all services of `instance`. An owner that finds
     /// them existing removes what dead processes left and tries again once; if a live process
     /// still holds them the instance is in use. A participant retries every 10 ms until the
@@ -868,7 +892,9 @@ impl<S: Service> HilServices<S> {
 }
 
 /// The writers of a board: port id and pid of its node.
-fn board_writers<S: Service>(board: &blackboard::PortFactory<S, u64>) -> Vec<(u128, Option<u32>)> {
+fn board_writers<S: HilService>(
+    board: &blackboard::PortFactory<S, u64>,
+) -> Vec<(u128, Option<u32>)> {
     let mut writers = Vec::new();
     board.dynamic_config().list_writers(|details| {
         writers.push((
@@ -880,7 +906,7 @@ fn board_writers<S: Service>(board: &blackboard::PortFactory<S, u64>) -> Vec<(u1
     writers
 }
 
-fn notifier<S: Service>(
+fn notifier<S: HilService>(
     ready: &event::PortFactory<S>,
     service: &str,
 ) -> Result<Notifier<S>, IpcError> {
@@ -894,7 +920,7 @@ fn notifier<S: Service>(
         })
 }
 
-fn listener<S: Service>(
+fn listener<S: HilService>(
     ready: &event::PortFactory<S>,
     service: &str,
 ) -> Result<Listener<S>, IpcError> {
