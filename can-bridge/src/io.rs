@@ -234,6 +234,15 @@ fn to_socket_frame(frame: &CanFrame) -> Option<SocketFrame> {
     SocketFrame::new(id, frame.data())
 }
 
+/// What [`SocketCanBus::wait_readable`] found readable.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Ready {
+    /// A frame can be read.
+    pub bus: bool,
+    /// The other descriptor.
+    pub other: bool,
+}
+
 /// A raw CAN socket bound to one interface.
 #[derive(Debug)]
 pub struct SocketCanBus {
@@ -289,28 +298,56 @@ impl SocketCanBus {
     /// millisecond resolution, so a sub-millisecond wait there would not wait at all and a
     /// bridge loop would spin a core.
     pub fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, RecvError> {
-        let mut pollfd = libc::pollfd {
-            fd: self.socket.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
+        if !self.wait_readable(None, timeout)?.bus {
+            return Ok(None);
+        }
+        self.read_ready()
+    }
+
+    /// Waits up to `timeout` until a frame can be read or `also` (another descriptor, such
+    /// as an iceoryx2 listener's) is readable, whichever comes first; reads nothing. A
+    /// signal ends the wait early with neither ready.
+    ///
+    /// Waits with `ppoll`, to the nanosecond (see [`recv_timeout`](Self::recv_timeout)).
+    pub fn wait_readable(&self, also: Option<i32>, timeout: Duration) -> Result<Ready, RecvError> {
+        let mut fds = [
+            libc::pollfd {
+                fd: self.socket.as_raw_fd(),
+                events: libc::POLLIN,
+                revents: 0,
+            },
+            libc::pollfd {
+                fd: also.unwrap_or(-1),
+                events: libc::POLLIN,
+                revents: 0,
+            },
+        ];
+        let n_fds: libc::nfds_t = if also.is_some() { 2 } else { 1 };
         let ts = libc::timespec {
             tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
             tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
         };
-        // SAFETY: one valid, writable pollfd for an fd this socket owns, a valid timespec,
-        // and a null signal mask (none changed).
-        let rc = unsafe { libc::ppoll(&mut pollfd, 1, &ts, std::ptr::null()) };
+        // SAFETY: `n_fds` valid, writable pollfds (this socket's fd, and the caller's, open
+        // while it waits), a valid timespec, and a null signal mask (none changed).
+        let rc = unsafe { libc::ppoll(fds.as_mut_ptr(), n_fds, &ts, std::ptr::null()) };
         if rc < 0 {
             let err = io::Error::last_os_error();
             if err.kind() == io::ErrorKind::Interrupted {
-                return Ok(None);
+                return Ok(Ready::default());
             }
             return Err(recv_error(&self.iface, err));
         }
-        if rc == 0 {
-            return Ok(None);
-        }
+        let readable =
+            |fd: &libc::pollfd| fd.revents & (libc::POLLIN | libc::POLLERR | libc::POLLHUP) != 0;
+        Ok(Ready {
+            bus: rc > 0 && readable(&fds[0]),
+            other: rc > 0 && also.is_some() && readable(&fds[1]),
+        })
+    }
+
+    /// Reads the frame [`wait_readable`](Self::wait_readable) found; `Ok(None)` if it was
+    /// gone.
+    fn read_ready(&mut self) -> Result<Option<CanFrame>, RecvError> {
         match self.socket.read_frame() {
             Ok(frame) => from_socket_frame(&frame).map(Some),
             Err(e) if e.kind() == io::ErrorKind::TimedOut || e.should_retry() => Ok(None),

@@ -570,6 +570,12 @@ impl Master {
         self.flush(out);
     }
 
+    /// When [`poll`](Self::poll) next has something to send on its own (the master's
+    /// heartbeat), `None` if never: how long a caller waiting for frames may sleep.
+    pub fn next_due_ns(&self) -> Option<u64> {
+        self.next_heartbeat_ns.filter(|_| self.started)
+    }
+
     /// Queues the master's heartbeat if its period is due at `now_ns`.
     fn heartbeat_if_due(&mut self, now_ns: u64) {
         let Some(next) = self.next_heartbeat_ns else {

@@ -26,6 +26,10 @@ use crate::drive::{DriveConfig, DriveMeasurement, DriveNode};
 use crate::frame::{cob, CanFrame, Message};
 use crate::master::MAX_NODES;
 
+/// The longest the drive-sim sleeps between looks at its nodes' timers (heartbeat, SYNC and
+/// RPDO watchdogs, power-state reactions), when no frame and no Sample wakes it.
+const NODE_POLL_NS: u64 = 1_000_000;
+
 /// What a drive-sim run did.
 #[derive(Debug, Clone, Default)]
 pub struct DriveSimSummary {
@@ -235,6 +239,13 @@ impl SyncGate {
         self.held.is_some()
     }
 
+    /// When the held SYNC goes out without the plant's Sample (`None`: no SYNC held, or no
+    /// limit): just past `max_hold_ns` after it arrived, as [`release`](Self::release) counts.
+    pub fn release_due_ns(&self, max_hold_ns: Option<u64>) -> Option<u64> {
+        let (_, since_ns, _) = self.held.as_ref()?;
+        max_hold_ns.map(|max_ns| since_ns.saturating_add(max_ns).saturating_add(1))
+    }
+
     /// The held SYNC and what answers its cycle, if it may start the cycle at `now_ns`: the
     /// plant's Sample is `fresh`, or the SYNC waited longer than `max_hold_ns` (`None`: no
     /// limit, as in lockstep).
@@ -367,18 +378,23 @@ impl Bridge<'_> {
             if let Some((sync, answer)) = self.sync_gate.release(now, self.fresh(), max_hold_ns) {
                 self.feed_sync(&sync, now, Some(answer))?;
             }
-            // While a SYNC is held, wait for the plant rather than the bus.
-            let timeout = if self.sync_gate.holding() {
-                Duration::ZERO
-            } else {
-                Duration::from_micros(200)
-            };
-            match self.port.recv(timeout, now)? {
-                Some(frame) => self.on_frame(&frame, monotonic_ns())?,
-                None if self.sync_gate.holding() => {
-                    self.sample_rx.block(Duration::from_micros(200))?;
+            // Sleep until a frame, the plant's next Sample, the end of a held SYNC's wait,
+            // or the nodes' next look at their timers, whichever comes first.
+            let wake_ns = self
+                .sync_gate
+                .release_due_ns(max_hold_ns)
+                .map_or(now + NODE_POLL_NS, |due| due.min(now + NODE_POLL_NS));
+            let ready = self.port.wait(
+                self.sample_rx.wake_fd(),
+                Duration::from_nanos(wake_ns.saturating_sub(now)),
+            )?;
+            if ready.other {
+                self.sample_rx.drain_notifications()?;
+            }
+            if ready.bus {
+                if let Some(frame) = self.port.recv(Duration::ZERO, monotonic_ns())? {
+                    self.on_frame(&frame, monotonic_ns())?;
                 }
-                None => {}
             }
             let now = monotonic_ns();
             self.poll_nodes(now)?;

@@ -285,12 +285,8 @@ impl Bridge<'_> {
                 // More than a cycle behind: start again from now instead of bursting.
                 next_start = now;
             }
-            loop {
-                let left_ns = next_start.saturating_sub(monotonic_ns());
-                if left_ns == 0 {
-                    break;
-                }
-                self.pump(Duration::from_nanos(left_ns.min(200_000)))?;
+            while monotonic_ns() < next_start {
+                self.pump(next_start)?;
             }
         }
         Ok(())
@@ -396,15 +392,25 @@ impl Bridge<'_> {
                 }
                 return Ok(());
             }
-            let wait = Duration::from_nanos((deadline_ns - now).min(200_000));
-            self.pump(wait)?;
+            self.pump(deadline_ns)?;
         }
     }
 
-    /// Processes frames for at most `wait` (returns after the first one), and sends what
-    /// is due meanwhile (the master's heartbeat).
-    fn pump(&mut self, wait: Duration) -> Result<(), RoleError> {
+    /// How long to sleep at `now` waiting for something until `until_ns`: no later than
+    /// the master's next heartbeat, which goes out on time however long a cycle takes.
+    fn sleep_until(&self, now: u64, until_ns: u64) -> Duration {
+        let wake = self
+            .master
+            .next_due_ns()
+            .map_or(until_ns, |due| due.min(until_ns));
+        Duration::from_nanos(wake.saturating_sub(now))
+    }
+
+    /// Processes frames until `until_ns` or the master's next heartbeat (returns after the
+    /// first one), and sends what is due meanwhile (the heartbeat).
+    fn pump(&mut self, until_ns: u64) -> Result<(), RoleError> {
         let now = monotonic_ns();
+        let wait = self.sleep_until(now, until_ns);
         if let Some(frame) = self.port.recv(wait, now)? {
             let now = monotonic_ns();
             if let Err(err) = self.master.on_frame(&frame, now) {
@@ -462,8 +468,7 @@ impl Bridge<'_> {
             // The controller answers within microseconds; received frames can wait, but
             // the heartbeat goes out on time however long it takes.
             self.poll_master()?;
-            self.command_rx
-                .block(Duration::from_nanos((deadline - now).min(100_000)))?;
+            self.command_rx.block(self.sleep_until(now, deadline))?;
         }
         match answer {
             Some(command) => {

@@ -26,7 +26,7 @@ use runtime::scenario::Scenario;
 use crate::bus::CanTransport;
 use crate::diag::{DropReason, WarnLimiter};
 use crate::frame::{CanFrame, FrameError, NodeId};
-use crate::io::{RecvError, SendError, SendOrRecvError, SocketCanBus};
+use crate::io::{Ready, RecvError, SendError, SendOrRecvError, SocketCanBus};
 use crate::timing::{BusEmulator, BusLoadMeter, BusTiming, LoadStats};
 use crate::units::Scaling;
 use runtime::clock::monotonic_ns;
@@ -311,6 +311,14 @@ impl BusPort {
                 Err(e) => return Err(RoleError::Recv(e)),
             }
         }
+    }
+
+    /// Waits up to `timeout` for a frame or for `also` (an iceoryx2 listener's descriptor)
+    /// to be readable; reads nothing (then [`recv`](Self::recv) with a zero timeout).
+    pub fn wait(&self, also: Option<i32>, timeout: Duration) -> Result<Ready, RoleError> {
+        self.bus
+            .wait_readable(also, timeout)
+            .map_err(RoleError::Recv)
     }
 
     /// Warns (rate-limited) about a frame a node or the master dropped.

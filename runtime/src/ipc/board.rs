@@ -265,6 +265,10 @@ impl<S: HilService, P: Posted> Inbox for BoardReader<S, P> {
     fn has_listener(&self) -> bool {
         self.listener.is_some()
     }
+
+    fn wake_fd(&self) -> Option<i32> {
+        self.listener.as_ref().map(S::listener_fd)
+    }
 }
 
 /// The plant's poster of Samples: the sample board for the controllers, an event that wakes
@@ -455,6 +459,10 @@ impl<S: HilService> Inbox for CommandBoards<S> {
     fn has_listener(&self) -> bool {
         true
     }
+
+    fn wake_fd(&self) -> Option<i32> {
+        Some(S::listener_fd(&self.listener))
+    }
 }
 
 #[cfg(test)]
@@ -580,7 +588,6 @@ mod tests {
         let node = create_node::<iceoryx2::prelude::ipc::Service>(&inst, "plant").unwrap();
         let services = HilServices::create(&node, &inst, &[1]).unwrap();
         let mut boards = services.command_reader(&node).unwrap();
-        let (posted_tx, posted_rx) = std::sync::mpsc::channel();
         let inst_in = inst.clone();
         let poster = std::thread::spawn(move || {
             let peer = create_node::<iceoryx2::prelude::ipc::Service>(&inst_in, "ctl").unwrap();
@@ -588,17 +595,16 @@ mod tests {
             let mut poster = opened.command_poster(&peer, 1).unwrap();
             std::thread::sleep(Duration::from_millis(50));
             poster.post_with(|c| c.sample_seq = 7).unwrap();
-            posted_tx.send(()).unwrap();
             // Keep the writer until the plant has read the command.
             std::thread::sleep(Duration::from_millis(500));
         });
         let start = std::time::Instant::now();
         boards.block(Duration::from_secs(10)).unwrap();
         let took = start.elapsed();
-        assert!(posted_rx.try_recv().is_ok(), "woke before the post");
+        // The post comes 50 ms after the poster opened its board (a sleep is never short).
         assert!(
-            took < Duration::from_secs(5),
-            "a 10 s block woke after {took:?}"
+            took >= Duration::from_millis(50) && took < Duration::from_secs(5),
+            "a 10 s block woke after {took:?}, the post came after 50 ms"
         );
         let (command, _) = boards.try_take().unwrap().expect("the posted command");
         assert_eq!(command.sample_seq, 7);

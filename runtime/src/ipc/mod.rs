@@ -991,4 +991,9 @@ pub trait Inbox {
     fn drain_notifications(&self) -> Result<(), IpcError>;
     /// Whether it can block on an event.
     fn has_listener(&self) -> bool;
+    /// The descriptor its event makes readable (`None` without a listener), for a caller
+    /// that waits on it together with others (the CAN bridges: the bus socket and the
+    /// plant's event in one `ppoll`); after it was readable, [`drain_notifications`]
+    /// (Self::drain_notifications).
+    fn wake_fd(&self) -> Option<i32>;
 }

@@ -175,4 +175,8 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox for 
     fn has_listener(&self) -> bool {
         false
     }
+
+    fn wake_fd(&self) -> Option<i32> {
+        None
+    }
 }
