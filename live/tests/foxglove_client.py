@@ -7,6 +7,9 @@ one JSON line per event on stdout:
     {"topic": T, "log_time": NS, "message": {...}}   every message received
     {"closed": REASON}                               the end
 
+and first, before it connects, {"ready": true}: the test starts the run only then, so a slow
+Python start-up on a loaded machine cannot make the client miss a short run.
+
 Usage: foxglove_client.py URL [--stall SECONDS] [--timeout SECONDS]
 
 --stall: subscribe, then read nothing for that long (a viewer that cannot keep up).
@@ -51,6 +54,7 @@ def main():
     parser.add_argument("--topics", type=int, default=5, help="channels to wait for")
     args = parser.parse_args()
     deadline = time.monotonic() + args.timeout
+    emit({"ready": True})
     with open_connection(args.url, deadline) as ws:
         serve(ws, args, deadline)
 

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use recording::format::{self, TOPICS};
@@ -25,16 +25,39 @@ fn client_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/foxglove_client.py")
 }
 
-/// Starts the Python client on `port` with `extra` arguments; its stdout is piped.
-fn start_client(port: u16, extra: &[&str]) -> Child {
-    Command::new(tests::python::python())
+/// A started Python client and its stdout, read past its `ready` line.
+struct Client {
+    child: Child,
+    stdout: BufReader<ChildStdout>,
+}
+
+/// Starts the Python client on `port` with `extra` arguments and waits until it is ready
+/// to connect (it retries until the server is up), so that the run it watches may start:
+/// on a loaded machine Python's start-up alone has outlasted a 3 s run.
+fn start_client(port: u16, extra: &[&str]) -> Client {
+    let mut child = Command::new(tests::python::python())
         .arg(client_script())
         .arg(format!("ws://127.0.0.1:{port}"))
         .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("start the Python Foxglove client")
+        .expect("start the Python Foxglove client");
+    let mut stdout = BufReader::new(child.stdout.take().expect("a piped stdout"));
+    let mut line = String::new();
+    let n = stdout
+        .read_line(&mut line)
+        .expect("read the client's stdout");
+    if n == 0
+        || serde_json::from_str::<Value>(&line).ok() != Some(serde_json::json!({"ready": true}))
+    {
+        let out = child.wait_with_output().expect("wait for the client");
+        panic!(
+            "the client did not start: printed {line:?}, {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Client { child, stdout }
 }
 
 /// What a client printed: the advertised channels and the messages, in order.
@@ -45,12 +68,14 @@ struct Seen {
     closed: String,
 }
 
-fn finish_client(child: Child) -> Seen {
+fn finish_client(client: Client) -> Seen {
+    let Client { child, stdout } = client;
+    let lines: Vec<String> = stdout.lines().map_while(Result::ok).collect();
     let out = child.wait_with_output().expect("wait for the client");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "the client failed: {stderr}");
     let mut seen = Seen::default();
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
+    for line in &lines {
         let value: Value = serde_json::from_str(line).expect("the client prints JSON lines");
         if let Some(channels) = value.get("advertise") {
             seen.channels = channels.as_array().expect("a list").clone();
@@ -99,6 +124,10 @@ fn a_viewer_that_connects_during_the_run_sees_the_recordings_channels_and_its_me
             &mcap_arg,
         ],
     );
+    // Two viewers during the run: one that reads everything, one that reads nothing for
+    // two seconds (its WebSocket queue fills; the plant must not notice).
+    let viewer = start_client(port, &["--timeout", "60"]);
+    let stalled = start_client(port, &["--timeout", "60", "--stall", "2"]);
     let run = Command::new(hil_bin())
         .args(&args)
         .stdin(Stdio::null())
@@ -106,10 +135,6 @@ fn a_viewer_that_connects_during_the_run_sees_the_recordings_channels_and_its_me
         .stderr(Stdio::piped())
         .spawn()
         .expect("start hil run");
-    // Two viewers during the run: one that reads everything, one that reads nothing for
-    // two seconds (its WebSocket queue fills; the plant must not notice).
-    let viewer = start_client(port, &["--timeout", "60"]);
-    let stalled = start_client(port, &["--timeout", "60", "--stall", "2"]);
     let out = run.wait_with_output().expect("wait for hil run");
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
