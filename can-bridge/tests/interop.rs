@@ -359,3 +359,49 @@ fn master_heartbeat_keeps_its_period_while_a_cycle_waits() {
     assert_eq!(drive.nmt_state(), NmtState::Operational);
     assert_eq!(drive.power_state(), PowerState::OperationEnabled);
 }
+
+/// The bridges sleep until `Master::next_due_ns` instead of polling in slices: woken only
+/// then, the master still sends every heartbeat on its period, and at no wake-up is there
+/// nothing to send (the time it names is the heartbeat's, not earlier).
+#[test]
+fn master_woken_only_when_next_due_sends_every_heartbeat_on_time() {
+    use can_bridge::master::{Master, MasterConfig};
+
+    let master = Master::new(MasterConfig::new(&[node(1)]).unwrap());
+    let mut rig = Rig::with_parts(
+        master,
+        vec![DriveNode::new(DriveConfig::new(node(1)), 0)],
+        LoopbackBus::new(),
+    );
+    assert_eq!(
+        rig.master.next_due_ns(),
+        None,
+        "nothing due before the master started"
+    );
+    rig.boot(50);
+    rig.now_ns += rig.period_ns;
+    let start = rig.now_ns;
+    rig.master.begin_cycle(start, &mut |_| {});
+    let mut beats = Vec::new();
+    let mut now = start;
+    for _ in 0..20 {
+        let due = rig
+            .master
+            .next_due_ns()
+            .expect("a started master has its heartbeat due");
+        assert!(
+            due > now && due <= now + 50_000_000,
+            "due {due} ns at {now} ns"
+        );
+        now = due;
+        let mut out = Vec::new();
+        rig.master.poll(now, &mut |frame| out.push(frame));
+        assert!(
+            out.iter().any(|f| f.id() == 0x77F),
+            "woken at {now} ns for its heartbeat, it sent {out:?}"
+        );
+        beats.push(now);
+    }
+    let gaps: Vec<u64> = beats.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(gaps.iter().all(|g| *g == 50_000_000), "gaps {gaps:?} ns");
+}

@@ -628,10 +628,15 @@ mod tests {
             gate.on_frame(&newer, 20, false, &[], false),
             SyncStep::Replaced
         );
-        // Lockstep: no limit; realtime: at most the given hold.
+        // Lockstep: no limit; realtime: at most the given hold, due when a sleep until
+        // `release_due_ns` ends (the held SYNC came at 20).
         assert_eq!(released(&mut gate, 1_000_000_000, false, None), None);
+        assert_eq!(gate.release_due_ns(None), None);
+        assert_eq!(gate.release_due_ns(Some(2_000)), Some(2_021));
         assert_eq!(released(&mut gate, 1_000, false, Some(2_000)), None);
+        assert_eq!(released(&mut gate, 2_020, false, Some(2_000)), None);
         assert_eq!(released(&mut gate, 2_021, false, Some(2_000)), Some(newer));
+        assert_eq!(gate.release_due_ns(Some(2_000)), None, "nothing held");
         assert!(!gate.holding());
         assert_eq!(gate.on_frame(&sync, 30, false, &[], false), SyncStep::Held);
         assert_eq!(released(&mut gate, 31, true, None), Some(sync));
