@@ -68,8 +68,14 @@ struct Bridge<'a> {
     faulted: [bool; MAX_DRIVES],
     /// Velocity of each node's axis from successive Samples.
     velocity: [EncoderVelocity; MAX_NODES],
+    /// Frames received behind a held SYNC, for the nodes once it went to them (capacity
+    /// [`MAX_DEFERRED`], allocated once).
+    deferred: Vec<CanFrame>,
     summary: DriveSimSummary,
 }
+
+/// Frames kept behind a held SYNC; one more releases the SYNC at once (stale, counted).
+const MAX_DEFERRED: usize = 64;
 
 /// Velocity actual 0x606C of one drive, derived as a drive does from its encoder: the
 /// change in encoder counts between successive Samples over the change in their
@@ -184,7 +190,13 @@ impl CycleAnswer {
 /// cycle: the earlier one is stale). A held SYNC's cycle is answered by the RPDOs that
 /// arrive after the SYNC, also those that arrive while it is held: a master that sends its
 /// RPDOs right after the SYNC, without waiting for the TPDOs (as a cyclic PLC master does,
-/// or a replayed log), must not lose them to a slow plant. Only a frame that decodes as a
+/// or a replayed log), must not lose them to a slow plant. The nodes see the frames in the
+/// bus's order all the same: the bridge keeps what arrives behind a held SYNC until the
+/// SYNC went to them (`Bridge::deferred`), so a controlword that came after the SYNC is not
+/// in that SYNC's statusword, whether the plant was quick or slow (a candump log replayed
+/// into the drive-sim once answered differently for that alone). Holding never waits on
+/// itself: a SYNC is held only when the plant has the Command for its latest Sample, so
+/// its next Sample comes without the frames kept back. Only a frame that decodes as a
 /// SYNC counts: a malformed frame on the SYNC COB-ID (a DLC above 1, counter 0 or above
 /// 240) starts no cycle and never replaces a held SYNC, which would leave the cycle without
 /// TPDOs; it goes to the nodes, which count and drop it like any malformed frame.
@@ -341,6 +353,7 @@ pub fn run(
         started: false,
         faulted: [false; MAX_DRIVES],
         velocity: [EncoderVelocity::default(); MAX_NODES],
+        deferred: Vec::with_capacity(MAX_DEFERRED),
         summary: DriveSimSummary::default(),
     };
     let result = bridge.run(stop);
@@ -377,6 +390,7 @@ impl Bridge<'_> {
             let max_hold_ns = (!self.plan.lockstep).then_some(self.plan.period_ns / 2);
             if let Some((sync, answer)) = self.sync_gate.release(now, self.fresh(), max_hold_ns) {
                 self.feed_sync(&sync, now, Some(answer))?;
+                self.apply_deferred(now)?;
             }
             // Sleep until a frame, the plant's next Sample, the end of a held SYNC's wait,
             // or the nodes' next look at their timers, whichever comes first.
@@ -457,11 +471,31 @@ impl Bridge<'_> {
             SyncStep::Start => return self.feed_sync(frame, now, None),
             SyncStep::Held => return Ok(()),
             SyncStep::Replaced => {
+                // The replaced SYNC never reaches the nodes; what came after it precedes
+                // the new one.
                 self.summary.n_stale_syncs += 1;
-                return Ok(());
+                return self.apply_deferred(now);
             }
             SyncStep::ToNodes => {}
         }
+        if self.sync_gate.holding() {
+            // The nodes see the bus in its order: a frame behind the held SYNC (a
+            // controlword, an SDO request) waits for it, so the SYNC's TPDOs show the state
+            // at the SYNC, however long the plant takes.
+            if self.deferred.len() < MAX_DEFERRED {
+                self.deferred.push(*frame);
+                return Ok(());
+            }
+            if let Some((sync, answer)) = self.sync_gate.release(now, true, None) {
+                self.feed_sync(&sync, now, Some(answer))?;
+                self.apply_deferred(now)?;
+            }
+        }
+        self.hand_to_nodes(frame, now)
+    }
+
+    /// Hands a frame other than a cycle's SYNC to every node.
+    fn hand_to_nodes(&mut self, frame: &CanFrame, now: u64) -> Result<(), RoleError> {
         for node_idx in 0..self.nodes.len() {
             if let Err(err) = self.nodes[node_idx].on_frame(frame, now) {
                 self.summary.n_dropped += 1;
@@ -469,6 +503,17 @@ impl Bridge<'_> {
             }
         }
         self.maybe_answer(now)
+    }
+
+    /// Hands the frames kept behind a SYNC that went out (or was replaced) to the nodes, in
+    /// the order they came.
+    fn apply_deferred(&mut self, now: u64) -> Result<(), RoleError> {
+        for idx in 0..self.deferred.len() {
+            let frame = self.deferred[idx];
+            self.hand_to_nodes(&frame, now)?;
+        }
+        self.deferred.clear();
+        Ok(())
     }
 
     /// Hands a SYNC to the nodes with the latest Sample as their measurement; `held`: what
