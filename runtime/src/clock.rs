@@ -602,6 +602,7 @@ pub fn ns(value: u64) -> Duration {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     #[test]
     fn a_miss_is_the_timers_only_when_the_tick_woke_after_the_command_deadline() {
@@ -616,7 +617,6 @@ mod tests {
         assert!(woke_past_deadline(80_001, deadline));
         assert!(woke_past_deadline(5_000_000, deadline));
     }
-    use super::*;
 
     #[test]
     fn pacer_deadlines_are_absolute_and_never_early() {

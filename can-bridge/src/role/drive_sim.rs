@@ -388,16 +388,14 @@ impl Bridge<'_> {
             let now = monotonic_ns();
             // In realtime a held SYNC waits at most half a period for the plant.
             let max_hold_ns = (!self.plan.lockstep).then_some(self.plan.period_ns / 2);
-            if let Some((sync, answer)) = self.sync_gate.release(now, self.fresh(), max_hold_ns) {
-                self.feed_sync(&sync, now, Some(answer))?;
-                self.apply_deferred(now)?;
-            }
+            self.release_held(now, self.fresh(), max_hold_ns)?;
             // Sleep until a frame, the plant's next Sample, the end of a held SYNC's wait,
             // or the nodes' next look at their timers, whichever comes first.
             let wake_ns = self
                 .sync_gate
                 .release_due_ns(max_hold_ns)
-                .map_or(now + NODE_POLL_NS, |due| due.min(now + NODE_POLL_NS));
+                .unwrap_or(u64::MAX)
+                .min(now + NODE_POLL_NS);
             let ready = self.port.wait(
                 self.sample_rx.wake_fd(),
                 Duration::from_nanos(wake_ns.saturating_sub(now)),
@@ -486,12 +484,24 @@ impl Bridge<'_> {
                 self.deferred.push(*frame);
                 return Ok(());
             }
-            if let Some((sync, answer)) = self.sync_gate.release(now, true, None) {
-                self.feed_sync(&sync, now, Some(answer))?;
-                self.apply_deferred(now)?;
-            }
+            self.release_held(now, true, None)?;
         }
         self.hand_to_nodes(frame, now)
+    }
+
+    /// Starts the held SYNC's cycle if [`SyncGate::release`] lets it go (`fresh`: as if the
+    /// plant's Sample were), then hands the nodes what came behind it.
+    fn release_held(
+        &mut self,
+        now: u64,
+        fresh: bool,
+        max_hold_ns: Option<u64>,
+    ) -> Result<(), RoleError> {
+        if let Some((sync, answer)) = self.sync_gate.release(now, fresh, max_hold_ns) {
+            self.feed_sync(&sync, now, Some(answer))?;
+            self.apply_deferred(now)?;
+        }
+        Ok(())
     }
 
     /// Hands a frame other than a cycle's SYNC to every node.

@@ -262,10 +262,6 @@ impl<S: HilService, P: Posted> Inbox for BoardReader<S, P> {
         drain(self.listener.as_ref(), &self.service)
     }
 
-    fn has_listener(&self) -> bool {
-        self.listener.is_some()
-    }
-
     fn wake_fd(&self) -> Option<i32> {
         self.listener.as_ref().map(S::listener_fd)
     }
@@ -454,10 +450,6 @@ impl<S: HilService> Inbox for CommandBoards<S> {
 
     fn drain_notifications(&self) -> Result<(), IpcError> {
         drain(Some(&self.listener), &self.service)
-    }
-
-    fn has_listener(&self) -> bool {
-        true
     }
 
     fn wake_fd(&self) -> Option<i32> {

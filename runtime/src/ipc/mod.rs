@@ -989,11 +989,13 @@ pub trait Inbox {
     /// Consumes pending notifications without blocking, so that a later `block` waits for a
     /// new one instead of returning at once for a value already taken.
     fn drain_notifications(&self) -> Result<(), IpcError>;
-    /// Whether it can block on an event.
-    fn has_listener(&self) -> bool;
     /// The descriptor its event makes readable (`None` without a listener), for a caller
     /// that waits on it together with others (the CAN bridges: the bus socket and the
     /// plant's event in one `ppoll`); after it was readable, [`drain_notifications`]
     /// (Self::drain_notifications).
     fn wake_fd(&self) -> Option<i32>;
+    /// Whether it can block on an event.
+    fn has_listener(&self) -> bool {
+        self.wake_fd().is_some()
+    }
 }

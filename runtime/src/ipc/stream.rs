@@ -172,10 +172,6 @@ impl<S: Service, T: core::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox for 
         Ok(())
     }
 
-    fn has_listener(&self) -> bool {
-        false
-    }
-
     fn wake_fd(&self) -> Option<i32> {
         None
     }

@@ -376,6 +376,7 @@ class Drives:
             self.checks.check("SYNCs stopped after the run", ended,
                               f"{self.n_syncs_seen} SYNCs, want at least {self.args.cycles}, "
                               f"last {self.last_sync}")
+            enabled_delays = {}
             for drive in self.drives:
                 self.check_boot(drive)
                 self.checks.equal(f"node {drive.id}: in operation enabled at the end", drive.state, OE)
@@ -391,6 +392,7 @@ class Drives:
                 # answer each SYNC with an earlier one's state: our master in lockstep did
                 # that in the boot, 10-18 SYNCs behind, on an emulated machine.
                 delays, gaps = enabled_gaps(trace)
+                enabled_delays[str(drive.id)] = delays
                 self.checks.check(f"node {drive.id}: one RPDO2 per enabled cycle",
                                   drive.max_rpdo2_per_cycle == 1 and delays
                                   and max(delays) <= 3 and gaps <= 3,
@@ -443,7 +445,7 @@ class Drives:
                 "faults": sum(1 for d in self.drives if d.faulted_at is not None),
                 # Per node and enabled episode, the SYNCs before the master's first RPDO2:
                 # how far behind the drive's state the master is (1 when it keeps up).
-                "enabled_delays": {str(d.id): enabled_gaps("".join(d.trace))[0] for d in self.drives},
+                "enabled_delays": enabled_delays,
             }
         self.network.disconnect()
         finish(self.checks, summary)

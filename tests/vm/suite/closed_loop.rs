@@ -640,8 +640,8 @@ pub fn closed_loop_over_can() -> CaseResult {
 /// fault, every process exits 0 (the master learns the end from the drives' NMT-stopped
 /// heartbeats), both axes converge to the step, tracking errors are carried, the counts
 /// agree (misses and late commands, one answer per Sample, at most one per cycle; a
-/// master's late command one of its exchanged cycles), the master exchanges at least a twentieth of the cycles and has no more
-/// incomplete ones than the plant has cycles. How many are late is printed, not bounded:
+/// master's late command one of its exchanged cycles), the master exchanges at least a
+/// twentieth of the cycles and has no more incomplete ones than the plant has cycles. How many are late is printed, not bounded:
 /// the plant and the master keep time on their own clocks, so it depends on their phase,
 /// and the emulated VM's round trip (p50 about 2.8 ms) is as long as the 4.75 ms deadline
 /// at its p90. Measured with the waits that end on time: 11-309 of 600 late, run to run.
