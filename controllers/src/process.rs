@@ -44,14 +44,6 @@ pub enum ControllerError {
     /// The SDK failed (connection, configuration).
     #[error(transparent)]
     Sdk(#[from] hil_sdk::SdkError),
-    /// The plant stopped sending samples.
-    #[error("no sample from the plant-server of instance {instance:?} for {timeout_s} s")]
-    PlantSilent {
-        /// Instance.
-        instance: String,
-        /// How long it waited \[s\].
-        timeout_s: f64,
-    },
 }
 
 /// What a controller process did, printed when it exits.
@@ -149,8 +141,7 @@ pub fn run_law<S: HilService>(
             Ok(Some(hil_sdk::Next::Sample(sample))) => sample,
             Ok(Some(hil_sdk::Next::EndOfRun { .. })) => return Ok(summary(&controller)),
             Ok(None) => {
-                // Silent plant: the SDK's own wait gives up after the startup timeout.
-                continue_or_silent(&controller)?;
+                controller.check_plant_alive()?;
                 continue;
             }
             Err(e) => return Err(e.into()),
@@ -177,18 +168,4 @@ pub fn run_law<S: HilService>(
             command.reference_m[..n_tracked].copy_from_slice(&point.position_m[..n_tracked]);
         })?;
     }
-}
-
-/// After a wait without a sample: an error once the plant has been silent for the startup
-/// timeout.
-fn continue_or_silent<S: HilService>(
-    controller: &hil_sdk::Controller<S>,
-) -> Result<(), ControllerError> {
-    if controller.silent_for() > controller.config().startup_timeout {
-        return Err(ControllerError::PlantSilent {
-            instance: controller.config().instance.clone(),
-            timeout_s: controller.config().startup_timeout.as_secs_f64(),
-        });
-    }
-    Ok(())
 }

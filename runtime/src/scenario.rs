@@ -7,6 +7,7 @@
 //! so this crate needs to know no model and no law.
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
@@ -507,6 +508,26 @@ pub fn parse_rate_hz(text: &str) -> Result<f64, String> {
 /// Longest `run.startup_timeout_s` [s]: an hour is far beyond any startup, and every
 /// deadline derived from it stays far inside a 64-bit nanosecond clock.
 pub const MAX_STARTUP_TIMEOUT_S: f64 = 3600.0;
+
+/// Beyond the plant's longest legitimate silence, what a controller allows before it calls
+/// the plant silent ([`plant_silence_limit`]).
+pub const PLANT_SILENCE_MARGIN: Duration = Duration::from_secs(1);
+
+/// How long a controller waits for the next sample before it gives up on the plant, for a
+/// run whose `run.startup_timeout_s` is `startup_timeout`. Between two samples the plant
+/// may legitimately post nothing for two of its waits of `startup_timeout` in a row: in
+/// lockstep (and for the first answer under `run.start = "first-answer"`), for the commands
+/// of the cycle (every planned controller's, not only this one's), then for the recorders
+/// to catch up (the plant-server's lockstep back-pressure); before the first sample, for the
+/// other processes to connect. When a wait runs out the plant ends the run and says why, so
+/// a controller must wait longer than both, or it ends first, with a vaguer error and the
+/// wrong exit code: twice the timeout plus [`PLANT_SILENCE_MARGIN`]. The Python SDK mirrors
+/// this rule (`sdk/python/gantry_hil/controller.py`).
+pub fn plant_silence_limit(startup_timeout: Duration) -> Duration {
+    startup_timeout
+        .saturating_mul(2)
+        .saturating_add(PLANT_SILENCE_MARGIN)
+}
 
 /// A scenario error, naming where it came from and the field.
 #[derive(Debug, thiserror::Error)]

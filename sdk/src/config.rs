@@ -78,7 +78,8 @@ pub struct Config {
     pub mode: Mode,
     /// Cycle rate [Hz].
     pub rate_hz: f64,
-    /// How long to wait for the plant, and for a sample [s].
+    /// The run's `run.startup_timeout_s`: how long to wait for the plant's services; a
+    /// sample is waited for longer ([`Config::plant_silence_limit`]).
     pub startup_timeout: Duration,
     /// Length of one encoder count [m].
     pub encoder_resolution_m: f64,
@@ -235,6 +236,14 @@ impl Config {
     /// Cycle period [ns].
     pub fn period_ns(&self) -> u64 {
         runtime::clock::period_ns(self.rate_hz)
+    }
+
+    /// How long without a sample before the plant counts as silent: longer than the plant's
+    /// own longest legitimate pause, so that its verdict (which controller or recorder it
+    /// waited for) ends the run, not the controller's
+    /// ([`runtime::scenario::plant_silence_limit`]).
+    pub fn plant_silence_limit(&self) -> Duration {
+        runtime::scenario::plant_silence_limit(self.startup_timeout)
     }
 }
 

@@ -156,19 +156,30 @@ impl<S: HilService> Controller<S> {
         Duration::from_nanos(monotonic_ns().saturating_sub(self.last_sample_ns))
     }
 
+    /// An error once the plant has posted nothing for longer than
+    /// [`Config::plant_silence_limit`] (counted from the last sample, or the connection): the
+    /// rule [`Controller::next_sample`] applies, for a loop of one's own around
+    /// [`Controller::next_sample_timeout`].
+    pub fn check_plant_alive(&self) -> Result<(), SdkError> {
+        let limit = self.config.plant_silence_limit();
+        if self.silent_for() > limit {
+            return Err(SdkError::PlantSilent {
+                instance: self.config.instance.clone(),
+                timeout_s: limit.as_secs_f64(),
+            });
+        }
+        Ok(())
+    }
+
     /// Waits for the next sample with the configured wait strategy: the newest one (older
-    /// ones still waiting are skipped and counted), or the end of the run.
+    /// ones still waiting are skipped and counted), or the end of the run. Gives up with
+    /// [`SdkError::PlantSilent`] after [`Config::plant_silence_limit`] without a sample.
     pub fn next_sample(&mut self) -> Result<Next, SdkError> {
         loop {
             if let Some(next) = self.next_sample_timeout(Duration::from_millis(100))? {
                 return Ok(next);
             }
-            if self.silent_for() > self.config.startup_timeout {
-                return Err(SdkError::PlantSilent {
-                    instance: self.config.instance.clone(),
-                    timeout_s: self.config.startup_timeout.as_secs_f64(),
-                });
-            }
+            self.check_plant_alive()?;
         }
     }
 

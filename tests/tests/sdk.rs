@@ -207,6 +207,31 @@ fn the_python_structures_have_the_rust_wire_layout() {
     }
 }
 
+#[test]
+fn the_python_sdk_gives_up_on_a_silent_plant_when_the_rust_one_does() {
+    let (python, _, sdk) = tests::sdk::python_pd();
+    for startup_s in [0.25, 2.0, 20.0] {
+        let code = format!(
+            "import gantry_hil.controller as c; print(repr(c.Config(instance='x', \
+             controller_id=1, drives=[0], startup_timeout_s={startup_s}).plant_silence_limit_s()))"
+        );
+        let out = Command::new(&python)
+            .args(["-c", &code])
+            .env("PYTHONPATH", &sdk)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let py: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+        let rust =
+            runtime::scenario::plant_silence_limit(std::time::Duration::from_secs_f64(startup_s));
+        assert_eq!(py, rust.as_secs_f64(), "startup timeout {startup_s} s");
+    }
+}
+
 /// `hil run --attach 1` with the controller started by hand with `vars` changed.
 fn attached_with(tag: &str, change: &[(&str, &str)]) -> (String, String) {
     let path = scenario_file(tag, &tests::sdk::example_scenario("rust"));
@@ -360,8 +385,13 @@ fn bench_sdk_measures_every_sdk_next_to_the_built_in_controller() {
         if row["mode"] == "lockstep" {
             assert_eq!(answered, cycles, "{row}");
         } else {
-            // A loaded machine misses a few realtime deadlines; the loop still runs.
-            assert!(answered * 10 >= cycles * 8, "{row}");
+            // How many realtime deadlines a shared machine misses is timing, not checked;
+            // that the loop ran, and that each timed cycle was answered or counted as a
+            // miss, is (cycle 0 arms the clock under `run.start = "first-answer"`: it has
+            // no timed round trip).
+            let misses = row["deadline_misses"].as_u64().unwrap();
+            assert!(answered > 0 && answered < cycles, "{row}");
+            assert!(answered + misses + 1 >= cycles && misses < cycles, "{row}");
         }
         assert!(row["round_trip_p50_ns"].as_u64().unwrap() > 0, "{row}");
     }

@@ -22,6 +22,10 @@ from .wire import (
 # The key of the one entry of a board (runtime::ipc's BOARD_KEY).
 _BOARD_KEY = ctypes.c_uint64(0)
 
+# Beyond the plant's longest legitimate silence, what a controller allows before it calls
+# the plant silent (runtime::scenario::PLANT_SILENCE_MARGIN).
+PLANT_SILENCE_MARGIN_S = 1.0
+
 
 class HilError(Exception):
     """A controller cannot go on; the message names the cause (a variable, a service)."""
@@ -96,6 +100,13 @@ class Config:
             encoder_resolution_m=number("GANTRY_HIL_ENCODER_RESOLUTION_M", float, 1e-7),
             scenario=env.get("GANTRY_HIL_SCENARIO"),
         )
+
+    def plant_silence_limit_s(self) -> float:
+        """How long without a sample before the plant counts as silent [s]: twice the
+        startup timeout (the plant may wait that long for the commands of a cycle and then
+        for its recorders, and ends the run itself when a wait runs out) plus a margin.
+        The rule of runtime::scenario::plant_silence_limit."""
+        return 2.0 * self.startup_timeout_s + PLANT_SILENCE_MARGIN_S
 
     @property
     def drive_mask(self) -> int:
@@ -240,8 +251,9 @@ class Controller:
 
     def next(self, timeout_s: Optional[float] = None) -> Optional[Sample]:
         """The next sample (the newest waiting), or None at the end of the run. Raises
-        HilError when no sample came for `timeout_s` (default: the startup timeout)."""
-        timeout_s = self.config.startup_timeout_s if timeout_s is None else timeout_s
+        HilError when no sample came for `timeout_s` (default: the config's
+        plant_silence_limit_s())."""
+        timeout_s = self.config.plant_silence_limit_s() if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         spin = self.config.wait == "spin"
         while True:
