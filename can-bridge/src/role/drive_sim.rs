@@ -44,6 +44,9 @@ pub struct DriveSimSummary {
     pub n_stale_syncs: u64,
     /// Frames the nodes dropped (malformed or not accepted), summed over nodes.
     pub n_dropped: u64,
+    /// Frames handed to the nodes ahead of a held SYNC they came behind, because
+    /// [`MAX_DEFERRED`] were already waiting for it (the bus order lost, counted).
+    pub n_ahead_of_sync: u64,
     /// Whether the plant ended the run with a fault.
     pub plant_fault: bool,
 }
@@ -74,8 +77,13 @@ struct Bridge<'a> {
     summary: DriveSimSummary,
 }
 
-/// Frames kept behind a held SYNC; one more releases the SYNC at once (stale, counted).
-const MAX_DEFERRED: usize = 64;
+/// Frames kept behind a held SYNC: a fully loaded 1 Mbit/s bus for half a second (about
+/// 8000 frames/s), far longer than a lockstep plant on an emulated machine holds one
+/// (100 ms per cycle at worst measured). One more goes to the nodes at once, ahead of the
+/// SYNC, counted: the SYNC itself is never released early for it, since a SYNC answered
+/// with the previous Sample would break the lockstep cycle count (the cangen flood case
+/// once ended a run that way with a limit of 64).
+const MAX_DEFERRED: usize = 4096;
 
 /// Velocity actual 0x606C of one drive, derived as a drive does from its encoder: the
 /// change in encoder counts between successive Samples over the change in their
@@ -359,12 +367,13 @@ pub fn run(
     let result = bridge.run(stop);
     bridge.port.finish()?;
     eprintln!(
-        "can-bridge drive-sim: {} SYNCs, {} commands, {} with zero voltage for faulted nodes, {} stale SYNCs, {} frames dropped by the nodes; {}",
+        "can-bridge drive-sim: {} SYNCs, {} commands, {} with zero voltage for faulted nodes, {} stale SYNCs, {} frames dropped by the nodes, {} ahead of a held SYNC; {}",
         bridge.summary.n_syncs,
         bridge.summary.n_commands,
         bridge.summary.n_fault_commands,
         bridge.summary.n_stale_syncs,
         bridge.summary.n_dropped,
+        bridge.summary.n_ahead_of_sync,
         bridge.port.summary(bitrate_bps)
     );
     result.map(|()| bridge.summary)
@@ -484,7 +493,7 @@ impl Bridge<'_> {
                 self.deferred.push(*frame);
                 return Ok(());
             }
-            self.release_held(now, true, None)?;
+            self.summary.n_ahead_of_sync += 1;
         }
         self.hand_to_nodes(frame, now)
     }

@@ -240,6 +240,16 @@ pub fn cangen_flood_is_counted_while_the_loop_runs_over_can() -> CaseResult {
             &format!("{who} counted {got:?} dropped frames, the flood sent {want} it must drop"),
         )?;
     }
+    // However many frames came behind a SYNC the lockstep plant held, the SYNC waited for
+    // the plant's Sample (none answered with the previous one) and the nodes got them in
+    // the bus's order (none ahead of it).
+    for (what, want) in [("stale SYNCs", 0), ("ahead of a held SYNC", 0)] {
+        let got = count_before(drive_sim, what);
+        run.check(
+            got == Some(want),
+            &format!("drive-sim counted {got:?} {what}, expected {want}"),
+        )?;
+    }
     println!(
         "cangen flood over vcan0: {} frames from {} cangen processes in {:.2} s while the loop \
          ran ({n_syncs_during} SYNCs meanwhile); dropped and counted: drive-sim nodes {}, master {}, \
