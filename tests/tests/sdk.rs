@@ -169,21 +169,10 @@ fn every_sdk_controller_runs_attached_from_the_printed_command() {
 fn the_python_structures_have_the_rust_wire_layout() {
     let _machine = tests::machine_shared();
     let rust = json(&hil_ok(&["wire-layout", "--json"]));
-    let (python, _, sdk) = tests::sdk::python_pd();
-    let out = Command::new(python)
-        .args([
-            "-c",
-            "import json, gantry_hil; print(json.dumps(gantry_hil.layout()))",
-        ])
-        .env("PYTHONPATH", sdk)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let py: serde_json::Value = serde_json::from_str(&python_sdk_prints(
+        "import json, gantry_hil; print(json.dumps(gantry_hil.layout()))",
+    ))
+    .unwrap();
     let types = rust.as_array().unwrap();
     assert_eq!(
         types.len(),
@@ -207,25 +196,32 @@ fn the_python_structures_have_the_rust_wire_layout() {
     }
 }
 
+/// What the Python `code` prints with the repository's SDK on its path (it must succeed).
+fn python_sdk_prints(code: &str) -> String {
+    let (python, _, sdk) = tests::sdk::python_pd();
+    let out = Command::new(python)
+        .args(["-c", code])
+        .env("PYTHONPATH", sdk)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
 #[test]
 fn the_python_sdk_gives_up_on_a_silent_plant_when_the_rust_one_does() {
-    let (python, _, sdk) = tests::sdk::python_pd();
     for startup_s in [0.25, 2.0, 20.0] {
-        let code = format!(
+        let py: f64 = python_sdk_prints(&format!(
             "import gantry_hil.controller as c; print(repr(c.Config(instance='x', \
              controller_id=1, drives=[0], startup_timeout_s={startup_s}).plant_silence_limit_s()))"
-        );
-        let out = Command::new(&python)
-            .args(["-c", &code])
-            .env("PYTHONPATH", &sdk)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let py: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+        ))
+        .trim()
+        .parse()
+        .unwrap();
         let rust =
             runtime::scenario::plant_silence_limit(std::time::Duration::from_secs_f64(startup_s));
         assert_eq!(py, rust.as_secs_f64(), "startup timeout {startup_s} s");
