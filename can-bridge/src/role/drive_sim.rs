@@ -397,7 +397,7 @@ impl Bridge<'_> {
             let now = monotonic_ns();
             // In realtime a held SYNC waits at most half a period for the plant.
             let max_hold_ns = (!self.plan.lockstep).then_some(self.plan.period_ns / 2);
-            self.release_held(now, self.fresh(), max_hold_ns)?;
+            self.release_held(now, max_hold_ns)?;
             // Sleep until a frame, the plant's next Sample, the end of a held SYNC's wait,
             // or the nodes' next look at their timers, whichever comes first.
             let wake_ns = self
@@ -498,14 +498,10 @@ impl Bridge<'_> {
         self.hand_to_nodes(frame, now)
     }
 
-    /// Starts the held SYNC's cycle if [`SyncGate::release`] lets it go (`fresh`: as if the
-    /// plant's Sample were), then hands the nodes what came behind it.
-    fn release_held(
-        &mut self,
-        now: u64,
-        fresh: bool,
-        max_hold_ns: Option<u64>,
-    ) -> Result<(), RoleError> {
+    /// Starts the held SYNC's cycle if [`SyncGate::release`] lets it go (the plant's Sample
+    /// is there, or `max_hold_ns` passed), then hands the nodes what came behind it.
+    fn release_held(&mut self, now: u64, max_hold_ns: Option<u64>) -> Result<(), RoleError> {
+        let fresh = self.fresh();
         if let Some((sync, answer)) = self.sync_gate.release(now, fresh, max_hold_ns) {
             self.feed_sync(&sync, now, Some(answer))?;
             self.apply_deferred(now)?;
