@@ -78,11 +78,11 @@ struct Bridge<'a> {
 }
 
 /// Frames kept behind a held SYNC: a fully loaded 1 Mbit/s bus for half a second (about
-/// 8000 frames/s), far longer than a lockstep plant on an emulated machine holds one
-/// (100 ms per cycle at worst measured). One more goes to the nodes at once, ahead of the
-/// SYNC, counted: the SYNC itself is never released early for it, since a SYNC answered
-/// with the previous Sample would break the lockstep cycle count (the cangen flood case
-/// once ended a run that way with a limit of 64).
+/// 8000 frames/s), far longer than a lockstep plant on an emulated machine holds one (the
+/// CI's VM took about 33 ms per cycle in the cangen flood case). One more goes to the
+/// nodes at once, ahead of the SYNC, counted: the SYNC itself is never released early for
+/// it, since a SYNC answered with the previous Sample would break the lockstep cycle count
+/// (the cangen flood case once ended a run that way with a limit of 64).
 const MAX_DEFERRED: usize = 4096;
 
 /// Velocity actual 0x606C of one drive, derived as a drive does from its encoder: the

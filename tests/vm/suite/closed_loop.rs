@@ -641,11 +641,11 @@ pub fn closed_loop_over_can() -> CaseResult {
 /// heartbeats), both axes converge to the step, tracking errors are carried, the counts
 /// agree (misses and late commands, one answer per Sample, at most one per cycle; a
 /// master's late command one of its exchanged cycles), the master exchanges at least a
-/// twentieth of the cycles and has no more incomplete ones than the plant has cycles. How many are late is printed, not bounded:
-/// the plant and the master keep time on their own clocks, so it depends on their phase,
-/// and the emulated VM's round trip (p50 about 2.8 ms) is as long as the 4.75 ms deadline
-/// at its p90. Measured with the waits that end on time: 11-309 of 600 late, run to run.
-/// Counts, not timings, are asserted.
+/// twentieth of the cycles and has no more incomplete ones than the plant has cycles. How
+/// many are late is printed, not bounded: the plant and the master keep time on their own
+/// clocks, so it depends on their phase, and the emulated VM's round trip (p50 about 2.8
+/// ms) is as long as the 4.75 ms deadline at its p90. Measured with the waits that end on
+/// time: 11-309 of 600 late, run to run. Counts, not timings, are asserted.
 pub fn closed_loop_realtime_over_can() -> CaseResult {
     let run = Loop::start(&realtime_scenario(), "canrt", &[])?.finish();
     let (report, final_m) = run.check_settled(REALTIME_CYCLES)?;
