@@ -96,11 +96,10 @@ fn vcan_suite_passes_on_real_vcan() {
         );
     }
 
+    // The whole output is printed above; the message names only the failed cases, so it is
+    // the last thing a truncated log (the tail of a CI run) shows.
     let failed: Vec<_> = cases.iter().filter(|c| !c.passed).collect();
-    assert!(
-        failed.is_empty(),
-        "vcan cases failed: {failed:#?}\n--- output ---\n{out}"
-    );
+    assert!(failed.is_empty(), "vcan cases failed: {failed:#?}");
     for name in &expected {
         assert!(
             cases.iter().any(|c| &c.name == name && c.passed),

@@ -310,8 +310,11 @@ pub fn run(
     let mut sample_rx = services.sample_reader()?;
     let command_tx = services.command_poster(&node, plan.controller_id)?;
 
-    // The nodes power up when the plant is there, so the master's boot finds a plant.
-    let give_up = monotonic_ns().saturating_add(plan.startup_timeout_ns);
+    // The nodes power up when the plant is there, so the master's boot finds a plant. The
+    // plant posts its first Sample once every other process connected, which may take it
+    // its startup timeout: the drive-sim outwaits it by the controllers' rule.
+    let first_limit = runtime::scenario::plant_silence_limit(startup);
+    let give_up = monotonic_ns().saturating_add(first_limit.as_nanos() as u64);
     let first = loop {
         if let Some(sample) = sample_rx.try_receive() {
             break sample;
@@ -322,7 +325,7 @@ pub fn run(
         if monotonic_ns() > give_up {
             return Err(RoleError::Timeout(format!(
                 "no Sample from the plant-server of instance {instance:?} within {} s",
-                plan.startup_timeout_ns as f64 * 1e-9
+                first_limit.as_secs_f64()
             )));
         }
         sample_rx.block(Duration::from_millis(20))?;

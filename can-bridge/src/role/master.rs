@@ -55,6 +55,9 @@ pub struct MasterSummary {
     pub n_recoveries: u64,
     /// Boots restarted before the run started (a step that ran out of retries).
     pub n_boot_restarts: u64,
+    /// Boot (or recovery) cycles whose SYNC a started drive did not answer in time (in
+    /// lockstep: within the startup timeout, or before it reported it is not operational).
+    pub n_unanswered_boot_syncs: u64,
     /// Cycles exchanged with at least one drive not operation enabled (its voltage zero,
     /// its measurement from its TPDOs).
     pub n_fault_cycles: u64,
@@ -167,13 +170,14 @@ pub fn run(
     let end_sent = bridge.sample_tx.post(&last, recorders);
     bridge.port.finish()?;
     eprintln!(
-        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} boot restarts, {} frames dropped; {}",
+        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} boot restarts, {} boot SYNCs unanswered, {} frames dropped; {}",
         bridge.summary.n_exchanges,
         bridge.summary.n_fault_cycles,
         bridge.summary.n_incomplete,
         bridge.summary.n_late_commands,
         bridge.summary.n_recoveries,
         bridge.summary.n_boot_restarts,
+        bridge.summary.n_unanswered_boot_syncs,
         bridge.summary.n_dropped,
         bridge.port.summary(bitrate_bps)
     );
@@ -211,14 +215,15 @@ impl Bridge<'_> {
                 // Lockstep has no wall-clock cycle in the boot either: the next SYNC
                 // waits for the started drives' answers to this one. A SYNC sent before a
                 // drive answered the one before queues at the drive, which from then on
-                // answers each SYNC with the state of an earlier one (python drives on an
-                // emulated machine fell 14 SYNCs behind that way, and the master saw
-                // every state change 14 cycles late). At most a boot step's timeout: a
-                // drive whose NMT start was lost sends nothing until it is repeated.
-                (
-                    start.saturating_add(self.master.config().step_timeout_ns),
-                    false,
-                )
+                // answers each SYNC with the state of an earlier one, for the rest of the
+                // run: TPDOs do not say which SYNC they answer (python drives on an
+                // emulated machine, slow to send their first TPDOs, fell 7 to 14 SYNCs
+                // behind when this wait was a boot step's 50 ms; the master then saw
+                // every state change, the fault too, that many cycles late). So as long
+                // as in a running lockstep cycle, but the boot goes on without them: a
+                // drive whose NMT start was lost reports pre-operational in its next
+                // heartbeat and is no longer waited for (the retry repeats the start).
+                (start.saturating_add(self.plan.startup_timeout_ns), false)
             } else if self.plan.unpaced() {
                 (start.saturating_add(self.plan.startup_timeout_ns), true)
             } else if booting {
@@ -226,7 +231,9 @@ impl Bridge<'_> {
             } else {
                 (start + period / 2, false)
             };
-            self.wait_tpdos(tpdo_deadline, expected, must_answer)?;
+            if !self.wait_tpdos(tpdo_deadline, expected, must_answer)? && booting {
+                self.summary.n_unanswered_boot_syncs += 1;
+            }
             if self.run_over() {
                 eprintln!("can-bridge master: every drive reports NMT stopped: the run is over");
                 return Ok(());
@@ -362,13 +369,13 @@ impl Bridge<'_> {
 
     /// Receives frames until each `expected` node's TPDO1 and TPDO2 of this cycle arrived
     /// (or it dropped out), or `deadline_ns`; then an error if they `must_answer` (the
-    /// lockstep run).
+    /// lockstep run). Whether they all arrived (`false`: the deadline passed).
     fn wait_tpdos(
         &mut self,
         deadline_ns: u64,
         expected: [bool; MAX_DRIVES],
         must_answer: bool,
-    ) -> Result<(), RoleError> {
+    ) -> Result<bool, RoleError> {
         loop {
             let cycle = self.master.cycle();
             let all_in = (0..self.plan.nodes.len()).all(|idx| {
@@ -380,7 +387,7 @@ impl Bridge<'_> {
                         .is_some_and(|m| m.status_cycle == cycle && m.current_cycle == cycle)
             });
             if all_in || self.run_over() {
-                return Ok(());
+                return Ok(true);
             }
             let now = monotonic_ns();
             if now >= deadline_ns {
@@ -390,7 +397,7 @@ impl Bridge<'_> {
                         self.plan.startup_timeout_ns as f64 * 1e-9
                     )));
                 }
-                return Ok(());
+                return Ok(false);
             }
             self.pump(deadline_ns)?;
         }

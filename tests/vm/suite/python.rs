@@ -296,6 +296,7 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
     let master = run.stderr_of("master");
     let n_recoveries = count_before(master, "recoveries").unwrap_or(0);
     let n_dropped = count_before(master, "frames dropped").unwrap_or(u64::MAX);
+    let n_unanswered = count_before(master, "boot SYNCs unanswered").unwrap_or(u64::MAX);
     run.check(
         n_exchanged == DRIVE_CYCLES && n_recoveries >= 1 && n_dropped == 0,
         &format!(
@@ -314,7 +315,8 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
         "our master with python canopen drives over vcan0: {} checks; {} SYNCs, RPDO2 {} and RPDO4 {} \
          (node 1/2) in {} enabled cycles, {} SDO writes, {} master heartbeats, {} fault recovered; \
          SYNCs before the master's first RPDO2 per enabled episode {}; master {n_exchanged} exchanged, \
-         {n_incomplete} incomplete, {n_recoveries} recoveries, in {:.1} s",
+         {n_incomplete} incomplete, {n_recoveries} recoveries, {n_unanswered} boot SYNCs unanswered, \
+         in {:.1} s",
         report.n_ok,
         report.count(&["syncs"]),
         per_node("rpdo2"),
