@@ -273,6 +273,10 @@ fn forward_samples(
 ) -> Result<(u64, u64), BridgeError> {
     let mut n_samples = 0u64;
     let mut last_ns = monotonic_ns();
+    // The plant may legitimately post nothing for longer than its startup timeout (it waits
+    // for every controller's command, then for the recorders): the bridge stands for remote
+    // controllers, so it outwaits the plant by the same rule as a local one.
+    let limit = runtime::scenario::plant_silence_limit(startup).as_nanos() as u64;
     loop {
         if quit.load(Ordering::Relaxed) {
             return Err(BridgeError::Peer(
@@ -281,8 +285,6 @@ fn forward_samples(
         }
         let now = monotonic_ns();
         let Some(sample) = samples.next(wait, now + 100_000_000)? else {
-            // Before the first sample the plant waits up to its startup timeout for us.
-            let limit = startup.as_nanos() as u64 * if n_samples == 0 { 2 } else { 1 };
             if monotonic_ns() - last_ns > limit {
                 return Err(BridgeError::Peer(format!(
                     "no sample from the plant-server for {:.1} s",
