@@ -260,9 +260,11 @@ impl MasterRig {
     fn check_events(&mut self, booting: bool) -> anyhow::Result<()> {
         while let Some(event) = self.master.pop_event() {
             let fatal = match event {
+                // (Given-up answers, only when counting: a round trip paired wrongly.)
                 MasterEvent::BootFailed { .. }
                 | MasterEvent::SdoAborted { .. }
-                | MasterEvent::Lost { .. } => true,
+                | MasterEvent::Lost { .. }
+                | MasterEvent::AnswersGivenUp { .. } => true,
                 MasterEvent::Faulted { .. } | MasterEvent::Emergency { .. } => !booting,
                 MasterEvent::BootUp { .. }
                 | MasterEvent::Started { .. }

@@ -14,6 +14,11 @@
 //! the node is [`NodePhase::Failed`]. A node whose drive faults, sends an EMCY, reboots
 //! unexpectedly or whose heartbeat times out stops receiving voltages and waits for
 //! [`Master::recover`], which repeats the boot (NMT and fault reset).
+//!
+//! TPDOs do not say which SYNC they answer. By default those that arrive after a SYNC are
+//! its cycle's; with [`MasterConfig::count_answers`] (lockstep) the master counts the
+//! SYNCs each drive owes an answer since its NMT start, so a drive that had SYNCs queued
+//! is not taken to answer the current one with an earlier one's state.
 
 use core::fmt;
 
@@ -53,6 +58,20 @@ pub struct MasterConfig {
     pub max_retries: u8,
     /// Process data scaling (must match the drives').
     pub scaling: Scaling,
+    /// Attribute each TPDO to the SYNC it answers by counting (lockstep): a drive answers
+    /// every SYNC after its NMT start, in order, so while it owes answers to earlier SYNCs
+    /// (it had SYNCs queued while it was slow) its TPDOs are not this cycle's. A count
+    /// that a never-answered SYNC left one too high is given up once the drive is quiet
+    /// for [`answer_quiet_ns`](Self::answer_quiet_ns) after such an answer. Off (the
+    /// default, realtime): the TPDOs after a SYNC are its cycle's, the latest data a
+    /// master has.
+    pub count_answers: bool,
+    /// How long a drive that still owes answers must be quiet after an answer to an
+    /// earlier SYNC before they are given up \[ns\]: longer than a slow drive stalls while
+    /// it works off its queue (python drives on an emulated machine, both in one thread,
+    /// were quiet 0.3 s in the middle of it: with 50 ms the master gave up 20 answers still
+    /// to come). Only a SYNC that never gets an answer costs this wait, once.
+    pub answer_quiet_ns: u64,
 }
 
 /// Why a [`MasterConfig`] is refused.
@@ -83,7 +102,8 @@ pub enum MasterConfigError {
 
 impl MasterConfig {
     /// A master (node id 127) for `nodes`, with defaults: heartbeats every 50 ms with
-    /// 150 ms timeouts both ways, SYNC without counter, 50 ms step timeout, 5 retries.
+    /// 150 ms timeouts both ways, SYNC without counter, 50 ms step timeout, 5 retries,
+    /// answers not counted (1 s of quiet to give them up when counted).
     pub fn new(nodes: &[NodeId]) -> Result<Self, MasterConfigError> {
         if nodes.is_empty() {
             return Err(MasterConfigError::NoNodes);
@@ -114,6 +134,8 @@ impl MasterConfig {
             step_timeout_ns: 50_000_000,
             max_retries: 5,
             scaling: Scaling::default(),
+            count_answers: false,
+            answer_quiet_ns: 1_000_000_000,
         })
     }
 
@@ -205,6 +227,17 @@ pub enum MasterEvent {
         /// The phase that failed.
         phase: NodePhase,
     },
+    /// A node was quiet for [`MasterConfig::answer_quiet_ns`] while it still owed answers
+    /// to earlier SYNCs ([`MasterConfig::count_answers`]): those are given up, its last
+    /// TPDOs taken for this cycle's.
+    AnswersGivenUp {
+        /// The node.
+        node: NodeId,
+        /// The master cycle.
+        cycle: u64,
+        /// TPDO1 and TPDO2 answers it owed.
+        owed: [u32; 2],
+    },
 }
 
 impl fmt::Display for MasterEvent {
@@ -231,6 +264,11 @@ impl fmt::Display for MasterEvent {
             } => write!(
                 f,
                 "node {node}: SDO write {index:#06x}:{sub} aborted: {code}"
+            ),
+            Self::AnswersGivenUp { node, cycle, owed } => write!(
+                f,
+                "node {node}: quiet in cycle {cycle} while it owed {} TPDO1 and {} TPDO2 of earlier SYNCs: given up (a SYNC it never answered)",
+                owed[0], owed[1]
             ),
             Self::BootFailed { node, phase } => {
                 write!(f, "node {node}: boot failed in {phase:?} after retries")
@@ -278,7 +316,37 @@ struct Slot {
     /// NMT state as last seen (heartbeat, PDOs, NMT start sent, EMCY of a
     /// communication fault); `None` after a reset until the next heartbeat.
     nmt: Option<NmtState>,
+    /// Answers owed ([`MasterConfig::count_answers`]): TPDO1 and TPDO2 per SYNC sent since
+    /// the NMT start, less those received; `None` when not counting (before the start).
+    owed: Option<[u32; 2]>,
+    /// Whether a TPDO1 (TPDO2) came in this cycle that answered an earlier SYNC.
+    stale_this_cycle: [bool; 2],
+    /// When the last TPDO1 or TPDO2 came \[ns\].
+    last_pdo_ns: u64,
 }
+
+impl Slot {
+    /// The NMT start goes out: from the next SYNC on the drive answers every one. A
+    /// repeated start keeps the count: a drive slow to take the first one (its heartbeat
+    /// still says pre-operational) answers every SYNC after it all the same.
+    fn start_counting(&mut self, count_answers: bool) {
+        if count_answers && self.owed.is_none() {
+            self.owed = Some([0; 2]);
+            self.stale_this_cycle = [false; 2];
+        }
+    }
+
+    /// Whether [`Master::settle_answers`] may give up this drive's owed answers once it
+    /// is quiet: it answered an earlier SYNC in this cycle and still owes one.
+    fn settles(&self) -> bool {
+        self.owed
+            .is_some_and(|owed| (0..2).any(|k| self.stale_this_cycle[k] && owed[k] > 0))
+    }
+}
+
+/// How the counted TPDO kinds index [`Slot::owed`].
+const OWED_STATUS: usize = 0;
+const OWED_CURRENT: usize = 1;
 
 /// The SDO writes of the configuration phase: (index, sub, value, size).
 fn config_steps(config: &MasterConfig) -> [(u16, u8, u32, u8); 3] {
@@ -321,6 +389,8 @@ pub struct Master {
     tx: Ring<CanFrame, TX_CAPACITY>,
     events: Ring<MasterEvent, EVENT_CAPACITY>,
     counters: DropCounters,
+    n_stale: u64,
+    n_settled: u64,
 }
 
 impl Master {
@@ -340,6 +410,9 @@ impl Master {
                 measurement: NodeMeasurement::default(),
                 last_raw_position: None,
                 nmt: None,
+                owed: None,
+                stale_this_cycle: [false; 2],
+                last_pdo_ns: 0,
             });
         }
         Self {
@@ -353,6 +426,8 @@ impl Master {
             tx: Ring::new(),
             events: Ring::new(),
             counters: DropCounters::default(),
+            n_stale: 0,
+            n_settled: 0,
         }
     }
 
@@ -507,9 +582,21 @@ impl Master {
             let period_ns = u64::from(self.config.heartbeat_period_ms) * 1_000_000;
             self.next_heartbeat_ns = (period_ns > 0).then_some(now_ns);
         }
+        self.settle_answers(now_ns);
         self.cycle = self.cycle.wrapping_add(1);
         for idx in 0..MAX_NODES {
             self.tpdos_expected[idx] = self.sends_tpdos(idx);
+        }
+        for slot in self.slots.iter_mut().flatten() {
+            slot.stale_this_cycle = [false; 2];
+            if let Some(owed) = slot.owed.as_mut() {
+                // Whatever the master believes of the drive meanwhile (a heartbeat sent
+                // before it took the NMT start says pre-operational): the bus's order has
+                // the start before this SYNC, so the drive answers it.
+                for n in owed.iter_mut() {
+                    *n = n.saturating_add(1);
+                }
+            }
         }
         let counter = self.config.sync_counter_overflow.map(|overflow| {
             let overflow = overflow.clamp(2, MAX_SYNC_COUNTER);
@@ -567,13 +654,66 @@ impl Master {
         if self.started {
             self.heartbeat_if_due(now_ns);
         }
+        self.settle_answers(now_ns);
         self.flush(out);
     }
 
-    /// When [`poll`](Self::poll) next has something to send on its own (the master's
-    /// heartbeat), `None` if never: how long a caller waiting for frames may sleep.
+    /// When [`poll`](Self::poll) next has something to do on its own (the master's
+    /// heartbeat, settling a drive's count of owed answers), `None` if never: how long a
+    /// caller waiting for frames may sleep.
     pub fn next_due_ns(&self) -> Option<u64> {
-        self.next_heartbeat_ns.filter(|_| self.started)
+        let heartbeat = self.next_heartbeat_ns.filter(|_| self.started);
+        let settle = self
+            .slots
+            .iter()
+            .flatten()
+            .filter(|s| s.settles())
+            .map(|s| {
+                s.last_pdo_ns
+                    .saturating_add(self.config.answer_quiet_ns)
+                    .saturating_add(1)
+            })
+            .min();
+        match (heartbeat, settle) {
+            (Some(h), Some(s)) => Some(h.min(s)),
+            (h, s) => h.or(s),
+        }
+    }
+
+    /// A drive that answered an earlier SYNC in this cycle and then nothing for
+    /// [`MasterConfig::answer_quiet_ns`] owes nothing more: some SYNC went unanswered (lost,
+    /// or replaced while a drive-sim held it). Its last TPDOs are this cycle's after all.
+    fn settle_answers(&mut self, now_ns: u64) {
+        let cycle = self.cycle;
+        let quiet_ns = self.config.answer_quiet_ns;
+        for slot in self.slots.iter_mut().flatten() {
+            if !slot.settles() || now_ns.saturating_sub(slot.last_pdo_ns) <= quiet_ns {
+                continue;
+            }
+            let owed = slot.owed.replace([0; 2]).unwrap_or_default();
+            let node = slot.node;
+            self.events
+                .push_overwrite(MasterEvent::AnswersGivenUp { node, cycle, owed });
+            if slot.stale_this_cycle[OWED_STATUS] {
+                slot.measurement.status_cycle = cycle;
+            }
+            if slot.stale_this_cycle[OWED_CURRENT] {
+                slot.measurement.current_cycle = cycle;
+            }
+            slot.stale_this_cycle = [false; 2];
+            self.n_settled = self.n_settled.saturating_add(1);
+        }
+    }
+
+    /// Answers to earlier SYNCs received so far (their TPDOs not taken for the cycle in
+    /// which they came; [`MasterConfig::count_answers`]).
+    pub fn n_stale_answers(&self) -> u64 {
+        self.n_stale
+    }
+
+    /// How often a drive's count of owed answers was given up (a SYNC it never answered).
+    pub fn n_settled(&self) -> u64 {
+        self.n_settled
     }
 
     /// Queues the master's heartbeat if its period is due at `now_ns`.
@@ -712,6 +852,7 @@ impl Master {
             return;
         };
         let steps = config_steps(&self.config);
+        let count_answers = self.config.count_answers;
         let Some(slot) = self.slots[slot_idx].as_mut() else {
             return;
         };
@@ -735,6 +876,7 @@ impl Master {
                     slot.controlword = 0;
                     slot.last_heartbeat_ns = Some(now_ns);
                     slot.nmt = Some(NmtState::Operational);
+                    slot.start_counting(count_answers);
                     self.tx.push(nmt(NmtCommand::Start, node));
                     self.events.push_overwrite(MasterEvent::Started { node });
                 }
@@ -763,6 +905,26 @@ impl Master {
         };
         // PDOs are only sent in NMT operational.
         slot.nmt = Some(NmtState::Operational);
+        let counted = match pdo {
+            TxPdo::StatusPosition { .. } => Some(OWED_STATUS),
+            TxPdo::VelocityCurrent { .. } => Some(OWED_CURRENT),
+            TxPdo::ModeError { .. } => None,
+        };
+        // Whether this TPDO answers this cycle's SYNC (not an earlier one still owed).
+        let this_cycle = match (counted, slot.owed.as_mut()) {
+            (Some(kind), Some(owed)) => {
+                slot.last_pdo_ns = now_ns;
+                let current = owed[kind] <= 1;
+                owed[kind] = owed[kind].saturating_sub(1);
+                if !current {
+                    slot.stale_this_cycle[kind] = true;
+                    self.n_stale = self.n_stale.saturating_add(1);
+                }
+                current
+            }
+            _ => true,
+        };
+        let cycle_of = |last: u64| if this_cycle { cycle } else { last };
         match pdo {
             TxPdo::StatusPosition {
                 statusword,
@@ -775,7 +937,7 @@ impl Master {
                 };
                 slot.last_raw_position = Some(position_counts);
                 m.statusword = statusword;
-                m.status_cycle = cycle;
+                m.status_cycle = cycle_of(m.status_cycle);
                 self.on_statusword(slot_idx, statusword, now_ns);
             }
             TxPdo::VelocityCurrent {
@@ -787,7 +949,7 @@ impl Master {
                 m.velocity_counts_per_s = velocity_counts_per_s;
                 m.current_d_a = scaling.permille_to_current_a(current_d_permille);
                 m.current_q_a = scaling.permille_to_current_a(current_q_permille);
-                m.current_cycle = cycle;
+                m.current_cycle = cycle_of(m.current_cycle);
             }
             TxPdo::ModeError {
                 mode_display,
@@ -834,6 +996,7 @@ impl Master {
         let steps = config_steps(&self.config);
         let step_timeout_ns = self.config.step_timeout_ns;
         let max_retries = self.config.max_retries;
+        let count_answers = self.config.count_answers;
         let hb_timeout_ns = u64::from(self.config.node_heartbeat_timeout_ms) * 1_000_000;
         let Some(slot) = self.slots[slot_idx].as_mut() else {
             return;
@@ -880,6 +1043,7 @@ impl Master {
                     slot.controlword &= !CONTROLWORD_FAULT_RESET;
                 }
                 // Without TPDOs the NMT start may have been lost: repeat it too.
+                slot.start_counting(count_answers);
                 self.tx.push(nmt(NmtCommand::Start, node));
                 controlword_frame(node, slot.controlword)
             }
@@ -895,6 +1059,11 @@ fn enter(slot: &mut Slot, phase: NodePhase, now_ns: u64) {
     slot.phase = phase;
     slot.step_since_ns = now_ns;
     slot.retries = 0;
+    if matches!(phase, NodePhase::WaitBootUp | NodePhase::Configuring { .. }) {
+        // Rebooting: pre-operational, it answers no SYNC until its next NMT start.
+        slot.owed = None;
+        slot.stale_this_cycle = [false; 2];
+    }
     if phase != NodePhase::OperationEnabled {
         slot.command_mv = (0, 0);
         slot.target_counts = None;

@@ -405,3 +405,156 @@ fn master_woken_only_when_next_due_sends_every_heartbeat_on_time() {
     let gaps: Vec<u64> = beats.windows(2).map(|w| w[1] - w[0]).collect();
     assert!(gaps.iter().all(|g| *g == 50_000_000), "gaps {gaps:?} ns");
 }
+
+/// A booted master and drives whose SYNC and RPDO watchdogs are off (cycles here are
+/// driven by hand), the master counting answers as in lockstep if `count_answers`.
+fn counting_rig(count_answers: bool) -> Rig {
+    use can_bridge::master::{Master, MasterConfig};
+    let ids = [node(1), node(2)];
+    let mut config = MasterConfig::new(&ids).unwrap();
+    config.count_answers = count_answers;
+    let drives = ids
+        .iter()
+        .map(|id| {
+            DriveNode::new(
+                DriveConfig {
+                    sync_timeout_ns: 0,
+                    rpdo_timeout_ns: 0,
+                    ..DriveConfig::new(*id)
+                },
+                0,
+            )
+        })
+        .collect();
+    let mut rig = Rig::with_parts(Master::new(config), drives, LoopbackBus::new());
+    rig.boot(50);
+    assert!(rig.master.all_enabled());
+    rig
+}
+
+/// Begins a master cycle at `now` and hands its frames to the drives, not to the bus:
+/// what the drives answer is returned, to be delivered to the master when a test says.
+fn sync_to_drives(rig: &mut Rig, now: u64) -> Vec<CanFrame> {
+    let mut out = Vec::new();
+    rig.master.begin_cycle(now, &mut |frame| out.push(frame));
+    let mut answers = Vec::new();
+    for frame in &out {
+        for drive in &mut rig.drives {
+            let _ = drive.on_frame(frame, now);
+            drive.poll(now, &mut |f| answers.push(f));
+        }
+    }
+    answers
+}
+
+/// python drives, slow to send their first TPDOs on an emulated machine, had SYNCs queued
+/// while the master sent on; TPDOs do not say which SYNC they answer, so the master took
+/// each drive's answer to an earlier SYNC for the current one's, for the rest of the run,
+/// and saw every state change (the drive's fault too) 7 SYNCs late. Counting (lockstep):
+/// a drive answers every SYNC after its NMT start, in order, so the answers to the three
+/// earlier SYNCs are not this cycle's, and the fourth completes it.
+#[test]
+fn answers_to_earlier_syncs_are_not_taken_for_this_cycles_in_lockstep() {
+    for count_answers in [true, false] {
+        let mut rig = counting_rig(count_answers);
+        let mut now = rig.now_ns + rig.period_ns;
+        let mut queued = Vec::new();
+        for _ in 0..3 {
+            queued.extend(sync_to_drives(&mut rig, now));
+            now += rig.period_ns;
+        }
+        let this_cycles = sync_to_drives(&mut rig, now);
+        for frame in &queued {
+            rig.master.on_frame(frame, now).unwrap();
+        }
+        if !count_answers {
+            // Without counting, the first queued answers complete the cycle: the bug.
+            assert!(rig.master.cycle_complete());
+            continue;
+        }
+        assert!(
+            !rig.master.cycle_complete(),
+            "the answers to three earlier SYNCs do not complete this cycle"
+        );
+        assert_eq!(
+            rig.master.n_stale_answers(),
+            3 * 2 * 2,
+            "TPDO1 and TPDO2 of 2 drives"
+        );
+        for frame in &this_cycles {
+            rig.master.on_frame(frame, now).unwrap();
+        }
+        assert!(
+            rig.master.cycle_complete(),
+            "this cycle's own answers complete it"
+        );
+        // Caught up: the next cycle's answers are its own at once.
+        now += rig.period_ns;
+        for frame in sync_to_drives(&mut rig, now) {
+            rig.master.on_frame(&frame, now).unwrap();
+        }
+        assert!(rig.master.cycle_complete());
+        assert_eq!(rig.master.n_stale_answers(), 12);
+        assert_eq!(rig.master.n_settled(), 0);
+    }
+}
+
+/// A SYNC a drive never answers (lost, or replaced while the drive-sim held it) must not
+/// leave the count one behind for good, which would have the lockstep master wait for an
+/// answer that never comes in every cycle: once the drive was quiet for `answer_quiet_ns`
+/// after an answer counted as an earlier SYNC's, that answer is this cycle's.
+#[test]
+fn a_sync_never_answered_is_given_up_after_a_quiet_time() {
+    let mut rig = counting_rig(true);
+    let quiet_ns = rig.master.config().answer_quiet_ns;
+    let mut now = rig.now_ns + rig.period_ns;
+    // This SYNC is lost: nothing reaches the drives.
+    rig.master.begin_cycle(now, &mut |_| {});
+    now += rig.period_ns;
+    let answers = sync_to_drives(&mut rig, now);
+    for frame in &answers {
+        rig.master.on_frame(frame, now).unwrap();
+    }
+    assert!(
+        !rig.master.cycle_complete(),
+        "taken for the lost SYNC's, at first"
+    );
+    let due = rig
+        .master
+        .next_due_ns()
+        .expect("the master wakes to settle");
+    assert!(
+        due <= now + quiet_ns + 1,
+        "due {due}, now {now}: it wakes to give up"
+    );
+    // Meanwhile the heartbeats go both ways (each side monitors the other's).
+    let answered_ns = now;
+    while now < answered_ns + quiet_ns {
+        now += 10_000_000;
+        assert!(!rig.master.cycle_complete(), "not quiet long enough yet");
+        let mut out = Vec::new();
+        rig.master.poll(now, &mut |frame| out.push(frame));
+        let mut beats = Vec::new();
+        for drive in &mut rig.drives {
+            for frame in &out {
+                let _ = drive.on_frame(frame, now);
+            }
+            drive.poll(now, &mut |frame| beats.push(frame));
+        }
+        for frame in &beats {
+            rig.master.on_frame(frame, now).unwrap();
+        }
+    }
+    rig.master.poll(answered_ns + quiet_ns + 1, &mut |_| {});
+    assert!(
+        rig.master.cycle_complete(),
+        "quiet: the answers were this cycle's"
+    );
+    assert_eq!(rig.master.n_settled(), 2);
+    // And the count is right again.
+    now += rig.period_ns;
+    for frame in sync_to_drives(&mut rig, now) {
+        rig.master.on_frame(&frame, now).unwrap();
+    }
+    assert!(rig.master.cycle_complete());
+}

@@ -31,6 +31,12 @@ use crate::units::Scaling;
 
 /// Boot cycles are at least this long, so a fast lockstep loop does not flood the bus.
 const MIN_BOOT_CYCLE_NS: u64 = 1_000_000;
+/// Boot cycles in lockstep, where no period paces them, are at least this long. The SYNCs
+/// of a cycle that waits for no drive (none started yet, or a slow one whose heartbeat
+/// still says pre-operational) queue at a drive slower than one frame per millisecond
+/// (python drives on an emulated machine): at 1 ms it answered SDO requests late, failed
+/// boot steps, and once started answered SYNCs of long ago.
+const MIN_LOCKSTEP_BOOT_CYCLE_NS: u64 = 5_000_000;
 /// A drive in trouble is rebooted at most this often.
 const RECOVER_INTERVAL_NS: u64 = 200_000_000;
 /// A drive that reports NMT stopped is left alone this long before it is rebooted: the
@@ -58,6 +64,11 @@ pub struct MasterSummary {
     /// Boot (or recovery) cycles whose SYNC a started drive did not answer in time (in
     /// lockstep: within the startup timeout, or before it reported it is not operational).
     pub n_unanswered_boot_syncs: u64,
+    /// TPDOs that answered an earlier SYNC than their cycle's (lockstep counts answers,
+    /// `MasterConfig::count_answers`): a drive that had SYNCs queued, caught up.
+    pub n_stale_answers: u64,
+    /// Times a drive's count of owed answers was given up (a SYNC it never answered).
+    pub n_settled: u64,
     /// Cycles exchanged with at least one drive not operation enabled (its voltage zero,
     /// its measurement from its TPDOs).
     pub n_fault_cycles: u64,
@@ -112,6 +123,8 @@ pub fn run(
         let timeout_ms = plan.lockstep_watchdog_ms();
         config.node_heartbeat_timeout_ms = timeout_ms;
         config.drive_consumer_timeout_ms = timeout_ms;
+        // One bus cycle per plant cycle: each TPDO must be its SYNC's.
+        config.count_answers = true;
     } else {
         // Realtime: like the drives' SYNC and RPDO watchdogs, 20 periods, at least the
         // defaults.
@@ -169,8 +182,10 @@ pub fn run(
     let recorders = bridge.services.sample_stream_subscriber_count();
     let end_sent = bridge.sample_tx.post(&last, recorders);
     bridge.port.finish()?;
+    bridge.summary.n_stale_answers = bridge.master.n_stale_answers();
+    bridge.summary.n_settled = bridge.master.n_settled();
     eprintln!(
-        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} boot restarts, {} boot SYNCs unanswered, {} frames dropped; {}",
+        "can-bridge master: {} cycles exchanged, {} with a faulted drive, {} incomplete, {} late commands, {} recoveries, {} boot restarts, {} boot SYNCs unanswered, {} TPDOs of an earlier SYNC, {} answer counts given up, {} frames dropped; {}",
         bridge.summary.n_exchanges,
         bridge.summary.n_fault_cycles,
         bridge.summary.n_incomplete,
@@ -178,6 +193,8 @@ pub fn run(
         bridge.summary.n_recoveries,
         bridge.summary.n_boot_restarts,
         bridge.summary.n_unanswered_boot_syncs,
+        bridge.summary.n_stale_answers,
+        bridge.summary.n_settled,
         bridge.summary.n_dropped,
         bridge.port.summary(bitrate_bps)
     );
@@ -278,8 +295,11 @@ impl Bridge<'_> {
             }
             self.port.end_cycle(period);
 
-            // Pacing: realtime by the period, boot by at least 1 ms, lockstep not at all.
-            let cycle_ns = if !self.master.all_enabled() {
+            // Pacing: realtime by the period, boot by at least 1 ms (5 ms in lockstep),
+            // lockstep not at all.
+            let cycle_ns = if !self.master.all_enabled() && self.plan.unpaced() {
+                period.max(MIN_LOCKSTEP_BOOT_CYCLE_NS)
+            } else if !self.master.all_enabled() {
                 period.max(MIN_BOOT_CYCLE_NS)
             } else if self.plan.unpaced() {
                 0

@@ -2,7 +2,8 @@
 can-bridge's master role.
 
 usage: drives.py --iface vcan0 --eds can-bridge/drive.eds --nodes 1,2 --cycles N
-                 [--fault-node 2 --fault-at 100] [--idle-end 1.5] [--timeout 120]
+                 [--fault-node 2 --fault-at 100] [--stall-on-start 0.1]
+                 [--stall-first-sync 0.3] [--idle-end 1.5] [--timeout 120]
 
 Each node is a `canopen.LocalNode` built from the EDS: its SDO server answers from the
 dictionary, its PDO maps are the EDS's. What a LocalNode does not do is written here from
@@ -18,7 +19,13 @@ reset communication, boot-up, SDO writes 0x1017, 0x1016:1, 0x6060, NMT start, co
 shutdown, switch on, enable operation), its heartbeat period, one RPDO2 (and RPDO4 first)
 per SYNC in operation enabled and none otherwise, the reference in 0x607A, and its fault
 recovery when --fault-node sends an EMCY and faults at its --fault-at-th enabled cycle
-(rising bit 7, then shutdown, switch on, enable operation). The script ends once SYNCs
+(rising bit 7, then shutdown, switch on, enable operation). Slow drives, as python on a
+freshly booted emulated machine is now and then: with --stall-on-start S the first NMT start
+takes S seconds (the heartbeat says pre-operational meanwhile, and the SYNCs that come queue
+behind the start: the drive answers every one of them once it is operational); with
+--stall-first-sync S each node takes S seconds to answer its first SYNC in operational. A
+master that takes an answer to an earlier SYNC for the current one's is behind from then
+on, which the per-cycle checks below catch. The script ends once SYNCs
 stopped for --idle-end s after at least --cycles of them (the master exits after its run).
 """
 
@@ -183,6 +190,11 @@ class Drive:
             new = {0x01: 0x05, 0x02: 0x04, 0x80: 0x7F}.get(command)
             if new is None:
                 return
+            stall = self.sim.args.stall_on_start
+            if new == 0x05 and stall > 0 and not self.sim.stalled_on_start:
+                # The notifier thread stalls: every frame meanwhile waits in the socket.
+                self.sim.stalled_on_start = True
+                time.sleep(stall)
             if self.nmt == 0x05 and new != 0x05 and self.state == OE:
                 self.state = SOD  # leaving operational: quick stop, then switch on disabled
             if new == 0x05 and self.nmt != 0x05:
@@ -198,6 +210,9 @@ class Drive:
             if self.nmt != 0x05:
                 return
             self.n_syncs += 1
+            if self.n_syncs == 1 and self.sim.args.stall_first_sync > 0:
+                # The notifier thread stalls: every frame meanwhile waits in the socket.
+                time.sleep(self.sim.args.stall_first_sync)
             self.sim.n_syncs_seen = max(self.sim.n_syncs_seen, self.n_syncs)
             self.sim.last_sync = time.monotonic()
             if self.state == OE:
@@ -326,6 +341,7 @@ class Drives:
         self.counter = Counter(self.network)
         self.n_syncs_seen = 0
         self.last_sync = None
+        self.stalled_on_start = False
         self.drives = [Drive(self, node_id) for node_id in args.nodes]
         for drive in self.drives:
             drive.setup(self.network)
@@ -462,6 +478,8 @@ def main():
     parser.add_argument("--cycles", type=int, required=True)
     parser.add_argument("--fault-node", type=int, default=0)
     parser.add_argument("--fault-at", type=int, default=100)
+    parser.add_argument("--stall-on-start", type=float, default=0.0)
+    parser.add_argument("--stall-first-sync", type=float, default=0.0)
     parser.add_argument("--idle-end", type=float, default=1.5)
     parser.add_argument("--timeout", type=float, default=120.0)
     Drives(parser.parse_args()).run()

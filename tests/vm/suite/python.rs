@@ -248,8 +248,13 @@ const DRIVE_CYCLES: u64 = 300;
 /// shutdown, switch on, enable operation, checked in order by the drives), exchanges every
 /// cycle (RPDO4 with the reference before RPDO2, none to a drive not enabled), and brings
 /// node 2 back after it faults with an EMCY at its 100th enabled cycle (rising bit 7, then
-/// enable). The master exchanges all its cycles, counts the recovery, and every process
-/// exits 0 (tests/vm/python/drives.py).
+/// enable). The drives are slow at first: their first NMT start takes 0.1 s (the heartbeat
+/// says pre-operational meanwhile, and the SYNCs that come queue behind it), and each takes
+/// 0.3 s to answer its first SYNC in operational. A master that took the answers to the
+/// queued SYNCs for later ones' would see every later state that many SYNCs late (python
+/// drives slow at first in a fresh VM failed the CI that way; the master counts answers in
+/// lockstep since). The master exchanges all its cycles, counts the recovery, and every
+/// process exits 0 (tests/vm/python/drives.py).
 pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
     let eds = eds()?;
     let mut drives = python("drives.py")?;
@@ -267,6 +272,10 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
         "2",
         "--fault-at",
         "100",
+        "--stall-on-start",
+        "0.1",
+        "--stall-first-sync",
+        "0.3",
         "--idle-end",
         "2",
         "--timeout",
@@ -297,6 +306,8 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
     let n_recoveries = count_before(master, "recoveries").unwrap_or(0);
     let n_dropped = count_before(master, "frames dropped").unwrap_or(u64::MAX);
     let n_unanswered = count_before(master, "boot SYNCs unanswered").unwrap_or(u64::MAX);
+    let n_stale = count_before(master, "TPDOs of an earlier SYNC").unwrap_or(u64::MAX);
+    let n_settled = count_before(master, "answer counts given up").unwrap_or(u64::MAX);
     run.check(
         n_exchanged == DRIVE_CYCLES && n_recoveries >= 1 && n_dropped == 0,
         &format!(
@@ -316,7 +327,7 @@ pub fn our_master_runs_python_canopen_drives_over_vcan() -> CaseResult {
          (node 1/2) in {} enabled cycles, {} SDO writes, {} master heartbeats, {} fault recovered; \
          SYNCs before the master's first RPDO2 per enabled episode {}; master {n_exchanged} exchanged, \
          {n_incomplete} incomplete, {n_recoveries} recoveries, {n_unanswered} boot SYNCs unanswered, \
-         in {:.1} s",
+         {n_stale} TPDOs of an earlier SYNC, {n_settled} answer counts given up, in {:.1} s",
         report.n_ok,
         report.count(&["syncs"]),
         per_node("rpdo2"),
