@@ -70,7 +70,19 @@ pub fn user_dir() -> Result<PathBuf, PrivateError> {
         Err(e) => return Err(io("cannot create", &dir)(e)),
     }
     check_private_dir(&dir, uid)?;
+    // Ours and private: make it usable too (one created under a narrowed umask lacks x).
+    set_mode(&dir, 0o700)?;
     Ok(dir)
+}
+
+/// Sets `path`'s mode exactly. The mode given at creation is narrowed by the process's
+/// umask, which is not ours alone to rely on: iceoryx2 sets it for the moment it binds an
+/// event's socket (`umask(!permission)`, 0o177 for 0o600), in whatever thread, so a
+/// directory made then at 0o700 came out 0o600, unusable (seen in the CI, in the runtime's
+/// tests running in parallel). chmod is not narrowed.
+fn set_mode(path: &Path, mode: u32) -> Result<(), PrivateError> {
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
+        .map_err(io("cannot set the mode of", path))
 }
 
 fn owned_private(dir: &Path, uid: u32) -> bool {
@@ -123,6 +135,7 @@ impl WorkDir {
             .tempdir_in(&base)
             .map_err(io("cannot create a working directory in", &base))?;
         let path = dir.path().to_path_buf();
+        set_mode(&path, 0o700)?;
         Ok(Self {
             dir: Some(dir),
             path,
@@ -164,6 +177,9 @@ impl WorkDir {
             .custom_flags(libc::O_NOFOLLOW)
             .open(&path)
             .map_err(io("cannot create", &path))?;
+        // fchmod: not narrowed by the umask either (see `set_mode`).
+        file.set_permissions(std::fs::Permissions::from_mode(0o600))
+            .map_err(io("cannot set the mode of", &path))?;
         file.write_all(contents)
             .map_err(io("cannot write", &path))?;
         Ok(path)
@@ -223,6 +239,8 @@ impl InstanceLock {
             .custom_flags(libc::O_NOFOLLOW)
             .open(&path)
             .map_err(io("cannot open lock", &path))?;
+        file.set_permissions(std::fs::Permissions::from_mode(0o600))
+            .map_err(io("cannot set the mode of", &path))?;
         use std::os::fd::AsRawFd;
         // SAFETY: flock on a descriptor we own; no memory is passed.
         let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
