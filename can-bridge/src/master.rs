@@ -662,8 +662,7 @@ impl Master {
     /// heartbeat, settling a drive's count of owed answers), `None` if never: how long a
     /// caller waiting for frames may sleep.
     pub fn next_due_ns(&self) -> Option<u64> {
-        let heartbeat = self.next_heartbeat_ns.filter(|_| self.started);
-        let settle = self
+        let settles = self
             .slots
             .iter()
             .flatten()
@@ -672,12 +671,9 @@ impl Master {
                 s.last_pdo_ns
                     .saturating_add(self.config.answer_quiet_ns)
                     .saturating_add(1)
-            })
-            .min();
-        match (heartbeat, settle) {
-            (Some(h), Some(s)) => Some(h.min(s)),
-            (h, s) => h.or(s),
-        }
+            });
+        let heartbeat = self.next_heartbeat_ns.filter(|_| self.started);
+        heartbeat.into_iter().chain(settles).min()
     }
 
     /// A drive that answered an earlier SYNC in this cycle and then nothing for

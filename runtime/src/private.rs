@@ -85,6 +85,12 @@ fn set_mode(path: &Path, mode: u32) -> Result<(), PrivateError> {
         .map_err(io("cannot set the mode of", path))
 }
 
+/// [`set_mode`] 0600 for a file just opened at `path`, through its descriptor (fchmod).
+fn set_file_private(file: &File, path: &Path) -> Result<(), PrivateError> {
+    file.set_permissions(std::fs::Permissions::from_mode(0o600))
+        .map_err(io("cannot set the mode of", path))
+}
+
 fn owned_private(dir: &Path, uid: u32) -> bool {
     check_private_dir(dir, uid).is_ok()
 }
@@ -177,9 +183,7 @@ impl WorkDir {
             .custom_flags(libc::O_NOFOLLOW)
             .open(&path)
             .map_err(io("cannot create", &path))?;
-        // fchmod: not narrowed by the umask either (see `set_mode`).
-        file.set_permissions(std::fs::Permissions::from_mode(0o600))
-            .map_err(io("cannot set the mode of", &path))?;
+        set_file_private(&file, &path)?;
         file.write_all(contents)
             .map_err(io("cannot write", &path))?;
         Ok(path)
@@ -239,8 +243,7 @@ impl InstanceLock {
             .custom_flags(libc::O_NOFOLLOW)
             .open(&path)
             .map_err(io("cannot open lock", &path))?;
-        file.set_permissions(std::fs::Permissions::from_mode(0o600))
-            .map_err(io("cannot set the mode of", &path))?;
+        set_file_private(&file, &path)?;
         use std::os::fd::AsRawFd;
         // SAFETY: flock on a descriptor we own; no memory is passed.
         let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };

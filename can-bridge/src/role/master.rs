@@ -230,16 +230,13 @@ impl Bridge<'_> {
             let expected = self.started_nodes();
             let (tpdo_deadline, must_answer) = if self.plan.unpaced() && booting {
                 // Lockstep has no wall-clock cycle in the boot either: the next SYNC
-                // waits for the started drives' answers to this one. A SYNC sent before a
-                // drive answered the one before queues at the drive, which from then on
-                // answers each SYNC with the state of an earlier one, for the rest of the
-                // run: TPDOs do not say which SYNC they answer (python drives on an
-                // emulated machine, slow to send their first TPDOs, fell 7 to 14 SYNCs
-                // behind when this wait was a boot step's 50 ms; the master then saw
-                // every state change, the fault too, that many cycles late). So as long
-                // as in a running lockstep cycle, but the boot goes on without them: a
-                // drive whose NMT start was lost reports pre-operational in its next
-                // heartbeat and is no longer waited for (the retry repeats the start).
+                // waits for the started drives' answers to this one, as long as in a
+                // running lockstep cycle, but the boot goes on without them. A SYNC sent
+                // before a drive answered the one before queues at the drive; the master
+                // counts answers (`MasterConfig::count_answers`) to take the right one,
+                // and this wait keeps such SYNCs few. A drive whose NMT start was lost
+                // reports pre-operational in its next heartbeat and is no longer waited
+                // for (the retry repeats the start).
                 (start.saturating_add(self.plan.startup_timeout_ns), false)
             } else if self.plan.unpaced() {
                 (start.saturating_add(self.plan.startup_timeout_ns), true)
@@ -297,10 +294,12 @@ impl Bridge<'_> {
 
             // Pacing: realtime by the period, boot by at least 1 ms (5 ms in lockstep),
             // lockstep not at all.
-            let cycle_ns = if !self.master.all_enabled() && self.plan.unpaced() {
-                period.max(MIN_LOCKSTEP_BOOT_CYCLE_NS)
-            } else if !self.master.all_enabled() {
-                period.max(MIN_BOOT_CYCLE_NS)
+            let cycle_ns = if !self.master.all_enabled() {
+                period.max(if self.plan.unpaced() {
+                    MIN_LOCKSTEP_BOOT_CYCLE_NS
+                } else {
+                    MIN_BOOT_CYCLE_NS
+                })
             } else if self.plan.unpaced() {
                 0
             } else {
