@@ -186,9 +186,10 @@ pub fn receive_next_from<I: Inbox>(
 }
 
 /// Polls between two clock reads while spinning: a poll is one atomic load when nothing
-/// moved, a clock read costs several of them (more in a VM), so reading it on every poll
-/// would delay noticing a message; 32 polls overshoot a spin end by well under a microsecond.
-const POLLS_PER_CLOCK_READ: u32 = 32;
+/// moved (a few nanoseconds on a lane), a clock read costs tens of them in a VM (13 % of a
+/// spinning round trip's samples with 32 polls per read), so reading it often delays
+/// noticing a message; 128 polls overshoot a spin end by well under a microsecond.
+const POLLS_PER_CLOCK_READ: u32 = 128;
 
 /// Busy-polls `rx` until a message arrives or `until_ns` passes (then `None`).
 #[inline]

@@ -228,6 +228,20 @@ fn the_python_sdk_gives_up_on_a_silent_plant_when_the_rust_one_does() {
     }
 }
 
+#[test]
+fn the_python_sdk_refuses_a_machine_whose_loads_and_stores_may_reorder() {
+    // Its lanes are seqlocks read and written with plain ctypes accesses: sound on x86-64
+    // only. Told it runs on aarch64, it must refuse before it connects, naming the machine.
+    let out = python_sdk_prints(
+        "import gantry_hil.controller as c\n\
+         c.platform.machine = lambda: 'aarch64'\n\
+         try:\n    c.Controller(c.Config(instance='never-served', controller_id=1, drives=[0]))\n\
+         except c.HilError as e:\n    print(e)\n",
+    );
+    assert!(out.contains("'aarch64'"), "{out}");
+    assert!(out.contains("x86-64"), "{out}");
+}
+
 /// `hil run --attach 1` with the controller started by hand with `vars` changed.
 fn attached_with(tag: &str, change: &[(&str, &str)]) -> (String, String) {
     let path = scenario_file(tag, &tests::sdk::example_scenario("rust"));

@@ -1,18 +1,21 @@
-//! Boards (iceoryx2 blackboards, the latest value only): the control path. The plant writes
-//! the sample board, each controller its own command board. A value carries how many its
-//! writer has posted ([`Posted`]), so a reader takes a value as new only when that count
-//! moved (a generation change alone can be spurious) and counts the values it never saw
-//! (the count jumped): nothing is lost unnoticed, while a late reader always gets the newest.
+//! Boards, the control path: the latest value only. The plant writes the sample board,
+//! each controller its own command board. A board is an iceoryx2 blackboard (its one writer
+//! slot, its readers, the nodes of its ports, its entry's type) and a lane (`super::lane`, a
+//! seqlock in the instance's shared memory) that carries the value itself. A value carries
+//! how many its writer has posted ([`Posted`]), so a reader takes a value as new only when
+//! that count moved and counts the values it never saw (the count jumped): nothing is lost
+//! unnoticed, while a late reader always gets the newest.
 
 use core::time::Duration;
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::reader::{BlackboardValue, EntryHandle, Reader, ReaderCreateError};
+use iceoryx2::port::reader::{EntryHandle, Reader, ReaderCreateError};
 use iceoryx2::port::writer::{EntryHandleMut, Writer, WriterCreateError};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::blackboard;
 
+use super::lane::{Lane, LaneReader, LaneWriter};
 use super::stream::Sender;
 use super::{
     board_writers, instance_of, live_nodes, HilService, Inbox, IpcError, Origin, BOARD_KEY,
@@ -22,8 +25,10 @@ use crate::wire::{Command, Posted, PostedCommand, PostedSample, Sample};
 
 /// The writer of a board.
 pub struct BoardWriter<S: HilService, P: Posted> {
-    // The entry handle borrows the writer's shared state: it drops first.
-    entry: EntryHandleMut<S, u64, P>,
+    lane: LaneWriter<P>,
+    // The entry handle borrows the writer's shared state: it drops first. The entry is not
+    // written: holding it proves the layout; the writer port is the board's one writer slot.
+    _entry: EntryHandleMut<S, u64, P>,
     _writer: Writer<S, u64>,
     service: String,
     /// Values posted so far.
@@ -56,7 +61,9 @@ impl<S: HilService, P: Posted> BoardWriter<S, P> {
                 service: service.to_string(),
             })?;
         Ok(Self {
-            entry,
+            // Opened after the writer slot is ours: the lane has one writer.
+            lane: LaneWriter::new(port_lane::<P>(service, true)?),
+            _entry: entry,
             _writer: writer,
             service: service.to_string(),
             n_posted: 0,
@@ -67,7 +74,7 @@ impl<S: HilService, P: Posted> BoardWriter<S, P> {
     #[inline]
     pub fn post(&mut self, value: &P::Value) {
         self.n_posted += 1;
-        self.entry.update_with_copy(P::new(*value, self.n_posted));
+        self.lane.write(&P::new(*value, self.n_posted));
     }
 
     /// Service name.
@@ -87,9 +94,10 @@ pub struct Posting {
 
 /// A reader of a board with the last value it took.
 pub struct BoardReader<S: HilService, P: Posted> {
-    // The entry handle borrows the reader's shared state: it drops first.
-    entry: EntryHandle<S, u64, P>,
-    latest: BlackboardValue<P>,
+    lane: LaneReader<P>,
+    // The entry handle borrows the reader's shared state: it drops first. Holding it proves
+    // the layout; the value comes from the lane.
+    _entry: EntryHandle<S, u64, P>,
     /// The post count of the last value taken; `None` before the first.
     last_taken: Option<u64>,
     listener: Option<Listener<S>>,
@@ -125,8 +133,8 @@ impl<S: HilService, P: Posted> BoardReader<S, P> {
                 service: service.to_string(),
             })?;
         Ok(Self {
-            latest: entry.get(),
-            entry,
+            lane: LaneReader::new(port_lane::<P>(service, false)?),
+            _entry: entry,
             last_taken: None,
             listener,
             _reader: reader,
@@ -139,13 +147,10 @@ impl<S: HilService, P: Posted> BoardReader<S, P> {
     /// posted. One atomic load when nothing changed.
     #[inline]
     pub fn try_take_posted(&mut self) -> Option<(P::Value, Posting)> {
-        if self.entry.is_up_to_date(&self.latest) {
-            return None;
-        }
-        self.latest = self.entry.get();
-        let n = self.latest.n_posted();
+        let latest = self.lane.read_new()?;
+        let n = latest.n_posted();
         if n == 0 || self.last_taken == Some(n) {
-            // Nothing posted yet, or a spurious generation change.
+            // Nothing posted yet, or the same post written again.
             return None;
         }
         let posting = match self.last_taken {
@@ -163,7 +168,7 @@ impl<S: HilService, P: Posted> BoardReader<S, P> {
         };
         self.last_taken = Some(n);
         self.n_skipped += posting.skipped;
-        Some((*self.latest.value(), posting))
+        Some((*latest.value(), posting))
     }
 
     /// The newest value, if not taken yet.
@@ -175,6 +180,21 @@ impl<S: HilService, P: Posted> BoardReader<S, P> {
     /// Service name.
     pub fn service(&self) -> &str {
         &self.service
+    }
+}
+
+/// A port's own mapping of the lane of `service`. The lane is there: the owner creates it
+/// with the board, and a participant opens a board only once its lane is ready.
+fn port_lane<P: Posted>(service: &str, write: bool) -> Result<Lane, IpcError> {
+    match Lane::open::<P>(service, write)? {
+        Some(lane) => Ok(lane),
+        None => Err(IpcError::Port {
+            port: "lane",
+            service: service.to_string(),
+            source: super::invalid(format!(
+                "the lane of {service:?} is gone: the owner of the instance has left"
+            )),
+        }),
     }
 }
 
@@ -417,11 +437,17 @@ impl<S: HilService> Inbox for CommandBoards<S> {
 
     /// The next new Command of any board, taking the boards in turn so that none starves;
     /// its origin names the board and its writer.
+    #[inline]
     fn try_take(&mut self) -> Result<Option<(Command, Origin)>, IpcError> {
         let n = self.boards.len();
-        for k in 0..n {
-            let i = (self.next + k) % n;
+        // Counted up and wrapped: no division per take.
+        let mut i = self.next;
+        for _ in 0..n {
             let board = &mut self.boards[i];
+            i += 1;
+            if i == n {
+                i = 0;
+            }
             let Some((command, posting)) = board.reader.try_take_posted() else {
                 continue;
             };
@@ -437,7 +463,7 @@ impl<S: HilService> Inbox for CommandBoards<S> {
                     // The writer left after posting: keep the one seen last.
                     .or(board.origin);
             }
-            self.next = (i + 1) % n;
+            self.next = i;
             let origin = board.origin.unwrap_or(Origin::unknown(Some(board.id)));
             return Ok(Some((command, origin)));
         }
@@ -605,8 +631,8 @@ mod tests {
 
     #[test]
     fn a_rewrite_of_the_same_post_is_not_a_new_value() {
-        // A generation change without a new post (what a spurious change looks like to
-        // the reader): the post count did not move, so nothing is taken.
+        // The same post written again (the lane's counter moved, the post count did not;
+        // what a spurious generation change was on the blackboard): nothing is taken.
         let inst = format!("board-spurious-{}", std::process::id());
         let node = create_node::<local::Service>(&inst, "plant").unwrap();
         let services = HilServices::create(&node, &inst, &[1]).unwrap();
@@ -619,8 +645,8 @@ mod tests {
         writer.post(&sample(7));
         assert_eq!(reader.try_receive().map(|s| s.seq), Some(7));
         writer
-            .entry
-            .update_with_copy(PostedSample::new(sample(7), writer.n_posted));
+            .lane
+            .write(&PostedSample::new(sample(7), writer.n_posted));
         assert_eq!(reader.try_receive(), None);
         assert_eq!(reader.n_skipped, 0);
     }

@@ -24,11 +24,14 @@ use crate::wire::{
     Command, Posted, PostedCommand, PostedProgress, PostedSample, RecorderProgress, Sample,
     Telemetry,
 };
+use lane::Lane;
 
 mod board;
+mod lane;
 mod stream;
 
 pub use board::{BoardReader, BoardWriter, CommandBoards, CommandPoster, Posting, SamplePoster};
+pub use lane::{lane_file_name, LANE_MAGIC, LANE_SEQ_OFFSET, LANE_VALUE_OFFSET};
 
 /// An iceoryx2 service kind whose event listeners wait on a file descriptor: what the
 /// control path needs to block for a bounded time with a high-resolution timeout
@@ -288,6 +291,7 @@ pub fn cleanup_instance(instance: &str) -> Result<usize, IpcError> {
         source: invalid(format!("cannot list nodes for cleanup: {e:?}")),
     })?;
     if n_alive == 0 {
+        lane::remove_lanes(instance);
         // SAFETY: the instance prefix makes this iceoryx2 domain private to one run, and no
         // node of it is alive, so no process uses the segment. The function is public but
         // doc-hidden in iceoryx2 0.10 (its `testing` module); there is no other API for it.
@@ -332,6 +336,8 @@ pub struct HilServices<S: HilService> {
     sample_ready: event::PortFactory<S>,
     command_ready: event::PortFactory<S>,
     run_progress: blackboard::PortFactory<S, u64>,
+    /// The owner's lanes of its boards (a participant has none): removed when it drops.
+    _lanes: Vec<Lane>,
 }
 
 /// Readers the progress board allows: the launcher's display and a few tools.
@@ -456,34 +462,49 @@ fn board_service<S: HilService, P: Posted>(
     node: &Node<S>,
     name: &str,
     max_readers: Option<usize>,
-) -> Result<blackboard::PortFactory<S, u64>, Attempt> {
+) -> Result<(blackboard::PortFactory<S, u64>, Option<Lane>), Attempt> {
     let service = service_name(name).map_err(Attempt::Failed)?;
     match max_readers {
-        Some(max_readers) => node
-            .service_builder(&service)
-            .blackboard_creator::<u64>()
-            .max_readers(max_readers)
-            .max_nodes(MAX_NODES)
-            .add::<P>(BOARD_KEY, P::default())
-            .create()
-            .map_err(|e| match e {
-                BlackboardCreateError::AlreadyExists
-                | BlackboardCreateError::IsBeingCreatedByAnotherInstance => Attempt::Exists,
-                e => Attempt::failed(name, e),
-            }),
-        None => node
-            .service_builder(&service)
-            .blackboard_opener::<u64>()
-            .open()
-            .map_err(|e| match e {
-                BlackboardOpenError::DoesNotExist
-                | BlackboardOpenError::InsufficientPermissions
-                | BlackboardOpenError::ServiceInCorruptedState => Attempt::Missing,
-                BlackboardOpenError::IncompatibleKeys => Attempt::Failed(IpcError::WireLayout {
-                    service: name.to_string(),
-                }),
-                e => Attempt::failed(name, e),
-            }),
+        Some(max_readers) => {
+            let board = node
+                .service_builder(&service)
+                .blackboard_creator::<u64>()
+                .max_readers(max_readers)
+                .max_nodes(MAX_NODES)
+                .add::<P>(BOARD_KEY, P::default())
+                .create()
+                .map_err(|e| match e {
+                    BlackboardCreateError::AlreadyExists
+                    | BlackboardCreateError::IsBeingCreatedByAnotherInstance => Attempt::Exists,
+                    e => Attempt::failed(name, e),
+                })?;
+            // The board is ours, so a lane of that name is a dead run's: replaced.
+            let lane = Lane::create::<P>(name).map_err(Attempt::Failed)?;
+            Ok((board, Some(lane)))
+        }
+        None => {
+            let board = node
+                .service_builder(&service)
+                .blackboard_opener::<u64>()
+                .open()
+                .map_err(|e| match e {
+                    BlackboardOpenError::DoesNotExist
+                    | BlackboardOpenError::InsufficientPermissions
+                    | BlackboardOpenError::ServiceInCorruptedState => Attempt::Missing,
+                    BlackboardOpenError::IncompatibleKeys => {
+                        Attempt::Failed(IpcError::WireLayout {
+                            service: name.to_string(),
+                        })
+                    }
+                    e => Attempt::failed(name, e),
+                })?;
+            // The owner creates the lane right after the board: until it is ready, the
+            // board is not there for a participant either.
+            match Lane::open::<P>(name, false).map_err(Attempt::Failed)? {
+                Some(_) => Ok((board, None)),
+                None => Err(Attempt::Missing),
+            }
+        }
     }
 }
 
@@ -582,7 +603,7 @@ pub fn open_run_progress_reader<S: HilService>(
         started_ns.saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
     loop {
         match board_service::<S, PostedProgress>(node, &names.run_progress, None) {
-            Ok(board) => return BoardReader::new(&board, &names.run_progress, None),
+            Ok((board, _)) => return BoardReader::new(&board, &names.run_progress, None),
             Err(Attempt::Missing) => wait_for_owner(instance, started_ns, deadline_ns)?,
             Err(Attempt::Failed(e)) => return Err(e),
             Err(Attempt::Exists) => unreachable!("an opener never finds a service existing"),
@@ -630,22 +651,26 @@ impl<S: HilService> HilServices<S> {
         };
         // The command boards first: a participant that finds the other services finds them.
         let mut command_boards = Vec::new();
+        let mut lanes = Vec::new();
         if let Some(l) = limits {
             for &id in &l.controller_ids {
-                let board =
+                let (board, lane) =
                     board_service::<S, PostedCommand>(node, &names.command_board(id), Some(1))?;
                 command_boards.push((id, board));
+                lanes.extend(lane);
             }
         }
+        let (sample_board, lane) = board_service::<S, PostedSample>(
+            node,
+            &names.sample_board,
+            limits.map(|l| l.controller_ids.len().max(1)),
+        )?;
+        lanes.extend(lane);
         let streams = limits.map(|l| l.stream_subscribers());
         let max = |publishers: usize| streams.map(|subscribers| (publishers, subscribers));
-        Ok(Self {
+        let services = Self {
             command_boards,
-            sample_board: board_service::<S, PostedSample>(
-                node,
-                &names.sample_board,
-                limits.map(|l| l.controller_ids.len().max(1)),
-            )?,
+            sample_board,
             sample: pubsub(node, &names.sample, max(1))?,
             command: pubsub(node, &names.command, max(1))?,
             telemetry: pubsub(node, &names.telemetry, max(1))?,
@@ -660,12 +685,21 @@ impl<S: HilService> HilServices<S> {
                 &names.command_ready,
                 limits.map(|l| l.controller_ids.len().max(1)),
             )?,
-            run_progress: board_service::<S, PostedProgress>(
-                node,
-                &names.run_progress,
-                limits.map(|_| RUN_PROGRESS_READERS),
-            )?,
+            run_progress: {
+                let (board, lane) = board_service::<S, PostedProgress>(
+                    node,
+                    &names.run_progress,
+                    limits.map(|_| RUN_PROGRESS_READERS),
+                )?;
+                lanes.extend(lane);
+                board
+            },
             names,
+            _lanes: Vec::new(),
+        };
+        Ok(Self {
+            _lanes: lanes,
+            ..services
         })
     }
 
@@ -736,13 +770,15 @@ impl<S: HilService> HilServices<S> {
         controller_id: u32,
     ) -> Result<blackboard::PortFactory<S, u64>, IpcError> {
         let name = self.names.command_board(controller_id);
-        board_service::<S, PostedCommand>(node, &name, None).map_err(|e| match e {
-            Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
-                instance: self.names.instance.clone(),
-                controller_id,
-            },
-            Attempt::Failed(e) => e,
-        })
+        board_service::<S, PostedCommand>(node, &name, None)
+            .map(|(board, _)| board)
+            .map_err(|e| match e {
+                Attempt::Missing | Attempt::Exists => IpcError::UnplannedController {
+                    instance: self.names.instance.clone(),
+                    controller_id,
+                },
+                Attempt::Failed(e) => e,
+            })
     }
 
     /// The owner's reader of every command board (the plant, or a CAN master), with a

@@ -1,7 +1,9 @@
 """The controller side of a gantry-hil instance over the iceoryx2 Python bindings."""
 
 import ctypes
+import mmap
 import os
+import platform
 import time
 from dataclasses import dataclass, field
 from typing import Iterator, Optional, Sequence
@@ -22,6 +24,13 @@ from .wire import (
 # The key of the one entry of a board (runtime::ipc's BOARD_KEY).
 _BOARD_KEY = ctypes.c_uint64(0)
 
+# A lane (runtime::ipc::lane): the seqlock in /dev/shm that carries a board's value.
+_LANE_MAGIC = int.from_bytes(b"GHILANE1", "little")
+_LANE_SEQ_OFFSET = 64
+_LANE_VALUE_OFFSET = 72
+# How often a read retries a copy a write overlapped before it gives up for now.
+_LANE_READ_ATTEMPTS = 64
+
 # Beyond the plant's longest legitimate silence, what a controller allows before it calls
 # the plant silent (runtime::scenario::PLANT_SILENCE_MARGIN).
 PLANT_SILENCE_MARGIN_S = 1.0
@@ -33,6 +42,93 @@ class HilError(Exception):
 
 class WireLayoutMismatch(HilError):
     """This package's Sample or Command does not have the layout of the running instance."""
+
+
+def _check_machine():
+    machine = platform.machine().lower()
+    if machine not in ("x86_64", "amd64"):
+        raise HilError(
+            f"the Python SDK reads and writes the plant's lanes with plain loads and stores, "
+            f"whose order only x86-64 keeps; this machine is {machine!r}: use the Rust or C SDK"
+        )
+
+
+class _Lane:
+    """The value of a board: a seqlock of one ctypes struct in the instance's shared memory.
+
+    Python has no atomics: the words are loaded and stored with plain 8-byte accesses, in
+    program order, which x86-64 keeps (stores are not reordered with stores, loads not with
+    loads), so the seqlock's check holds there; other machines would need fences Python
+    cannot issue, and are refused.
+    """
+
+    def __init__(self, instance, board, payload, deadline, timeout_s):
+        _check_machine()
+        path = f"/dev/shm/iox2_hil_{instance}_{board.replace('/', '_')}.lane"
+        size = ctypes.sizeof(payload)
+        while True:
+            mm = self._map(path, size)
+            if mm is not None:
+                break
+            if time.monotonic() > deadline:
+                raise HilError(
+                    f"the lane of board {board!r} ({path}) did not appear within {timeout_s} s"
+                )
+            time.sleep(0.01)
+        if ctypes.c_uint64.from_buffer(mm, 8).value != size:
+            raise WireLayoutMismatch(
+                f"wire layout mismatch on the lane {path}: it holds "
+                f"{ctypes.c_uint64.from_buffer(mm, 8).value} bytes, this package's "
+                f"{payload.type_name()} has {size}"
+            )
+        self._mm = mm
+        self._payload = payload
+        self._size = size
+        self._seq = ctypes.c_uint64.from_buffer(mm, _LANE_SEQ_OFFSET)
+        self._value_addr = ctypes.addressof(ctypes.c_char.from_buffer(mm, _LANE_VALUE_OFFSET))
+        self._seen = 0
+        # A writer continues the counter (a counter left odd by a dead writer turns even).
+        current = self._seq.value
+        self._next = current + (current & 1)
+
+    @staticmethod
+    def _map(path, size):
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except FileNotFoundError:
+            return None
+        try:
+            length = os.fstat(fd).st_size
+            if length < _LANE_VALUE_OFFSET + size:
+                return None  # created, not yet sized
+            mm = mmap.mmap(fd, length, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+        finally:
+            os.close(fd)
+        if ctypes.c_uint64.from_buffer(mm, 0).value != _LANE_MAGIC:
+            return None  # its creator is still writing the header
+        return mm
+
+    def read_new(self):
+        """The value if it was written since the last one read, else None."""
+        for _ in range(_LANE_READ_ATTEMPTS):
+            seq = self._seq.value
+            if seq == self._seen:
+                return None
+            if seq & 1:
+                continue  # a write is under way
+            value = self._payload.from_buffer_copy(self._mm, _LANE_VALUE_OFFSET)
+            if self._seq.value == seq:
+                self._seen = seq
+                return value
+        return None
+
+    def write(self, value):
+        """Writes `value`: readers see it from now on (this process is the one writer)."""
+        seq = self._next
+        self._seq.value = seq + 1
+        ctypes.memmove(self._value_addr, ctypes.byref(value), self._size)
+        self._seq.value = seq + 2
+        self._next = seq + 2
 
 
 def monotonic_ns() -> int:
@@ -127,6 +223,7 @@ class Controller:
 
     def __init__(self, config: Config):
         self.config = config
+        _check_machine()
         for d in config.drives:
             if not 0 <= d < MAX_DRIVES:
                 raise HilError(f"GANTRY_HIL_DRIVES: names drive {d}; drives are 0..{MAX_DRIVES}")
@@ -149,8 +246,12 @@ class Controller:
         command_board_name = f"{base}/command_board/{config.controller_id}"
         command_board = self._open_board(command_board_name, deadline, planned=True)
         self._reader = sample_board.reader_builder().create()
+        # The entries are not read or written (the lanes carry the values): holding them
+        # checks the layout, as the writer port holds the board's one writer slot.
         self._sample_entry = self._entry(self._reader, PostedSample, f"{base}/sample_board")
-        self._latest = self._sample_entry.get()
+        self._sample_lane = _Lane(
+            config.instance, "sample_board", PostedSample, deadline, config.startup_timeout_s
+        )
         self._last_taken = None
         try:
             self._writer = command_board.writer_builder().create()
@@ -160,6 +261,14 @@ class Controller:
                 "slot is taken: is this controller id started twice?)"
             ) from None
         self._command_entry = self._entry(self._writer, PostedCommand, command_board_name)
+        # Opened once the writer slot is ours: a lane has one writer.
+        self._command_lane = _Lane(
+            config.instance,
+            f"command_board/{config.controller_id}",
+            PostedCommand,
+            deadline,
+            config.startup_timeout_s,
+        )
         self._n_posted = 0
         self._listener = sample_ready.listener_builder().create()
         self._notifier = command_ready.notifier_builder().create()
@@ -235,12 +344,11 @@ class Controller:
                 time.sleep(0.01)
 
     def _take(self):
-        """The newest sample if this controller has not taken it yet (its post count moved;
-        a generation change alone can be spurious); counts the ones it never saw."""
-        if self._sample_entry.is_up_to_date(self._latest):
+        """The newest sample if this controller has not taken it yet (its post count moved);
+        counts the ones it never saw."""
+        posted = self._sample_lane.read_new()
+        if posted is None:
             return None
-        self._latest = self._sample_entry.get()
-        posted = self._latest.decode_as(PostedSample)
         n = posted.n_posted
         if n == 0 or n == self._last_taken:
             return None
@@ -306,7 +414,7 @@ class Controller:
         command.rx_ns = rx_ns
         command.tx_ns = monotonic_ns()
         self._n_posted += 1
-        self._command_entry.update_with_copy(PostedCommand(command, self._n_posted))
+        self._command_lane.write(PostedCommand(command, self._n_posted))
         self._notifier.notify()
         self.n_answered += 1
 
