@@ -121,6 +121,8 @@ pub struct Lane {
     /// The first word of the mapping (`shm.base_address()`, which is not inlined: a call per
     /// word cost more than the seqlock itself).
     base: core::ptr::NonNull<AtomicU64>,
+    /// Size of the value it was created or opened for: its ends must be of that type.
+    value_size: usize,
     shm: SharedMemory,
     service: String,
 }
@@ -153,6 +155,7 @@ impl Lane {
             .map_err(|e| lane_error(service, e))?;
         let lane = Self {
             base: shm.base_address().cast(),
+            value_size: size_of::<P>(),
             shm,
             service: service.to_string(),
         };
@@ -182,6 +185,7 @@ impl Lane {
         }
         let lane = Self {
             base: shm.base_address().cast(),
+            value_size: size_of::<P>(),
             shm,
             service: service.to_string(),
         };
@@ -197,12 +201,25 @@ impl Lane {
         Ok(Some(lane))
     }
 
+    /// An end of type `P` stays inside the mapping only if the lane was made for `P`: every
+    /// lane is opened for its board's type (`Posted` of the board), so another is a bug here.
+    fn assert_holds<P: Posted>(&self) {
+        assert_eq!(
+            self.value_size,
+            size_of::<P>(),
+            "lane {} opened for another type than {}",
+            self.service,
+            core::any::type_name::<P>()
+        );
+    }
+
     /// Word `i` of the file.
     #[inline]
     fn word(&self, i: usize) -> &AtomicU64 {
         debug_assert!(i * 8 + 8 <= self.shm.size());
-        // SAFETY: the mapping is page-aligned, at least `size_for::<P>()` bytes (checked on
-        // open, set on create) and lives as long as `self`; every word of it is only ever
+        // SAFETY: the mapping is page-aligned, at least `LANE_VALUE_OFFSET + value_size`
+        // bytes (checked on open, set on create), the ends index no word beyond that (their
+        // type's size is `value_size`: `assert_holds`), and it lives as long as `self`; every word of it is only ever
         // accessed as an atomic, which has interior mutability, so a shared reference is
         // allowed while other processes store to it. A read-only mapping is only loaded from.
         unsafe { &*self.base.as_ptr().add(i) }
@@ -284,6 +301,7 @@ pub struct LaneWriter<P: Posted> {
 
 impl<P: Posted> LaneWriter<P> {
     pub(super) fn new(lane: Lane) -> Self {
+        lane.assert_holds::<P>();
         // Continue the counter: readers take a change as new; a counter left odd by a
         // writer that died mid-write becomes even with our first write.
         let current = lane.current_seq();
@@ -310,6 +328,7 @@ pub struct LaneReader<P: Posted> {
 
 impl<P: Posted> LaneReader<P> {
     pub(super) fn new(lane: Lane) -> Self {
+        lane.assert_holds::<P>();
         Self {
             lane,
             seen: 0,
