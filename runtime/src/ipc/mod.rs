@@ -316,10 +316,10 @@ pub type StreamMonitors<S> = (Receiver<S, Sample>, Receiver<S, Command>);
 
 /// The services of one plant instance.
 ///
-/// The control path is on boards (iceoryx2 blackboards, latest value only): the sample
-/// board, which the plant writes and the controllers read, and one command board per
-/// controller id, which that controller writes and the plant reads; an event per direction
-/// wakes a blocked reader. Everything that must reach a recorder is on streams
+/// The control path is on boards (latest value only; an iceoryx2 blackboard for the ports
+/// and a lane for the value): the sample board, which the plant writes and the controllers
+/// read, and one command board per controller id, which that controller writes and the
+/// plant reads; an event per direction wakes a blocked reader. Everything that must reach a recorder is on streams
 /// (publish-subscribe with deep buffers): the Samples, the Commands the plant received,
 /// Telemetry, and the recorders' progress.
 pub struct HilServices<S: HilService> {
@@ -668,7 +668,7 @@ impl<S: HilService> HilServices<S> {
         lanes.extend(lane);
         let streams = limits.map(|l| l.stream_subscribers());
         let max = |publishers: usize| streams.map(|subscribers| (publishers, subscribers));
-        let services = Self {
+        Ok(Self {
             command_boards,
             sample_board,
             sample: pubsub(node, &names.sample, max(1))?,
@@ -695,11 +695,7 @@ impl<S: HilService> HilServices<S> {
                 board
             },
             names,
-            _lanes: Vec::new(),
-        };
-        Ok(Self {
             _lanes: lanes,
-            ..services
         })
     }
 
