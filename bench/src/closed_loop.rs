@@ -10,6 +10,7 @@
 //! `runtime::clock::check_rt`: what the machine offers for real-time runs.
 
 use anyhow::Context;
+use runtime::clock::Role;
 use runtime::report::RunReport;
 use runtime::scenario::Mode;
 use serde::Serialize;
@@ -165,6 +166,14 @@ struct LoopRow {
     meets_miss_ratio: bool,
     /// Loop tick lateness p99.9 / baseline p99.9.
     tick_lateness_p999_ratio: f64,
+    /// The same pacing on every CPU of the loop at once (the plant's and each
+    /// controller's, one thread each), measured between the plant-CPU baseline and the
+    /// loop: a tick is missed when any of them woke past the deadline.
+    baseline_loop_cpus: BaselineRow,
+    /// Loop miss rate / `baseline_loop_cpus` miss rate; `None` when it missed nothing.
+    loop_cpus_miss_rate_ratio: Option<f64>,
+    /// Loop miss rate at most [`MAX_MISS_RATIO`] times `baseline_loop_cpus`'.
+    meets_loop_cpus_miss_ratio: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -292,14 +301,31 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
                 args.duration_s
             );
         }
-        let baseline = run_baseline(&BaselineConfig {
-            rate_hz,
-            n_cycles: scenario.n_cycles(),
-            spin_tail_us: run.spin_tail_us,
-            deadline_fraction: run.deadline_fraction,
-            rt: run.rt.clone(),
-        })
-        .with_context(|| format!("baseline at {rate_hz} Hz"))?;
+        let baseline_of = |roles: Vec<Role>| {
+            run_baseline(&BaselineConfig {
+                rate_hz,
+                n_cycles: scenario.n_cycles(),
+                spin_tail_us: run.spin_tail_us,
+                deadline_fraction: run.deadline_fraction,
+                rt: run.rt.clone(),
+                roles,
+            })
+        };
+        let baseline =
+            baseline_of(vec![Role::Plant]).with_context(|| format!("baseline at {rate_hz} Hz"))?;
+        let loop_roles: Vec<Role> = std::iter::once(Role::Plant)
+            .chain((0..scenario.controllers.len()).map(Role::Controller))
+            .collect();
+        if !args.json {
+            eprintln!(
+                "hil bench loop: baseline on every CPU of the loop ({} threads) {rate_hz} Hz \
+                 for {} s",
+                loop_roles.len(),
+                args.duration_s
+            );
+        }
+        let baseline_loop_cpus = baseline_of(loop_roles)
+            .with_context(|| format!("baseline on the loop's CPUs at {rate_hz} Hz"))?;
         if !args.json {
             for warning in &baseline.rt_warnings {
                 eprintln!("hil bench loop: baseline: warning: {warning}");
@@ -316,6 +342,8 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         let per_cycle = |n: u64| n as f64 / timed.max(1) as f64;
         let miss_rate = per_cycle(report.deadline_misses);
         let (miss_rate_ratio, meets_miss_ratio) = miss_ratio(miss_rate, baseline.miss_rate);
+        let (loop_cpus_miss_rate_ratio, meets_loop_cpus_miss_ratio) =
+            miss_ratio(miss_rate, baseline_loop_cpus.miss_rate);
         rows.push(LoopRow {
             rate_hz,
             cycles: timed,
@@ -341,6 +369,9 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             tick_lateness_p999_ratio: late.p999 as f64
                 / baseline.tick_lateness_p999_ns.max(1) as f64,
             baseline,
+            baseline_loop_cpus,
+            loop_cpus_miss_rate_ratio,
+            meets_loop_cpus_miss_ratio,
         });
     }
     if !args.json {
@@ -479,12 +510,8 @@ fn render(table: &LoopTable) -> String {
             format!("{:.1e}", row.late_tick_miss_rate),
             format!("{:.1e}", row.answer_miss_rate),
             format!("{:.1e}", base.miss_rate),
-            match row.miss_rate_ratio {
-                Some(r) => format!("{r:.2}"),
-                None if row.miss_rate == 0.0 => "- (both 0)".to_string(),
-                None => "inf (baseline 0)".to_string(),
-            },
-            if row.meets_miss_ratio { "yes" } else { "no" }.to_string(),
+            ratio_text(row.miss_rate_ratio, row.miss_rate),
+            yes_no(row.meets_miss_ratio),
             pair(row.tick_lateness_p50_ns, base.tick_lateness_p50_ns),
             pair(row.tick_lateness_p99_ns, base.tick_lateness_p99_ns),
             pair(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
@@ -493,6 +520,41 @@ fn render(table: &LoopTable) -> String {
         ]);
     }
     out.push_str(&against.into_text());
+    out.push_str(
+        "\nLoop against the baseline on every CPU of the loop (the same pacing on the plant's \
+         and each controller's CPU at once, one thread each, same run; a tick is missed when \
+         any of them woke past the deadline, as the loop misses it when its plant or a \
+         controller is held off its CPU)\n\n",
+    );
+    let mut against_all = MarkdownTable::new(&[
+        "rate Hz",
+        "miss rate loop",
+        "baseline loop CPUs",
+        "CPUs",
+        "ratio",
+        "meets",
+        "lateness p99.9",
+        "max",
+    ]);
+    for row in &table.rows {
+        let base = &row.baseline_loop_cpus;
+        let pair = |a: u64, b: u64| format!("{} / {}", us(a), us(b));
+        against_all.row([
+            format!("{:.0}", row.rate_hz),
+            format!("{:.1e}", row.miss_rate),
+            format!("{:.1e}", base.miss_rate),
+            base.cpus
+                .iter()
+                .map(|c| c.map_or("-".to_string(), |c| c.to_string()))
+                .collect::<Vec<_>>()
+                .join(","),
+            ratio_text(row.loop_cpus_miss_rate_ratio, row.miss_rate),
+            yes_no(row.meets_loop_cpus_miss_ratio),
+            pair(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
+            pair(row.tick_lateness_max_ns, base.tick_lateness_max_ns),
+        ]);
+    }
+    out.push_str(&against_all.into_text());
     out.push_str(&format!(
         "\nhighest rate with miss rate < {MAX_MISS_RATE:.0e}: {}\n",
         table
@@ -528,6 +590,19 @@ fn render(table: &LoopTable) -> String {
         ));
     }
     out
+}
+
+/// A loop / baseline miss-rate ratio for the tables.
+fn ratio_text(ratio: Option<f64>, loop_miss_rate: f64) -> String {
+    match ratio {
+        Some(r) => format!("{r:.2}"),
+        None if loop_miss_rate == 0.0 => "- (both 0)".to_string(),
+        None => "inf (baseline 0)".to_string(),
+    }
+}
+
+fn yes_no(yes: bool) -> String {
+    if yes { "yes" } else { "no" }.to_string()
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 use std::process::{Child, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use std::os::fd::AsFd;
+use std::os::fd::{AsFd, AsRawFd, FromRawFd, OwnedFd};
 
 use anyhow::Context;
 
@@ -18,17 +18,26 @@ pub(crate) struct Supervised {
     /// Whether exit code 3 (the plant ended the run with a fault) is a clean end for it: a
     /// CAN drive-sim passes the plant's fault on.
     pub(crate) passes_plant_fault: bool,
+    /// A pidfd of the child (readable once it has exited), so that the launcher can sleep
+    /// until a child leaves instead of polling; `None` where the kernel has no
+    /// `pidfd_open` (before 5.3), and then [`wait_for_change`] wakes every 5 ms.
+    pidfd: Option<OwnedFd>,
 }
 
 impl Supervised {
     /// A child just started as `role`.
     pub(crate) fn started(role: &str, child: Child) -> Self {
+        // SAFETY: pidfd_open of a child we have not reaped (its pid cannot be reused); the
+        // returned descriptor is ours alone.
+        let fd = unsafe { libc::syscall(libc::SYS_pidfd_open, child.id() as libc::pid_t, 0) };
+        let pidfd = (fd >= 0).then(|| unsafe { OwnedFd::from_raw_fd(fd as libc::c_int) });
         Self {
             role: role.to_string(),
             child,
             status: None,
             stopped_by_launcher: false,
             passes_plant_fault: false,
+            pidfd,
         }
     }
 
@@ -290,6 +299,58 @@ pub(crate) fn spawn_external(role: &str, command: &ExternalCommand) -> anyhow::R
     Ok(Supervised::started(role, child))
 }
 
+/// How often [`wait_for_change`] looks when a child has no pidfd.
+const POLL_WITHOUT_PIDFD: Duration = Duration::from_millis(5);
+
+/// Sleeps until one of `children` that has not been seen to exit does, a stop is requested
+/// (SIGINT/SIGTERM: `runtime::signals::stop_fd`) or `timeout` has passed, whichever is
+/// first; the caller then looks at what changed. The launcher supervises a run in this
+/// wait, so it takes no CPU from the loop's processes while they run (it used to wake
+/// every 5 ms to poll them: 200 wake-ups a second on the loop's CPUs, each preempting the
+/// plant or a spinning controller for about 10-25 us on the 2-CPU development VM).
+pub(crate) fn wait_for_change<'a>(
+    children: impl IntoIterator<Item = &'a Supervised>,
+    timeout: Duration,
+) {
+    let mut fds: Vec<libc::pollfd> = Vec::new();
+    let mut timeout = timeout;
+    for child in children {
+        if child.status.is_some() {
+            continue;
+        }
+        match &child.pidfd {
+            Some(fd) => fds.push(libc::pollfd {
+                fd: fd.as_raw_fd(),
+                events: libc::POLLIN,
+                revents: 0,
+            }),
+            None => timeout = timeout.min(POLL_WITHOUT_PIDFD),
+        }
+    }
+    match runtime::signals::stop_fd() {
+        Some(fd) => fds.push(libc::pollfd {
+            fd: fd.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        }),
+        None => timeout = timeout.min(POLL_WITHOUT_PIDFD),
+    }
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: `fds` holds descriptors that live for the call; a signal or an error ends
+    // the wait early, which only makes the caller look sooner.
+    unsafe {
+        libc::ppoll(
+            fds.as_mut_ptr(),
+            fds.len() as libc::nfds_t,
+            &ts,
+            std::ptr::null(),
+        )
+    };
+}
+
 /// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.
 pub(crate) fn stop_all(children: &mut [Supervised]) {
     for child in children.iter_mut() {
@@ -316,5 +377,65 @@ pub(crate) fn stop_all(children: &mut [Supervised]) {
             let _ = child.child.kill();
             child.status = child.child.wait().ok();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A child running `sleep`, with the launcher's stop descriptor in place (without it the
+    /// wait falls back to looking every 5 ms).
+    fn sleeper(seconds: &str) -> Supervised {
+        runtime::signals::install_stop_flag();
+        let child = std::process::Command::new("sleep")
+            .arg(seconds)
+            .spawn()
+            .expect("sleep runs");
+        Supervised::started("sleeper", child)
+    }
+
+    /// This thread's voluntary context switches so far (each sleep that ended is one).
+    fn voluntary_switches() -> u64 {
+        std::fs::read_to_string("/proc/thread-self/status")
+            .unwrap()
+            .lines()
+            .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    }
+
+    #[test]
+    fn the_wait_ends_when_a_child_exits_not_at_its_timeout() {
+        let mut quick = sleeper("0.2");
+        let mut slow = sleeper("30");
+        let started = Instant::now();
+        wait_for_change([&quick, &slow], Duration::from_secs(20));
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "woke after {:?}",
+            started.elapsed()
+        );
+        assert!(quick.poll().unwrap().is_some(), "the quick child has left");
+        assert!(slow.poll().unwrap().is_none());
+        // A child seen to exit no longer wakes the wait: it sleeps to its timeout.
+        let started = Instant::now();
+        wait_for_change([&quick, &slow], Duration::from_millis(300));
+        assert!(started.elapsed() >= Duration::from_millis(290));
+        stop_all(std::slice::from_mut(&mut slow));
+    }
+
+    #[test]
+    fn the_wait_sleeps_through_while_children_run() {
+        let mut child = sleeper("30");
+        assert!(child.pidfd.is_some(), "this kernel has pidfd_open");
+        let before = voluntary_switches();
+        wait_for_change([&child], Duration::from_millis(500));
+        let woke = voluntary_switches() - before;
+        // Polling every 5 ms, as the launcher did, would wake about 100 times.
+        assert!(woke <= 3, "woke {woke} times in 500 ms");
+        stop_all(std::slice::from_mut(&mut child));
     }
 }

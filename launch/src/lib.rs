@@ -20,7 +20,9 @@ use runtime::scenario::{Mode, Scenario};
 
 pub use crate::child::ChildCommand;
 pub use crate::child::ExternalCommand;
-use crate::child::{describe, spawn, spawn_external, spawn_program, stop_all, Supervised};
+use crate::child::{
+    describe, spawn, spawn_external, spawn_program, stop_all, wait_for_change, Supervised,
+};
 pub use crate::progress::Display;
 use crate::progress::Progress;
 pub use crate::resolve::{resolve_scenario, validate_scenario, RunArgs, RunCommandArgs};
@@ -542,7 +544,13 @@ fn supervise(
         if let Some(message) = crashed {
             break Some(anyhow::anyhow!(message));
         }
-        std::thread::sleep(Duration::from_millis(5));
+        // Sleep until a child leaves, a stop is asked, the run's timeout or the end of a
+        // clean exit's grace: nothing else changes what this loop decides.
+        let mut next_look = (started + timeout).saturating_duration_since(now);
+        if let Some(at) = clean_exit_at {
+            next_look = next_look.min((at + CLEAN_EXIT_GRACE).saturating_duration_since(now));
+        }
+        wait_for_change(children.iter().chain(recorder.iter()), next_look);
     };
     drop(progress);
 

@@ -25,10 +25,10 @@ use runtime::iceoryx2::service::ipc;
 use runtime::ipc::{create_node, open_run_progress_reader};
 use runtime::wire::{LiveStats, RunProgress};
 
-/// How often the bar and the lines are redrawn (and the progress board read).
+/// How often the bar and the lines are redrawn (and the progress board read). Between
+/// redraws the thread sleeps (parked: dropping the display unparks it), so it wakes ten
+/// times a second and no more on the loop's CPUs.
 const REDRAW_PERIOD: Duration = Duration::from_millis(100);
-/// How often the thread looks whether it should stop.
-const STOP_POLL: Duration = Duration::from_millis(10);
 
 /// One line in the style of cyclictest:
 /// `round trip    C:   123456 Min    1.2 Act    2.3 Avg    2.0 Max    40.1 us`
@@ -188,6 +188,7 @@ impl Drop for Progress {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(thread) = self.thread.take() {
+            thread.thread().unpark();
             match thread.join() {
                 Ok(Ok(())) => {}
                 Ok(Err(e)) => eprintln!(
@@ -246,7 +247,9 @@ fn display(
             }
             next_draw_ns = monotonic_ns() + REDRAW_PERIOD.as_nanos() as u64;
         }
-        std::thread::sleep(STOP_POLL);
+        std::thread::park_timeout(Duration::from_nanos(
+            next_draw_ns.saturating_sub(monotonic_ns()),
+        ));
     }
     bar.finish_and_clear();
     Ok(())

@@ -402,6 +402,9 @@ pub struct RtAvailability {
     /// The kernel's real-time throttling: the share of each second SCHED_FIFO tasks may run
     /// ([`rt_throttle`]); `None` when it is off (`kernel.sched_rt_runtime_us = -1`) or unknown.
     pub rt_throttle: Option<f64>,
+    /// DAMON's kernel threads (`kdamond.N`) that may run on CPUs the loop uses
+    /// ([`loop_cpu_kdamonds`]), e.g. `kdamond.0 (pid 344, CPUs 0-1)`.
+    pub kdamonds: Vec<String>,
     /// One phrase per missing piece, saying why (empty when everything is there).
     pub missing: Vec<String>,
 }
@@ -422,14 +425,19 @@ impl RtAvailability {
             }
         };
         format!(
-            "SCHED_FIFO {}, CPU affinity {}, mlockall {}, isolated CPUs {}, nohz_full {}, RT throttling {}",
+            "SCHED_FIFO {}, CPU affinity {}, mlockall {}, isolated CPUs {}, nohz_full {}, RT throttling {}, kdamond on loop CPUs {}",
             yes_no(self.sched_fifo),
             yes_no(self.affinity),
             yes_no(self.mlockall),
             list(&self.isolated_cpus),
             list(&self.nohz_full_cpus),
             self.rt_throttle
-                .map_or("off".to_string(), |share| format!("{:.0} %", share * 100.0))
+                .map_or("off".to_string(), |share| format!("{:.0} %", share * 100.0)),
+            if self.kdamonds.is_empty() {
+                "none".to_string()
+            } else {
+                self.kdamonds.join(", ")
+            }
         )
     }
 
@@ -535,6 +543,17 @@ pub fn check_rt() -> RtAvailability {
             share * 100.0
         ));
     }
+    let kdamonds = loop_cpu_kdamonds(&isolated);
+    if !kdamonds.is_empty() {
+        missing.push(format!(
+            "no DAMON monitor on the loop's CPUs ({} running: DAMON's memory-access monitor, \
+             on cloud VMs often there for proactive reclaim; measured on the development VM it \
+             takes a CPU for 1-4 ms every 0.5 s, and every such time is a run of deadline \
+             misses at 5-20 kHz; isolated CPUs keep it off the loop, or stop it: \
+             `echo off > /sys/kernel/mm/damon/admin/kdamonds/N/state`)",
+            kdamonds.join(", ")
+        ));
+    }
     RtAvailability {
         sched_fifo: fifo.is_ok(),
         affinity: affinity.is_ok(),
@@ -542,8 +561,46 @@ pub fn check_rt() -> RtAvailability {
         isolated_cpus: isolated,
         nohz_full_cpus: cmdline.nohz_full,
         rt_throttle: throttle,
+        kdamonds,
         missing,
     }
+}
+
+/// DAMON's monitoring threads (`kdamond.N`, found by name in `/proc`) allowed on a CPU the
+/// loop may use: any CPU when none is isolated, else an isolated one. Each as
+/// `kdamond.0 (pid 344, CPUs 0-1)`.
+pub fn loop_cpu_kdamonds(isolated: &[usize]) -> Vec<String> {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    let mut found: Vec<(u32, String)> = dir
+        .flatten()
+        .filter_map(|entry| {
+            let pid: u32 = entry.file_name().to_str()?.parse().ok()?;
+            let comm = std::fs::read_to_string(entry.path().join("comm")).ok()?;
+            let comm = comm.trim();
+            if !comm.starts_with("kdamond") {
+                return None;
+            }
+            let status = std::fs::read_to_string(entry.path().join("status")).ok()?;
+            let allowed = status
+                .lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))?
+                .trim()
+                .to_string();
+            let cpus = parse_cpu_list(&allowed).ok()?;
+            may_run_on_loop_cpus(&cpus, isolated)
+                .then(|| (pid, format!("{comm} (pid {pid}, CPUs {allowed})")))
+        })
+        .collect();
+    found.sort();
+    found.into_iter().map(|(_, text)| text).collect()
+}
+
+/// Whether a thread allowed on `allowed` may run where the loop runs: on an isolated CPU,
+/// or anywhere when none is isolated (then the loop shares every CPU).
+fn may_run_on_loop_cpus(allowed: &[usize], isolated: &[usize]) -> bool {
+    isolated.is_empty() || allowed.iter().any(|c| isolated.contains(c))
 }
 
 /// The share of each `kernel.sched_rt_period_us` that SCHED_FIFO tasks may run
@@ -734,12 +791,13 @@ mod tests {
             isolated_cpus: vec![1],
             nohz_full_cpus: vec![1],
             rt_throttle: None,
+            kdamonds: Vec::new(),
             missing: Vec::new(),
         };
         assert_eq!(complete.warning(), None);
         assert_eq!(
             complete.summary_line(),
-            "SCHED_FIFO yes, CPU affinity yes, mlockall yes, isolated CPUs 1, nohz_full 1, RT throttling off"
+            "SCHED_FIFO yes, CPU affinity yes, mlockall yes, isolated CPUs 1, nohz_full 1, RT throttling off, kdamond on loop CPUs none"
         );
         assert_eq!(throttle_share(950_000, 1_000_000), Some(0.95));
         assert_eq!(throttle_share(-1, 1_000_000), None);
@@ -767,6 +825,27 @@ mod tests {
             found.rt_throttle.is_some(),
             found.missing.iter().any(|m| m.starts_with("RT throttling"))
         );
+        assert_eq!(
+            found.kdamonds.is_empty(),
+            !found.missing.iter().any(|m| m.starts_with("no DAMON"))
+        );
+    }
+
+    #[test]
+    fn a_kdamond_counts_where_the_loop_runs_and_not_on_housekeeping_cpus() {
+        // Nothing isolated: the loop shares every CPU, so any kdamond may hit it.
+        assert!(may_run_on_loop_cpus(&[0, 1], &[]));
+        assert!(may_run_on_loop_cpus(&[0], &[]));
+        // CPUs 2-3 isolated for the loop: a kdamond kept on 0-1 does not count.
+        assert!(!may_run_on_loop_cpus(&[0, 1], &[2, 3]));
+        assert!(may_run_on_loop_cpus(&[0, 1, 2, 3], &[2, 3]));
+        // Whatever /proc holds, each one found is named with its pid and CPUs.
+        for found in loop_cpu_kdamonds(&[]) {
+            assert!(
+                found.starts_with("kdamond") && found.contains("(pid ") && found.contains("CPUs"),
+                "{found}"
+            );
+        }
     }
 
     #[test]
