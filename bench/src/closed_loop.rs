@@ -503,7 +503,6 @@ fn render(table: &LoopTable) -> String {
     ]);
     for row in &table.rows {
         let base = &row.baseline;
-        let pair = |a: u64, b: u64| format!("{} / {}", us(a), us(b));
         against.row([
             format!("{:.0}", row.rate_hz),
             format!("{:.1e}", row.miss_rate),
@@ -512,10 +511,10 @@ fn render(table: &LoopTable) -> String {
             format!("{:.1e}", base.miss_rate),
             ratio_text(row.miss_rate_ratio, row.miss_rate),
             yes_no(row.meets_miss_ratio),
-            pair(row.tick_lateness_p50_ns, base.tick_lateness_p50_ns),
-            pair(row.tick_lateness_p99_ns, base.tick_lateness_p99_ns),
-            pair(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
-            pair(row.tick_lateness_max_ns, base.tick_lateness_max_ns),
+            pair_us(row.tick_lateness_p50_ns, base.tick_lateness_p50_ns),
+            pair_us(row.tick_lateness_p99_ns, base.tick_lateness_p99_ns),
+            pair_us(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
+            pair_us(row.tick_lateness_max_ns, base.tick_lateness_max_ns),
             format!("{:.2}", row.tick_lateness_p999_ratio),
         ]);
     }
@@ -538,7 +537,6 @@ fn render(table: &LoopTable) -> String {
     ]);
     for row in &table.rows {
         let base = &row.baseline_loop_cpus;
-        let pair = |a: u64, b: u64| format!("{} / {}", us(a), us(b));
         against_all.row([
             format!("{:.0}", row.rate_hz),
             format!("{:.1e}", row.miss_rate),
@@ -550,8 +548,8 @@ fn render(table: &LoopTable) -> String {
                 .join(","),
             ratio_text(row.loop_cpus_miss_rate_ratio, row.miss_rate),
             yes_no(row.meets_loop_cpus_miss_ratio),
-            pair(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
-            pair(row.tick_lateness_max_ns, base.tick_lateness_max_ns),
+            pair_us(row.tick_lateness_p999_ns, base.tick_lateness_p999_ns),
+            pair_us(row.tick_lateness_max_ns, base.tick_lateness_max_ns),
         ]);
     }
     out.push_str(&against_all.into_text());
@@ -590,6 +588,11 @@ fn render(table: &LoopTable) -> String {
         ));
     }
     out
+}
+
+/// `loop / baseline` in microseconds.
+fn pair_us(loop_ns: u64, baseline_ns: u64) -> String {
+    format!("{} / {}", us(loop_ns), us(baseline_ns))
 }
 
 /// A loop / baseline miss-rate ratio for the tables.
