@@ -11,7 +11,7 @@
 //! misses it too.
 
 use runtime::clock::{apply_rt, period_ns, role_cpu, Pacer, Role, RtConfig};
-use runtime::stats::LatencyHistogram;
+use runtime::stats::{LatencyHistogram, MissRuns};
 use serde::Serialize;
 
 /// What the baseline paces, taken from the scenario the loop runs.
@@ -40,6 +40,10 @@ pub struct BaselineRow {
     pub deadline_misses: u64,
     /// `deadline_misses / cycles`.
     pub miss_rate: f64,
+    /// Runs of consecutive missed ticks (`runtime::stats::MissRuns`).
+    pub miss_runs: u64,
+    /// The longest run of missed ticks.
+    pub longest_miss_run: u64,
     /// Tick lateness percentiles [ns] (of each tick, the latest wake-up of its threads).
     pub tick_lateness_p50_ns: u64,
     /// 99th percentile [ns].
@@ -145,15 +149,20 @@ fn combine(config: &BaselineConfig, paced: Vec<Paced>) -> BaselineRow {
     });
     let mut lateness = LatencyHistogram::new();
     let mut deadline_misses = 0u64;
+    let mut runs = MissRuns::default();
     for late_ns in ticks {
         lateness.record(late_ns);
-        deadline_misses += count_misses([late_ns], threshold_ns);
+        let missed = count_misses([late_ns], threshold_ns);
+        deadline_misses += missed;
+        runs.record(missed > 0);
     }
     let summary = lateness.summary();
     BaselineRow {
         cycles: config.n_cycles,
         deadline_misses,
         miss_rate: deadline_misses as f64 / config.n_cycles.max(1) as f64,
+        miss_runs: runs.runs(),
+        longest_miss_run: runs.longest(),
         tick_lateness_p50_ns: summary.p50,
         tick_lateness_p99_ns: summary.p99,
         tick_lateness_p999_ns: summary.p999,
@@ -223,6 +232,7 @@ mod tests {
         );
         assert_eq!(row.deadline_misses, 3);
         assert_eq!(row.miss_rate, 0.75);
+        assert_eq!((row.miss_runs, row.longest_miss_run), (1, 3));
         assert_eq!(row.cpus, vec![Some(0), Some(1)]);
         assert_eq!(row.rt_warnings, vec!["cpu 0", "cpu 1"]);
         assert!(row.tick_lateness_max_ns >= 119_000, "{row:?}");

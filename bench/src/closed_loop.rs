@@ -144,6 +144,9 @@ struct LoopRow {
     late_tick_misses: u64,
     late_commands: u64,
     miss_rate: f64,
+    /// Runs of consecutive misses (`RunReport::miss_runs`) and the longest.
+    miss_runs: u64,
+    longest_miss_run: u64,
     /// `late_tick_misses` per cycle: the loop's wake-ups as the baseline counts its own.
     late_tick_miss_rate: f64,
     /// The other misses per cycle: the plant woke in time and the command came late (IPC,
@@ -353,6 +356,8 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
             late_tick_misses: report.late_tick_misses,
             late_commands: report.late_commands,
             miss_rate,
+            miss_runs: report.miss_runs,
+            longest_miss_run: report.longest_miss_run,
             late_tick_miss_rate: per_cycle(report.late_tick_misses),
             answer_miss_rate: per_cycle(report.deadline_misses - report.late_tick_misses),
             tick_lateness_p50_ns: late.p50,
@@ -452,6 +457,7 @@ fn render(table: &LoopTable) -> String {
     let mut rates = MarkdownTable::new(&[
         "rate Hz",
         "miss rate",
+        "miss runs (longest)",
         "late cmds",
         "lateness p50",
         "p99",
@@ -466,6 +472,7 @@ fn render(table: &LoopTable) -> String {
         rates.row([
             format!("{:.0}", row.rate_hz),
             format!("{:.1e}", row.miss_rate),
+            runs_text(row.miss_runs, row.longest_miss_run),
             row.late_commands.to_string(),
             us(row.tick_lateness_p50_ns),
             us(row.tick_lateness_p99_ns),
@@ -493,6 +500,7 @@ fn render(table: &LoopTable) -> String {
         "tick late",
         "answer late",
         "baseline",
+        "baseline runs (longest)",
         "ratio",
         "meets",
         "lateness p50",
@@ -509,6 +517,7 @@ fn render(table: &LoopTable) -> String {
             format!("{:.1e}", row.late_tick_miss_rate),
             format!("{:.1e}", row.answer_miss_rate),
             format!("{:.1e}", base.miss_rate),
+            runs_text(base.miss_runs, base.longest_miss_run),
             ratio_text(row.miss_rate_ratio, row.miss_rate),
             yes_no(row.meets_miss_ratio),
             pair_us(row.tick_lateness_p50_ns, base.tick_lateness_p50_ns),
@@ -529,6 +538,7 @@ fn render(table: &LoopTable) -> String {
         "rate Hz",
         "miss rate loop",
         "baseline loop CPUs",
+        "runs (longest)",
         "CPUs",
         "ratio",
         "meets",
@@ -541,6 +551,7 @@ fn render(table: &LoopTable) -> String {
             format!("{:.0}", row.rate_hz),
             format!("{:.1e}", row.miss_rate),
             format!("{:.1e}", base.miss_rate),
+            runs_text(base.miss_runs, base.longest_miss_run),
             base.cpus
                 .iter()
                 .map(|c| c.map_or("-".to_string(), |c| c.to_string()))
@@ -588,6 +599,11 @@ fn render(table: &LoopTable) -> String {
         ));
     }
     out
+}
+
+/// Runs of consecutive misses and the longest, e.g. `12 (40)`.
+fn runs_text(runs: u64, longest: u64) -> String {
+    format!("{runs} ({longest})")
 }
 
 /// `loop / baseline` in microseconds.

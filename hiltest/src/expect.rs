@@ -58,6 +58,10 @@ pub enum Metric {
     DeadlineMisses,
     /// Of those, the cycles whose tick itself woke after the deadline (the timer's).
     LateTickMisses,
+    /// Runs of consecutive deadline misses.
+    MissRuns,
+    /// The longest run of consecutive deadline misses [cycles].
+    LongestMissRun,
     /// Cycles in which a voltage was clipped.
     SaturatedCycles,
     /// Commands that arrived after their cycle.
@@ -149,6 +153,20 @@ pub const METRICS: &[(&str, Metric, &str, Per, Source)] = &[
     (
         "late_tick_misses",
         Metric::LateTickMisses,
+        "",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "miss_runs",
+        Metric::MissRuns,
+        "",
+        Per::Run,
+        Source::ReportOnly,
+    ),
+    (
+        "longest_miss_run",
+        Metric::LongestMissRun,
         "",
         Per::Run,
         Source::ReportOnly,

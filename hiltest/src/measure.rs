@@ -177,6 +177,8 @@ pub fn measure(
             .ok_or_else(|| "the report has no such axis".into()),
         Metric::DeadlineMisses => count(report.deadline_misses),
         Metric::LateTickMisses => count(report.late_tick_misses),
+        Metric::MissRuns => count(report.miss_runs),
+        Metric::LongestMissRun => count(report.longest_miss_run),
         Metric::SaturatedCycles => count(report.saturated_cycles),
         Metric::LateCommands => count(report.late_commands),
         Metric::RejectedCommands => count(report.rejected_commands),

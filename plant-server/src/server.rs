@@ -159,7 +159,8 @@ struct Counters {
     late_commands: u64,
     rejected: u64,
     saturated_cycles: u64,
-    consecutive_misses: u64,
+    /// Runs of consecutive misses; its current run drives `run.fault_after_misses`.
+    miss_runs: runtime::stats::MissRuns,
     n_logged_rejections: u32,
     foreign_commands: u64,
     foreign_publishers: Vec<String>,
@@ -422,17 +423,18 @@ impl<S: HilService> Loop<'_, S> {
         {
             counters.late_tick_misses += 1;
         }
-        counters.consecutive_misses += 1;
+        counters.miss_runs.record(true);
         collected.flags |= wire::TELEMETRY_DEADLINE_MISS;
         if run.miss_policy == MissPolicy::ZeroVoltage {
             collected
                 .cycle
                 .zero_voltage_from(missing, collected.deadline_ns.saturating_sub(due_ns));
         }
-        if run.fault_after_misses > 0 && counters.consecutive_misses >= run.fault_after_misses {
+        let in_a_row = counters.miss_runs.current();
+        if run.fault_after_misses > 0 && in_a_row >= run.fault_after_misses {
             fault = Some(format!(
                 "fault stop after {} consecutive deadline misses (run.fault_after_misses = {})",
-                counters.consecutive_misses, run.fault_after_misses
+                in_a_row, run.fault_after_misses
             ));
         }
         fault
@@ -651,7 +653,7 @@ pub fn run<S: HilService>(
         if collected.stopped {
             fault = Some(format!("stopped by signal in cycle {seq}"));
         } else if collected.cycle.is_complete() {
-            counters.consecutive_misses = 0;
+            counters.miss_runs.record(false);
             if !arming {
                 stats.record_exchange(
                     publish_ns,
@@ -809,6 +811,8 @@ fn report(
         final_position_m: final_position[..n_enc].to_vec(),
         deadline_misses: counters.deadline_misses,
         late_tick_misses: counters.late_tick_misses,
+        miss_runs: counters.miss_runs.runs(),
+        longest_miss_run: counters.miss_runs.longest(),
         late_commands: counters.late_commands,
         overwritten_commands: overwritten,
         rejected_commands: counters.rejected,

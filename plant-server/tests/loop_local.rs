@@ -461,6 +461,16 @@ fn realtime_clock_starts_at_the_controllers_first_answer() {
         at_once.late_tick_misses
     );
     assert!(first.late_tick_misses <= first.deadline_misses);
+    // The 500 ms the first answer took are one run of misses in a row.
+    assert!(
+        at_once.longest_miss_run >= 40
+            && (1..=at_once.deadline_misses).contains(&at_once.miss_runs),
+        "{} misses in {} runs, longest {}",
+        at_once.deadline_misses,
+        at_once.miss_runs,
+        at_once.longest_miss_run
+    );
+    assert!(first.longest_miss_run <= first.deadline_misses);
 }
 
 #[test]

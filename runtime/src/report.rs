@@ -47,6 +47,13 @@ pub struct RunReport {
     /// came late (IPC, the controller, or the controller's CPU being taken).
     #[serde(default)]
     pub late_tick_misses: u64,
+    /// Runs of consecutive deadline misses (`runtime::stats::MissRuns`): few long runs are
+    /// a CPU of the loop taken for milliseconds, many short ones a slow path.
+    #[serde(default)]
+    pub miss_runs: u64,
+    /// The longest run of consecutive deadline misses [cycles].
+    #[serde(default)]
+    pub longest_miss_run: u64,
     /// Commands that arrived after their cycle was over (counted, then held as "last").
     pub late_commands: u64,
     /// Commands a controller posted that the plant never read: the same controller posted a
@@ -130,9 +137,11 @@ impl RunReport {
             line(format!("max |y1 - y2| synchronization error: {sync:.6} mm"));
         }
         line(format!(
-            "deadline misses {} ({} woken past the deadline)  late commands {}  overwritten commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
+            "deadline misses {} ({} woken past the deadline; in {} runs, longest {})  late commands {}  overwritten commands {}  rejected commands {}  saturated cycles {}  undelivered messages {}",
             self.deadline_misses,
             self.late_tick_misses,
+            self.miss_runs,
+            self.longest_miss_run,
             self.late_commands,
             self.overwritten_commands,
             self.rejected_commands,

@@ -83,6 +83,47 @@ impl LatencyHistogram {
     }
 }
 
+/// Runs of consecutive deadline misses: how many and the longest. A miss rate alone does not
+/// say whether the misses are scattered (IPC, a slow controller) or come in runs (a CPU of
+/// the loop taken for milliseconds: at 10 kHz a 2 ms stall is 20 misses in a row).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MissRuns {
+    runs: u64,
+    longest: u64,
+    current: u64,
+}
+
+impl MissRuns {
+    /// Counts one cycle, missed or not.
+    #[inline]
+    pub fn record(&mut self, missed: bool) {
+        if missed {
+            if self.current == 0 {
+                self.runs += 1;
+            }
+            self.current += 1;
+            self.longest = self.longest.max(self.current);
+        } else {
+            self.current = 0;
+        }
+    }
+
+    /// Runs of one or more misses so far.
+    pub fn runs(&self) -> u64 {
+        self.runs
+    }
+
+    /// The longest run so far [cycles].
+    pub fn longest(&self) -> u64 {
+        self.longest
+    }
+
+    /// Misses in a row up to the last cycle counted (0 when it was not missed).
+    pub fn current(&self) -> u64 {
+        self.current
+    }
+}
+
 /// Percentiles of a latency distribution [ns].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Percentiles {
@@ -177,6 +218,20 @@ pub struct LatencySummary {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn miss_runs_count_each_run_of_consecutive_misses_and_the_longest() {
+        let mut runs = MissRuns::default();
+        for missed in [
+            false, true, true, false, true, false, false, true, true, true,
+        ] {
+            runs.record(missed);
+        }
+        assert_eq!((runs.runs(), runs.longest(), runs.current()), (3, 3, 3));
+        runs.record(false);
+        assert_eq!((runs.runs(), runs.longest(), runs.current()), (3, 3, 0));
+        assert_eq!(MissRuns::default().runs(), 0);
+    }
+
     use super::*;
 
     #[test]
