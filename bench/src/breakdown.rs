@@ -1,5 +1,6 @@
 //! `hil bench breakdown`: where a Sample/Command round trip goes, step by step, for
-//! iceoryx2 publish-subscribe and for the blackboard, with CLOCK_MONOTONIC stamps around
+//! iceoryx2 publish-subscribe, the blackboard, our boards (the control path: values in
+//! lanes) and the seqlock baseline, with CLOCK_MONOTONIC stamps around
 //! each call (about 20 ns each, subtracted as the cost of an empty stamp pair).
 //!
 //! The two sides are two threads of one process pinned to CPU 0 and 1 (the same shared
@@ -105,6 +106,16 @@ const BB_PING_STEPS: &[&str] = &[
     "ping: read 128 B",
 ];
 const BB_PONG_STEPS: &[&str] = &["pong: read 128 B", "pong: write 128 B (update)"];
+const BOARD_PING_STEPS: &[&str] = &[
+    "ping: post (lane write, post count, notify)",
+    "ping: wait for the answer (pong turn + 2 crossings), take included",
+];
+const BOARD_PONG_STEPS: &[&str] = &["pong: post (lane write, post count, notify)"];
+const SEQLOCK_PING_STEPS: &[&str] = &[
+    "ping: write 128 B",
+    "ping: wait for the answer (pong turn + 2 crossings), read included",
+];
+const SEQLOCK_PONG_STEPS: &[&str] = &["pong: write 128 B"];
 
 fn pin(cpu: usize) {
     // Best effort: unpinned the figures are noisier, not wrong.
@@ -346,6 +357,179 @@ fn blackboard(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
     result
 }
 
+/// Our control path: the plant side posts on the sample board and takes from the command
+/// boards, the controller side the other way round (`runtime::ipc` boards, values in lanes).
+fn boards(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
+    use runtime::ipc::{HilServices, Inbox};
+    let instance = runtime::names::unique_instance("breakdown");
+    let node = runtime::ipc::create_node::<ipc::Service>(&instance, "breakdown-ping")?;
+    let services = HilServices::create(&node, &instance, &[1])?;
+    let mut poster = services.sample_poster()?;
+    let mut commands = services.command_reader(&node)?;
+    let total = 2 * iterations;
+    let ready = AtomicBool::new(false);
+    let result = std::thread::scope(|scope| -> anyhow::Result<Vec<Steps>> {
+        let pong = scope.spawn(|| -> anyhow::Result<Vec<(&'static str, u64)>> {
+            pin(1);
+            let node = runtime::ipc::create_node::<ipc::Service>(&instance, "breakdown-pong")?;
+            let services = HilServices::open(&node, &instance, std::time::Duration::from_secs(10))?;
+            let mut samples = services.sample_reader()?;
+            let mut poster = services.command_poster(&node, 1)?;
+            ready.store(true, Ordering::Release);
+            let mut stamps = Stamps::new(BOARD_PONG_STEPS);
+            for k in 0..total {
+                let seq = loop {
+                    if let Some((sample, _)) = samples.try_take()? {
+                        if sample.seq == k {
+                            break sample.seq;
+                        }
+                    }
+                    std::hint::spin_loop();
+                };
+                let record = k >= iterations;
+                stamps.start();
+                poster.post(&Command {
+                    sample_seq: seq,
+                    controller_id: 1,
+                    ..Command::default()
+                })?;
+                stamps.mark(record);
+            }
+            Ok(stamps.medians(stamp_ns))
+        });
+        pin(0);
+        while !ready.load(Ordering::Acquire) {
+            if pong.is_finished() {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+        let mut stamps = Stamps::new(BOARD_PING_STEPS);
+        for k in 0..total {
+            if pong.is_finished() {
+                break;
+            }
+            let record = k >= iterations;
+            stamps.start();
+            poster.post(
+                &Sample {
+                    seq: k,
+                    ..Sample::default()
+                },
+                0,
+            )?;
+            stamps.mark(record);
+            let mut polls = 0u32;
+            loop {
+                if let Some((command, _)) = commands.try_take()? {
+                    if command.sample_seq == k {
+                        break;
+                    }
+                }
+                polls = polls.wrapping_add(1);
+                // A pong thread that failed answers no more: its error ends the run.
+                if polls.is_multiple_of(4096) && pong.is_finished() {
+                    break;
+                }
+                std::hint::spin_loop();
+            }
+            stamps.mark(record);
+        }
+        let pong = pong
+            .join()
+            .map_err(|_| anyhow!("the pong thread panicked"))??;
+        Ok(vec![
+            Steps {
+                transport: "our boards (lanes)",
+                steps: stamps.medians(stamp_ns),
+            },
+            Steps {
+                transport: "our boards (lanes)",
+                steps: pong,
+            },
+        ])
+    });
+    let _ = runtime::ipc::cleanup_instance(&instance);
+    result
+}
+
+/// The physical-limit baseline of `hil bench transport`: two seqlock slots
+/// (`crate::seqlock`), here in this process's memory.
+fn seqlock(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
+    use crate::seqlock::{read_message, write_message, Slot};
+    let (to_pong, to_ping) = (Slot::new(), Slot::new());
+    let total = 2 * iterations;
+    std::thread::scope(|scope| -> anyhow::Result<Vec<Steps>> {
+        let pong = scope.spawn(|| -> Vec<(&'static str, u64)> {
+            pin(1);
+            let (mut rx_seq, mut tx_seq) = (0, 0);
+            let mut stamps = Stamps::new(SEQLOCK_PONG_STEPS);
+            for k in 0..total {
+                let seq = loop {
+                    if let Some((sample, seq)) = read_message::<Sample>(&to_pong, rx_seq) {
+                        rx_seq = seq;
+                        if sample.seq == k {
+                            break sample.seq;
+                        }
+                    }
+                    std::hint::spin_loop();
+                };
+                let record = k >= iterations;
+                stamps.start();
+                tx_seq = write_message(
+                    &to_ping,
+                    tx_seq,
+                    &Command {
+                        sample_seq: seq,
+                        ..Command::default()
+                    },
+                );
+                stamps.mark(record);
+            }
+            stamps.medians(stamp_ns)
+        });
+        pin(0);
+        let (mut rx_seq, mut tx_seq) = (0, 0);
+        let mut stamps = Stamps::new(SEQLOCK_PING_STEPS);
+        for k in 0..total {
+            let record = k >= iterations;
+            stamps.start();
+            tx_seq = write_message(
+                &to_pong,
+                tx_seq,
+                &Sample {
+                    seq: k,
+                    ..Sample::default()
+                },
+            );
+            stamps.mark(record);
+            loop {
+                if let Some((command, seq)) = read_message::<Command>(&to_ping, rx_seq) {
+                    rx_seq = seq;
+                    if command.sample_seq == k {
+                        break;
+                    }
+                }
+                std::hint::spin_loop();
+            }
+            stamps.mark(record);
+        }
+        let pong = pong
+            .join()
+            .map_err(|_| anyhow!("the pong thread panicked"))?;
+        Ok(vec![
+            Steps {
+                transport: "seqlock (the physical limit)",
+                steps: stamps.medians(stamp_ns),
+            },
+            Steps {
+                transport: "seqlock (the physical limit)",
+                steps: pong,
+            },
+        ])
+    })
+}
+
 /// `hil bench breakdown`.
 pub fn run_breakdown(args: &BreakdownArgs) -> anyhow::Result<i32> {
     if args.iterations == 0 || args.iterations > 100_000_000 {
@@ -357,6 +541,8 @@ pub fn run_breakdown(args: &BreakdownArgs) -> anyhow::Result<i32> {
     let stamp_ns = stamp_cost_ns();
     let mut rows = pubsub(args.iterations, stamp_ns).context("publish-subscribe")?;
     rows.extend(blackboard(args.iterations, stamp_ns).context("blackboard")?);
+    rows.extend(boards(args.iterations, stamp_ns).context("our boards")?);
+    rows.extend(seqlock(args.iterations, stamp_ns).context("seqlock")?);
     let table = BreakdownTable {
         stamp_cost_ns: stamp_ns,
         rows,

@@ -217,6 +217,10 @@ const fn n_words<T>() -> usize {
 /// Writes `value` (at most [`PAYLOAD_WORDS`] words) into `slot` as the message after
 /// counter `seq`; returns the new counter.
 pub(crate) fn write_message<T: Pod>(slot: &Slot, seq: u64, value: &T) -> u64 {
+    // A value of whole, aligned words (Sample, Command) is stored straight from itself.
+    if let Ok(words) = bytemuck::try_cast_slice::<u8, u64>(runtime::wire::as_bytes(value)) {
+        return slot.write(seq, words);
+    }
     let mut words: Words = [0; PAYLOAD_WORDS];
     bytemuck::bytes_of_mut(&mut words)[..size_of::<T>()]
         .copy_from_slice(runtime::wire::as_bytes(value));
@@ -226,6 +230,14 @@ pub(crate) fn write_message<T: Pod>(slot: &Slot, seq: u64, value: &T) -> u64 {
 /// One attempt to read a message newer than counter `newer_than` from `slot`: the value
 /// and its counter, or `None` (nothing new, or a write overlapped the copy).
 pub(crate) fn read_message<T: Pod>(slot: &Slot, newer_than: u64) -> Option<(T, u64)> {
+    // Nothing new: one load, as a poll of our lanes costs (no buffer is zeroed for it).
+    slot.begin_read(newer_than)?;
+    let mut value = T::zeroed();
+    if let Ok(words) = bytemuck::try_cast_slice_mut::<u8, u64>(bytemuck::bytes_of_mut(&mut value)) {
+        // Whole, aligned words: loaded straight into the value, as a lane does.
+        let seq = slot.try_read(newer_than, words)?;
+        return Some((value, seq));
+    }
     let mut words: Words = [0; PAYLOAD_WORDS];
     let seq = slot.try_read(newer_than, &mut words[..n_words::<T>()])?;
     Some((

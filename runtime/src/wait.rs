@@ -192,10 +192,14 @@ pub fn receive_next_from<I: Inbox>(
 const POLLS_PER_CLOCK_READ: u32 = 128;
 
 /// Busy-polls `rx` until a message arrives or `until_ns` passes (then `None`).
+///
+/// The clock is first read after a round of polls, not before: a read at the start (33 ns
+/// in the development VM) delayed the first poll after a post, just when an answer may
+/// come. A spin that had already ended so polls one round (about half a microsecond) more.
 #[inline]
 fn spin<I: Inbox>(rx: &mut I, until_ns: u64) -> Result<Option<(I::Item, Origin)>, IpcError> {
-    if monotonic_ns() >= until_ns {
-        // No spin (`block`, or a spin that ended already): the caller has just looked.
+    if until_ns == 0 {
+        // `block`: no spin; the caller has just looked.
         return Ok(None);
     }
     loop {

@@ -187,3 +187,40 @@ fn loop_bench_splits_its_misses_into_late_ticks_and_late_answers() {
     );
     assert_eq!(row["baseline"]["cycles"], 300, "{row}");
 }
+
+#[test]
+fn breakdown_times_every_step_of_each_path_ours_and_the_seqlock_included() {
+    let out = hil_ok(&["bench", "breakdown", "--json", "--iterations", "300"]);
+    let table = json(&out);
+    let rows = table["rows"].as_array().expect("rows");
+    let steps_of = |transport: &str| -> Vec<String> {
+        rows.iter()
+            .filter(|r| r["transport"] == transport)
+            .flat_map(|r| r["steps"].as_array().unwrap().iter())
+            .map(|s| s[0].as_str().unwrap().to_string())
+            .collect()
+    };
+    // Each path: the ping side's steps, then the pong side's.
+    for (transport, n_steps) in [
+        ("iceoryx2 publish-subscribe", 9),
+        ("iceoryx2 blackboard", 5),
+        ("our boards (lanes)", 3),
+        ("seqlock (the physical limit)", 3),
+    ] {
+        let steps = steps_of(transport);
+        assert_eq!(steps.len(), n_steps, "{transport}: {steps:?}");
+        assert!(steps[0].starts_with("ping:") && steps.last().unwrap().starts_with("pong:"));
+    }
+    assert!(
+        steps_of("our boards (lanes)")
+            .iter()
+            .any(|s| s.contains("notify")),
+        "the post of our path names what it includes"
+    );
+    fails_naming_flag(&["bench", "breakdown", "--iterations", "0"], "--iterations");
+}
+
+fn fails_naming_flag(args: &[&str], flag: &str) {
+    let stderr = hil_fails(args);
+    assert!(stderr.contains(flag), "{args:?}: {stderr}");
+}
