@@ -102,6 +102,11 @@ pub fn run_baseline(config: &BaselineConfig) -> anyhow::Result<BaselineRow> {
                 .map_err(|_| anyhow::anyhow!("a baseline thread panicked"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    if config.rt.mlockall {
+        // Process-wide, so only once every thread is done. SAFETY: munlockall takes no
+        // arguments; the loop that follows locks its own memory.
+        unsafe { libc::munlockall() };
+    }
     Ok(combine(config, paced))
 }
 
@@ -124,10 +129,6 @@ fn pace(config: &BaselineConfig, role: Role, start_ns: u64) -> Paced {
     for _ in 0..config.n_cycles {
         let (_, late_ns) = pacer.wait_next();
         lateness_ns.push(late_ns);
-    }
-    if config.rt.mlockall {
-        // SAFETY: munlockall takes no arguments; the loop that follows locks its own memory.
-        unsafe { libc::munlockall() };
     }
     Paced {
         lateness_ns,
