@@ -117,6 +117,25 @@ const SEQLOCK_PING_STEPS: &[&str] = &[
 ];
 const SEQLOCK_PONG_STEPS: &[&str] = &["pong: write 128 B"];
 
+/// The rows of one path: the ping side's steps, then the pong side's.
+fn both_sides(
+    transport: &'static str,
+    ping: &Stamps,
+    stamp_ns: u64,
+    pong: Vec<(&'static str, u64)>,
+) -> Vec<Steps> {
+    vec![
+        Steps {
+            transport,
+            steps: ping.medians(stamp_ns),
+        },
+        Steps {
+            transport,
+            steps: pong,
+        },
+    ]
+}
+
 fn pin(cpu: usize) {
     // Best effort: unpinned the figures are noisier, not wrong.
     let _ = runtime::clock::pin_to_cpu(cpu);
@@ -228,16 +247,12 @@ fn pubsub(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
         let pong = pong
             .join()
             .map_err(|_| anyhow!("the pong thread panicked"))??;
-        Ok(vec![
-            Steps {
-                transport: "iceoryx2 publish-subscribe",
-                steps: stamps.medians(stamp_ns),
-            },
-            Steps {
-                transport: "iceoryx2 publish-subscribe",
-                steps: pong,
-            },
-        ])
+        Ok(both_sides(
+            "iceoryx2 publish-subscribe",
+            &stamps,
+            stamp_ns,
+            pong,
+        ))
     });
     let _ = runtime::ipc::cleanup_instance(&instance);
     result
@@ -342,16 +357,7 @@ fn blackboard(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
         let pong = pong
             .join()
             .map_err(|_| anyhow!("the pong thread panicked"))??;
-        Ok(vec![
-            Steps {
-                transport: "iceoryx2 blackboard",
-                steps: stamps.medians(stamp_ns),
-            },
-            Steps {
-                transport: "iceoryx2 blackboard",
-                steps: pong,
-            },
-        ])
+        Ok(both_sides("iceoryx2 blackboard", &stamps, stamp_ns, pong))
     });
     let _ = runtime::ipc::cleanup_instance(&instance);
     result
@@ -438,16 +444,7 @@ fn boards(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
         let pong = pong
             .join()
             .map_err(|_| anyhow!("the pong thread panicked"))??;
-        Ok(vec![
-            Steps {
-                transport: "our boards (lanes)",
-                steps: stamps.medians(stamp_ns),
-            },
-            Steps {
-                transport: "our boards (lanes)",
-                steps: pong,
-            },
-        ])
+        Ok(both_sides("our boards (lanes)", &stamps, stamp_ns, pong))
     });
     let _ = runtime::ipc::cleanup_instance(&instance);
     result
@@ -517,16 +514,12 @@ fn seqlock(iterations: u64, stamp_ns: u64) -> anyhow::Result<Vec<Steps>> {
         let pong = pong
             .join()
             .map_err(|_| anyhow!("the pong thread panicked"))?;
-        Ok(vec![
-            Steps {
-                transport: "seqlock (the physical limit)",
-                steps: stamps.medians(stamp_ns),
-            },
-            Steps {
-                transport: "seqlock (the physical limit)",
-                steps: pong,
-            },
-        ])
+        Ok(both_sides(
+            "seqlock (the physical limit)",
+            &stamps,
+            stamp_ns,
+            pong,
+        ))
     })
 }
 
