@@ -322,26 +322,15 @@ impl SocketCanBus {
                 revents: 0,
             },
         ];
-        let n_fds: libc::nfds_t = if also.is_some() { 2 } else { 1 };
-        let ts = libc::timespec {
-            tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
-            tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
-        };
-        // SAFETY: `n_fds` valid, writable pollfds (this socket's fd, and the caller's, open
-        // while it waits), a valid timespec, and a null signal mask (none changed).
-        let rc = unsafe { libc::ppoll(fds.as_mut_ptr(), n_fds, &ts, std::ptr::null()) };
-        if rc < 0 {
-            let err = io::Error::last_os_error();
-            if err.kind() == io::ErrorKind::Interrupted {
-                return Ok(Ready::default());
-            }
-            return Err(recv_error(&self.iface, err));
-        }
+        let n_fds = if also.is_some() { 2 } else { 1 };
+        // This socket's fd and the caller's are open while it waits.
+        let ready = runtime::clock::poll_fds(&mut fds[..n_fds], timeout)
+            .map_err(|err| recv_error(&self.iface, err))?;
         let readable =
             |fd: &libc::pollfd| fd.revents & (libc::POLLIN | libc::POLLERR | libc::POLLHUP) != 0;
         Ok(Ready {
-            bus: rc > 0 && readable(&fds[0]),
-            other: rc > 0 && also.is_some() && readable(&fds[1]),
+            bus: ready > 0 && readable(&fds[0]),
+            other: ready > 0 && also.is_some() && readable(&fds[1]),
         })
     }
 

@@ -335,20 +335,9 @@ pub(crate) fn wait_for_change<'a>(
         }),
         None => timeout = timeout.min(POLL_WITHOUT_PIDFD),
     }
-    let ts = libc::timespec {
-        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
-        tv_nsec: timeout.subsec_nanos() as libc::c_long,
-    };
-    // SAFETY: `fds` holds descriptors that live for the call; a signal or an error ends
-    // the wait early, which only makes the caller look sooner.
-    unsafe {
-        libc::ppoll(
-            fds.as_mut_ptr(),
-            fds.len() as libc::nfds_t,
-            &ts,
-            std::ptr::null(),
-        )
-    };
+    // The descriptors live for the call; a signal or an error ends the wait early, which
+    // only makes the caller look sooner.
+    let _ = runtime::clock::poll_fds(&mut fds, timeout);
 }
 
 /// SIGTERM every running child, wait up to 2 s, then SIGKILL and reap.

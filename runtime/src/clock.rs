@@ -17,15 +17,23 @@ pub fn process_cpu_ns() -> u64 {
     clock_ns(libc::CLOCK_PROCESS_CPUTIME_ID)
 }
 
-/// Reads one of the clocks Linux always has (the two above) in nanoseconds: the one
+/// CLOCK_MONOTONIC_COARSE [ns]: the clock of [`monotonic_ns`], up to one scheduler tick
+/// behind, read without the time-stamp counter (about 10 ns in the development VM against
+/// 30): for a give-up time seconds away, which needs no more.
+pub fn coarse_monotonic_ns() -> u64 {
+    clock_ns(libc::CLOCK_MONOTONIC_COARSE)
+}
+
+/// Reads one of the clocks Linux always has (the three above) in nanoseconds: the one
 /// `clock_gettime` call of the workspace.
 fn clock_ns(clock: libc::clockid_t) -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
     };
-    // SAFETY: `ts` is a valid, writable timespec; the callers pass CLOCK_MONOTONIC or
-    // CLOCK_PROCESS_CPUTIME_ID, which always exist on Linux, so the call cannot fail.
+    // SAFETY: `ts` is a valid, writable timespec; the callers pass CLOCK_MONOTONIC,
+    // CLOCK_MONOTONIC_COARSE or CLOCK_PROCESS_CPUTIME_ID, which always exist on Linux, so
+    // the call cannot fail.
     unsafe { libc::clock_gettime(clock, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
@@ -75,6 +83,35 @@ pub fn sleep_until_ns(deadline_ns: u64) {
             return;
         }
     }
+}
+
+/// Waits up to `timeout` until one of `fds` is ready (`ppoll`: a timeout to the nanosecond,
+/// unlike a socket timeout counted in scheduler ticks); returns how many are, 0 when the
+/// timeout passed or a signal ended the wait early (the caller looks and waits again).
+/// The one `ppoll` of the workspace.
+pub fn poll_fds(fds: &mut [libc::pollfd], timeout: std::time::Duration) -> std::io::Result<usize> {
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: `fds` is a valid, writable slice of pollfds (their descriptors are the
+    // caller's, open for the call), a valid timespec, and a null signal mask (none changed).
+    let rc = unsafe {
+        libc::ppoll(
+            fds.as_mut_ptr(),
+            fds.len() as libc::nfds_t,
+            &ts,
+            std::ptr::null(),
+        )
+    };
+    if rc < 0 {
+        let error = std::io::Error::last_os_error();
+        if error.kind() == std::io::ErrorKind::Interrupted {
+            return Ok(0);
+        }
+        return Err(error);
+    }
+    Ok(rc as usize)
 }
 
 /// Waits until `deadline_ns`: sleeps to `deadline_ns - spin_tail_ns`, then spins.

@@ -70,21 +70,6 @@ pub(crate) fn default_controller_wait() -> WaitStrategy {
 /// How long a peer waits for the measuring side's services.
 const PEER_STARTUP: std::time::Duration = std::time::Duration::from_secs(10);
 
-/// CLOCK_MONOTONIC_COARSE [ns]: the same clock as `monotonic_ns`, up to one scheduler tick
-/// behind, read without the time-stamp counter (about 10 ns here against 30). The give-up
-/// time of a receive needs no more, and reading the fine clock for it before every receive
-/// was a cost the seqlock row (whose `poll_until` reads no clock before 1024 polls) did not
-/// pay.
-fn coarse_monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes the timespec it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC_COARSE, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 /// The next value of `inbox` with `strategy`, or an error naming `what` after
 /// [`RECEIVE_TIMEOUT_NS`] (counted from a coarse clock, so at most a scheduler tick less).
 fn receive_within<I: Inbox>(
@@ -92,7 +77,9 @@ fn receive_within<I: Inbox>(
     strategy: WaitStrategy,
     what: &str,
 ) -> anyhow::Result<I::Item> {
-    let give_up_ns = coarse_monotonic_ns() + RECEIVE_TIMEOUT_NS;
+    // The coarse clock: reading the fine one before every receive was a cost the seqlock row
+    // (whose `poll_until` reads no clock before 1024 polls) did not pay.
+    let give_up_ns = runtime::clock::coarse_monotonic_ns() + RECEIVE_TIMEOUT_NS;
     receive_next(inbox, strategy, None, give_up_ns)?.ok_or_else(|| {
         anyhow!(
             "{what}: nothing received within {} s",

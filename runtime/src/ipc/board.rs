@@ -218,29 +218,17 @@ fn block_on<S: HilService>(
         std::thread::sleep(timeout);
         return Ok(());
     };
-    let mut poll = libc::pollfd {
+    // The listener's descriptor is open while the listener, which the caller holds, lives.
+    let mut poll = [libc::pollfd {
         fd: S::listener_fd(listener),
         events: libc::POLLIN,
         revents: 0,
-    };
-    let timeout = libc::timespec {
-        tv_sec: timeout.as_secs().min(i64::MAX as u64) as libc::time_t,
-        tv_nsec: timeout.subsec_nanos() as libc::c_long,
-    };
-    // SAFETY: one valid pollfd for the listener's descriptor (open while the listener, which
-    // the caller holds, lives), a valid timeout, no signal mask.
-    let ready = unsafe { libc::ppoll(&mut poll, 1, &timeout, std::ptr::null()) };
-    if ready < 0 {
-        let error = std::io::Error::last_os_error();
-        if error.kind() == std::io::ErrorKind::Interrupted {
-            return Ok(());
-        }
-        return Err(IpcError::Transfer {
-            op: "wait",
-            service: service.to_string(),
-            source: Box::new(error),
-        });
-    }
+    }];
+    let ready = crate::clock::poll_fds(&mut poll, timeout).map_err(|error| IpcError::Transfer {
+        op: "wait",
+        service: service.to_string(),
+        source: Box::new(error),
+    })?;
     if ready > 0 {
         drain(Some(listener), service)?;
     }

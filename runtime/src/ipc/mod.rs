@@ -319,9 +319,9 @@ pub type StreamMonitors<S> = (Receiver<S, Sample>, Receiver<S, Command>);
 /// The control path is on boards (latest value only; an iceoryx2 blackboard for the ports
 /// and a lane for the value): the sample board, which the plant writes and the controllers
 /// read, and one command board per controller id, which that controller writes and the
-/// plant reads; an event per direction wakes a blocked reader. Everything that must reach a recorder is on streams
-/// (publish-subscribe with deep buffers): the Samples, the Commands the plant received,
-/// Telemetry, and the recorders' progress.
+/// plant reads; an event per direction wakes a blocked reader. Everything that must reach
+/// a recorder is on streams (publish-subscribe with deep buffers): the Samples, the
+/// Commands the plant received, Telemetry, and the recorders' progress.
 pub struct HilServices<S: HilService> {
     /// Names of the services.
     pub names: InstanceNames,
