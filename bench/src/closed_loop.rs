@@ -1,9 +1,10 @@
 //! `hil bench loop`: the full closed loop (plant-server and controller processes, as
 //! `hil run` starts them) in realtime mode at several rates, plus lockstep throughput.
 //!
-//! Per rate it first paces the same number of ticks with the plant's pacing alone (the
-//! baseline, `baseline.rs`: no IPC, no plant, like cyclictest), then runs the loop, so both
-//! see the same machine. It prints, in the style of cyclictest, how many cycles were
+//! Per rate it paces the same number of ticks with the plant's pacing alone (the
+//! baseline, `baseline.rs`: no IPC, no plant, like cyclictest), the same on every CPU of the
+//! loop, and runs the loop, in rounds (`--rounds`) whose order turns, so that all three see
+//! the same machine as it changes; the tables pool the rounds and list each. It prints, in the style of cyclictest, how many cycles were
 //! answered (`samples N/N, lost L`), the deadline-miss rate, tick lateness and round-trip
 //! percentiles, the loop's miss rate and lateness next to the baseline's with their ratio,
 //! and finally the highest rate whose miss rate stayed below 1e-4. It starts with
@@ -21,6 +22,10 @@ use launch::{resolve_scenario, run_scenario, Display, RunArgs, RunOptions};
 
 /// A miss rate below this counts as holding the rate.
 const MAX_MISS_RATE: f64 = 1e-4;
+/// Longest realtime run per rate and round [s]: a baseline at 20 kHz keeps 96 MB per CPU.
+const MAX_DURATION_S: f64 = 600.0;
+/// Most rounds per rate.
+const MAX_ROUNDS: usize = 100;
 /// The loop meets its target when its miss rate is at most this many times the baseline's.
 const MAX_MISS_RATIO: f64 = 1.2;
 
@@ -33,6 +38,11 @@ pub struct LoopArgs {
     /// Simulated (and wall-clock) duration of each realtime run [s].
     #[arg(long, default_value_t = 2.0)]
     pub duration_s: f64,
+    /// Rounds per rate: each round runs the baseline, the baseline on the loop's CPUs and
+    /// the loop once, in an order that turns from round to round; the tables pool the
+    /// rounds (miss counts summed) and list each round's ratio.
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
     /// The controller's wait strategy in the realtime runs (`run.controller_wait`: `auto`,
     /// `spin`, `block`, `spin-then-block[:US]`, `predictive[:GUARD_US[:SPIN_US]]`); the default
     /// scenario's (`auto`) if absent.
@@ -128,11 +138,12 @@ fn measure_display_cost(pairs: usize, duration_s: f64, quiet: bool) -> anyhow::R
     })
 }
 
-/// One realtime rate.
+/// One realtime rate, its rounds pooled: counts and rates are sums over the rounds;
+/// lateness and round-trip percentiles are the median of the rounds' (maxima the largest).
 #[derive(Debug, Clone, Serialize)]
 struct LoopRow {
     rate_hz: f64,
-    /// Cycles on the clock (`RunReport::timed_cycles`).
+    /// Cycles on the clock (`RunReport::timed_cycles`), all rounds.
     cycles: u64,
     /// Cycles whose round trip was measured (a command answered the sample).
     samples: u64,
@@ -160,8 +171,9 @@ struct LoopRow {
     round_trip_p99_ns: u64,
     round_trip_p999_ns: u64,
     round_trip_max_ns: u64,
+    /// The first fault of a round, with the round.
     fault: Option<String>,
-    /// The plant's pacing alone at this rate, measured just before the loop.
+    /// The plant's pacing alone at this rate, its rounds pooled like the loop's.
     baseline: BaselineRow,
     /// Loop miss rate / baseline miss rate; `None` when the baseline missed nothing.
     miss_rate_ratio: Option<f64>,
@@ -177,11 +189,27 @@ struct LoopRow {
     loop_cpus_miss_rate_ratio: Option<f64>,
     /// Loop miss rate at most [`MAX_MISS_RATIO`] times `baseline_loop_cpus`'.
     meets_loop_cpus_miss_ratio: bool,
+    /// Each round on its own.
+    rounds: Vec<RoundRow>,
+}
+
+/// One round of a rate: the miss rates of its three runs.
+#[derive(Debug, Clone, Serialize)]
+struct RoundRow {
+    miss_rate: f64,
+    baseline_miss_rate: f64,
+    baseline_loop_cpus_miss_rate: f64,
+    /// Loop / baseline; `None` when the baseline missed nothing.
+    miss_rate_ratio: Option<f64>,
+    /// Loop / baseline on the loop's CPUs; `None` when it missed nothing.
+    loop_cpus_miss_rate_ratio: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
 struct LoopTable {
     duration_s: f64,
+    /// Rounds per rate (`--rounds`).
+    rounds: usize,
     /// What the machine offers for real-time runs.
     rt_check: runtime::clock::RtAvailability,
     /// `/proc/loadavg` before the first and after the last run.
@@ -251,11 +279,16 @@ fn validate(args: &LoopArgs) -> anyhow::Result<()> {
             args.display_duration_s
         );
     }
-    if !(args.duration_s.is_finite() && args.duration_s > 0.0) {
+    if !(args.duration_s.is_finite() && args.duration_s > 0.0 && args.duration_s <= MAX_DURATION_S)
+    {
         anyhow::bail!(
-            "--duration-s: must be a positive number of seconds (got {})",
+            "--duration-s: must be a positive number of seconds, at most {MAX_DURATION_S} \
+             (got {}; the baseline keeps every tick's lateness, 8 bytes per tick and CPU)",
             args.duration_s
         );
+    }
+    if !(1..=MAX_ROUNDS).contains(&args.rounds) {
+        anyhow::bail!("--rounds: must be 1 to {MAX_ROUNDS} (got {})", args.rounds);
     }
     Ok(())
 }
@@ -265,6 +298,163 @@ fn validate(args: &LoopArgs) -> anyhow::Result<()> {
 fn miss_ratio(loop_rate: f64, baseline_rate: f64) -> (Option<f64>, bool) {
     let ratio = (baseline_rate > 0.0).then(|| loop_rate / baseline_rate);
     (ratio, loop_rate <= MAX_MISS_RATIO * baseline_rate)
+}
+
+/// The median of `values` (`0` for none), for percentiles pooled over rounds.
+fn median_u64(values: impl IntoIterator<Item = u64>) -> u64 {
+    let mut values: Vec<u64> = values.into_iter().collect();
+    values.sort_unstable();
+    match values.len() {
+        0 => 0,
+        n if n % 2 == 1 => values[n / 2],
+        n => (values[n / 2 - 1] + values[n / 2]) / 2,
+    }
+}
+
+/// The rounds of a baseline as one row: counts summed, the longest run the longest,
+/// percentiles the median of the rounds' (the maximum the largest), each warning once.
+fn pool_baseline(rounds: &[BaselineRow]) -> BaselineRow {
+    let cycles: u64 = rounds.iter().map(|r| r.cycles).sum();
+    let deadline_misses: u64 = rounds.iter().map(|r| r.deadline_misses).sum();
+    let mut rt_warnings: Vec<String> = Vec::new();
+    for warning in rounds.iter().flat_map(|r| &r.rt_warnings) {
+        if !rt_warnings.contains(warning) {
+            rt_warnings.push(warning.clone());
+        }
+    }
+    BaselineRow {
+        cycles,
+        deadline_misses,
+        miss_rate: deadline_misses as f64 / cycles.max(1) as f64,
+        miss_runs: rounds.iter().map(|r| r.miss_runs).sum(),
+        longest_miss_run: rounds.iter().map(|r| r.longest_miss_run).max().unwrap_or(0),
+        tick_lateness_p50_ns: median_u64(rounds.iter().map(|r| r.tick_lateness_p50_ns)),
+        tick_lateness_p99_ns: median_u64(rounds.iter().map(|r| r.tick_lateness_p99_ns)),
+        tick_lateness_p999_ns: median_u64(rounds.iter().map(|r| r.tick_lateness_p999_ns)),
+        tick_lateness_max_ns: rounds
+            .iter()
+            .map(|r| r.tick_lateness_max_ns)
+            .max()
+            .unwrap_or(0),
+        cpus: rounds.first().map(|r| r.cpus.clone()).unwrap_or_default(),
+        rt_warnings,
+    }
+}
+
+/// Percentiles of several rounds: the median of the rounds' (the maximum the largest).
+struct Pooled {
+    p50: u64,
+    p99: u64,
+    p999: u64,
+    max: u64,
+}
+
+impl Pooled {
+    fn of<'a>(rounds: impl Iterator<Item = &'a runtime::stats::Percentiles>) -> Self {
+        let rounds: Vec<_> = rounds.collect();
+        let median =
+            |f: fn(&runtime::stats::Percentiles) -> u64| median_u64(rounds.iter().map(|p| f(p)));
+        Self {
+            p50: median(|p| p.p50),
+            p99: median(|p| p.p99),
+            p999: median(|p| p.p999),
+            max: rounds.iter().map(|p| p.max).max().unwrap_or(0),
+        }
+    }
+}
+
+/// A rate's row from its rounds (the three lists are as long as each other).
+fn loop_row(rate_hz: f64, runs: RateRuns) -> LoopRow {
+    let reports = &runs.loops;
+    let rounds: Vec<RoundRow> = reports
+        .iter()
+        .zip(&runs.baseline)
+        .zip(&runs.baseline_loop_cpus)
+        .map(|((report, base), base_all)| {
+            let miss_rate = report.deadline_misses as f64 / report.timed_cycles().max(1) as f64;
+            RoundRow {
+                miss_rate,
+                baseline_miss_rate: base.miss_rate,
+                baseline_loop_cpus_miss_rate: base_all.miss_rate,
+                miss_rate_ratio: miss_ratio(miss_rate, base.miss_rate).0,
+                loop_cpus_miss_rate_ratio: miss_ratio(miss_rate, base_all.miss_rate).0,
+            }
+        })
+        .collect();
+    let sum = |f: fn(&RunReport) -> u64| reports.iter().map(f).sum::<u64>();
+    let timed = sum(RunReport::timed_cycles);
+    let samples = sum(|r| r.round_trip_ns.count);
+    let deadline_misses = sum(|r| r.deadline_misses);
+    let late_tick_misses = sum(|r| r.late_tick_misses);
+    let per_cycle = |n: u64| n as f64 / timed.max(1) as f64;
+    let miss_rate = per_cycle(deadline_misses);
+    let late = Pooled::of(reports.iter().map(|r| &r.tick_lateness_ns));
+    let rtt = Pooled::of(reports.iter().map(|r| &r.round_trip_ns));
+    let baseline = pool_baseline(&runs.baseline);
+    let baseline_loop_cpus = pool_baseline(&runs.baseline_loop_cpus);
+    let (miss_rate_ratio, meets_miss_ratio) = miss_ratio(miss_rate, baseline.miss_rate);
+    let (loop_cpus_miss_rate_ratio, meets_loop_cpus_miss_ratio) =
+        miss_ratio(miss_rate, baseline_loop_cpus.miss_rate);
+    LoopRow {
+        rate_hz,
+        cycles: timed,
+        samples,
+        lost: timed.saturating_sub(samples),
+        deadline_misses,
+        late_tick_misses,
+        late_commands: sum(|r| r.late_commands),
+        miss_rate,
+        miss_runs: sum(|r| r.miss_runs),
+        longest_miss_run: reports
+            .iter()
+            .map(|r| r.longest_miss_run)
+            .max()
+            .unwrap_or(0),
+        late_tick_miss_rate: per_cycle(late_tick_misses),
+        answer_miss_rate: per_cycle(deadline_misses - late_tick_misses),
+        tick_lateness_p50_ns: late.p50,
+        tick_lateness_p99_ns: late.p99,
+        tick_lateness_p999_ns: late.p999,
+        tick_lateness_max_ns: late.max,
+        round_trip_p50_ns: rtt.p50,
+        round_trip_p99_ns: rtt.p99,
+        round_trip_p999_ns: rtt.p999,
+        round_trip_max_ns: rtt.max,
+        fault: reports
+            .iter()
+            .enumerate()
+            .find_map(|(i, r)| r.fault.as_ref().map(|f| format!("round {}: {f}", i + 1))),
+        miss_rate_ratio,
+        meets_miss_ratio,
+        tick_lateness_p999_ratio: late.p999 as f64 / baseline.tick_lateness_p999_ns.max(1) as f64,
+        baseline,
+        baseline_loop_cpus,
+        loop_cpus_miss_rate_ratio,
+        meets_loop_cpus_miss_ratio,
+        rounds,
+    }
+}
+
+/// The three runs of a rate, in the order of round `round` (rotated, so that over three
+/// rounds each takes each place once and none always follows the same one).
+fn round_order(round: usize) -> [RunKind; 3] {
+    let kinds = [RunKind::Baseline, RunKind::BaselineLoopCpus, RunKind::Loop];
+    core::array::from_fn(|i| kinds[(i + round) % 3])
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RunKind {
+    Baseline,
+    BaselineLoopCpus,
+    Loop,
+}
+
+/// What the rounds of one rate measured.
+#[derive(Default)]
+struct RateRuns {
+    baseline: Vec<BaselineRow>,
+    baseline_loop_cpus: Vec<BaselineRow>,
+    loops: Vec<RunReport>,
 }
 
 /// `hil bench loop`.
@@ -298,12 +488,6 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
                 .controller_wait(0, runtime::clock::online_cpus())
                 .to_string()
         });
-        if !args.json {
-            eprintln!(
-                "hil bench loop: baseline (pacing alone) {rate_hz} Hz for {} s",
-                args.duration_s
-            );
-        }
         let baseline_of = |roles: Vec<Role>| {
             run_baseline(&BaselineConfig {
                 rate_hz,
@@ -314,70 +498,52 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
                 roles,
             })
         };
-        let baseline =
-            baseline_of(vec![Role::Plant]).with_context(|| format!("baseline at {rate_hz} Hz"))?;
         let loop_roles: Vec<Role> = std::iter::once(Role::Plant)
             .chain((0..scenario.controllers.len()).map(Role::Controller))
             .collect();
-        if !args.json {
-            eprintln!(
-                "hil bench loop: baseline on every CPU of the loop ({} threads) {rate_hz} Hz \
-                 for {} s",
-                loop_roles.len(),
-                args.duration_s
-            );
+        let mut runs = RateRuns::default();
+        for round in 0..args.rounds {
+            for kind in round_order(round) {
+                let what = match kind {
+                    RunKind::Baseline => "baseline (pacing alone)".to_string(),
+                    RunKind::BaselineLoopCpus => format!(
+                        "baseline on every CPU of the loop ({} threads)",
+                        loop_roles.len()
+                    ),
+                    RunKind::Loop => "realtime".to_string(),
+                };
+                if !args.json {
+                    eprintln!(
+                        "hil bench loop: round {} of {}: {what} {rate_hz} Hz for {} s",
+                        round + 1,
+                        args.rounds,
+                        args.duration_s
+                    );
+                }
+                let context = || format!("{what} at {rate_hz} Hz, round {}", round + 1);
+                match kind {
+                    RunKind::Baseline => runs
+                        .baseline
+                        .push(baseline_of(vec![Role::Plant]).with_context(context)?),
+                    RunKind::BaselineLoopCpus => runs
+                        .baseline_loop_cpus
+                        .push(baseline_of(loop_roles.clone()).with_context(context)?),
+                    RunKind::Loop => runs.loops.push(run_once(&scenario).with_context(context)?),
+                }
+            }
         }
-        let baseline_loop_cpus = baseline_of(loop_roles)
-            .with_context(|| format!("baseline on the loop's CPUs at {rate_hz} Hz"))?;
+        let row = loop_row(rate_hz, runs);
         if !args.json {
-            for warning in &baseline.rt_warnings {
+            for warning in row
+                .baseline
+                .rt_warnings
+                .iter()
+                .chain(&row.baseline_loop_cpus.rt_warnings)
+            {
                 eprintln!("hil bench loop: baseline: warning: {warning}");
             }
-            eprintln!(
-                "hil bench loop: realtime {rate_hz} Hz for {} s",
-                args.duration_s
-            );
         }
-        let report =
-            run_once(&scenario).with_context(|| format!("realtime run at {rate_hz} Hz"))?;
-        let (rtt, late) = (report.round_trip_ns, report.tick_lateness_ns);
-        let timed = report.timed_cycles();
-        let per_cycle = |n: u64| n as f64 / timed.max(1) as f64;
-        let miss_rate = per_cycle(report.deadline_misses);
-        let (miss_rate_ratio, meets_miss_ratio) = miss_ratio(miss_rate, baseline.miss_rate);
-        let (loop_cpus_miss_rate_ratio, meets_loop_cpus_miss_ratio) =
-            miss_ratio(miss_rate, baseline_loop_cpus.miss_rate);
-        rows.push(LoopRow {
-            rate_hz,
-            cycles: timed,
-            samples: rtt.count,
-            lost: timed.saturating_sub(rtt.count),
-            deadline_misses: report.deadline_misses,
-            late_tick_misses: report.late_tick_misses,
-            late_commands: report.late_commands,
-            miss_rate,
-            miss_runs: report.miss_runs,
-            longest_miss_run: report.longest_miss_run,
-            late_tick_miss_rate: per_cycle(report.late_tick_misses),
-            answer_miss_rate: per_cycle(report.deadline_misses - report.late_tick_misses),
-            tick_lateness_p50_ns: late.p50,
-            tick_lateness_p99_ns: late.p99,
-            tick_lateness_p999_ns: late.p999,
-            tick_lateness_max_ns: late.max,
-            round_trip_p50_ns: rtt.p50,
-            round_trip_p99_ns: rtt.p99,
-            round_trip_p999_ns: rtt.p999,
-            round_trip_max_ns: rtt.max,
-            fault: report.fault.clone(),
-            miss_rate_ratio,
-            meets_miss_ratio,
-            tick_lateness_p999_ratio: late.p999 as f64
-                / baseline.tick_lateness_p999_ns.max(1) as f64,
-            baseline,
-            baseline_loop_cpus,
-            loop_cpus_miss_rate_ratio,
-            meets_loop_cpus_miss_ratio,
-        });
+        rows.push(row);
     }
     if !args.json {
         eprintln!(
@@ -400,6 +566,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         .reduce(f64::max);
     let table = LoopTable {
         duration_s: args.duration_s,
+        rounds: args.rounds,
         rt_check,
         load_average_start,
         load_average_end: load_average(),
@@ -420,7 +587,12 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
 
 fn render(table: &LoopTable) -> String {
     let mut out = format!(
-        "Closed loop (default scenario, realtime, {} s per rate; us)\n\n",
+        "Closed loop (default scenario, realtime, {} round{} of {} s per rate; us). Each \
+         round runs the loop and both baselines once, in an order that turns from round to \
+         round; the tables pool the rounds: counts summed, percentiles the median of the \
+         rounds' (max the largest)\n\n",
+        table.rounds,
+        if table.rounds == 1 { "" } else { "s" },
         table.duration_s
     );
     out.push_str(&format!(
@@ -564,6 +736,32 @@ fn render(table: &LoopTable) -> String {
         ]);
     }
     out.push_str(&against_all.into_text());
+    if table.rounds > 1 {
+        out.push_str("\nEach round (miss rates; ratio: loop / baseline)\n\n");
+        let mut each = MarkdownTable::new(&[
+            "rate Hz",
+            "round",
+            "loop",
+            "baseline",
+            "ratio",
+            "baseline loop CPUs",
+            "ratio",
+        ]);
+        for row in &table.rows {
+            for (i, round) in row.rounds.iter().enumerate() {
+                each.row([
+                    format!("{:.0}", row.rate_hz),
+                    (i + 1).to_string(),
+                    format!("{:.1e}", round.miss_rate),
+                    format!("{:.1e}", round.baseline_miss_rate),
+                    ratio_text(round.miss_rate_ratio, round.miss_rate),
+                    format!("{:.1e}", round.baseline_loop_cpus_miss_rate),
+                    ratio_text(round.loop_cpus_miss_rate_ratio, round.miss_rate),
+                ]);
+            }
+        }
+        out.push_str(&each.into_text());
+    }
     out.push_str(&format!(
         "\nhighest rate with miss rate < {MAX_MISS_RATE:.0e}: {}\n",
         table
@@ -632,6 +830,7 @@ mod tests {
         LoopArgs {
             rates_hz,
             duration_s,
+            rounds: 3,
             controller_wait: None,
             fifo_priority: None,
             display_pairs: 0,
@@ -653,6 +852,69 @@ mod tests {
         bad_display.display_duration_s = f64::INFINITY;
         let error = validate(&bad_display).unwrap_err().to_string();
         assert!(error.starts_with("--display-duration-s"), "{error}");
+        let error = validate(&args(vec![1000.0], 601.0))
+            .unwrap_err()
+            .to_string();
+        assert!(error.starts_with("--duration-s"), "{error}");
+        for rounds in [0, 101] {
+            let mut bad_rounds = args(vec![1000.0], 2.0);
+            bad_rounds.rounds = rounds;
+            let error = validate(&bad_rounds).unwrap_err().to_string();
+            assert!(error.starts_with("--rounds"), "{error}");
+        }
+    }
+
+    #[test]
+    fn over_three_rounds_each_run_takes_each_place_once() {
+        let orders: Vec<[RunKind; 3]> = (0..3).map(round_order).collect();
+        for place in 0..3 {
+            let mut kinds: Vec<RunKind> = orders.iter().map(|o| o[place]).collect();
+            kinds.dedup();
+            assert_eq!(kinds.len(), 3, "{orders:?}");
+        }
+        for order in &orders {
+            for kind in [RunKind::Baseline, RunKind::BaselineLoopCpus, RunKind::Loop] {
+                assert!(order.contains(&kind), "{order:?}");
+            }
+        }
+        assert_eq!(round_order(3), round_order(0));
+    }
+
+    fn baseline_row(cycles: u64, misses: u64, runs: u64, longest: u64, p999: u64) -> BaselineRow {
+        BaselineRow {
+            cycles,
+            deadline_misses: misses,
+            miss_rate: misses as f64 / cycles as f64,
+            miss_runs: runs,
+            longest_miss_run: longest,
+            tick_lateness_p50_ns: 100,
+            tick_lateness_p99_ns: 1_000,
+            tick_lateness_p999_ns: p999,
+            tick_lateness_max_ns: 10 * p999,
+            cpus: vec![Some(0), Some(1)],
+            rt_warnings: vec!["no SCHED_FIFO".to_string()],
+        }
+    }
+
+    #[test]
+    fn pooled_rounds_sum_their_counts_and_take_the_median_percentile() {
+        let pooled = pool_baseline(&[
+            baseline_row(1000, 0, 0, 0, 5_000),
+            baseline_row(1000, 30, 2, 25, 90_000),
+            baseline_row(1000, 6, 3, 2, 20_000),
+        ]);
+        assert_eq!((pooled.cycles, pooled.deadline_misses), (3000, 36));
+        assert!((pooled.miss_rate - 0.012).abs() < 1e-12);
+        assert_eq!((pooled.miss_runs, pooled.longest_miss_run), (5, 25));
+        assert_eq!(pooled.tick_lateness_p999_ns, 20_000);
+        assert_eq!(pooled.tick_lateness_max_ns, 900_000);
+        assert_eq!(
+            pooled.rt_warnings,
+            vec!["no SCHED_FIFO"],
+            "each warning once"
+        );
+        assert_eq!(median_u64([4, 1, 3, 2]), 2);
+        assert_eq!(median_u64([]), 0);
     }
 
     #[test]

@@ -158,7 +158,7 @@ fn transport_bench_measures_every_round_trip_in_rounds_and_its_ratios_are_those_
 }
 
 #[test]
-fn loop_bench_splits_its_misses_into_late_ticks_and_late_answers() {
+fn loop_bench_splits_its_misses_into_late_ticks_and_late_answers_and_pools_its_rounds() {
     let out = hil_ok(&[
         "bench",
         "loop",
@@ -167,12 +167,14 @@ fn loop_bench_splits_its_misses_into_late_ticks_and_late_answers() {
         "1000",
         "--duration-s",
         "0.3",
+        "--rounds",
+        "2",
         "--display-pairs",
         "0",
     ]);
     let table = json(&out);
     let row = &table["rows"][0];
-    assert_eq!(row["cycles"], 299, "cycle 0 starts the clock: {row}");
+    assert_eq!(row["cycles"], 2 * 299, "cycle 0 starts the clock: {row}");
     let misses = row["deadline_misses"].as_u64().unwrap();
     let late_ticks = row["late_tick_misses"].as_u64().unwrap();
     assert!(late_ticks <= misses, "{row}");
@@ -182,10 +184,27 @@ fn loop_bench_splits_its_misses_into_late_ticks_and_late_answers() {
         "{row}"
     );
     assert!(
-        (rate("late_tick_miss_rate") - late_ticks as f64 / 299.0).abs() < 1e-12,
+        (rate("late_tick_miss_rate") - late_ticks as f64 / 598.0).abs() < 1e-12,
         "{row}"
     );
-    assert_eq!(row["baseline"]["cycles"], 300, "{row}");
+    for baseline in ["baseline", "baseline_loop_cpus"] {
+        assert_eq!(row[baseline]["cycles"], 2 * 300, "{row}");
+    }
+    // The pooled rates are the rounds' counts summed: their mean, as the rounds are alike.
+    let rounds = row["rounds"].as_array().expect("rounds");
+    assert_eq!(rounds.len(), 2, "{row}");
+    let mean = |key: &str| rounds.iter().map(|r| r[key].as_f64().unwrap()).sum::<f64>() / 2.0;
+    assert!(
+        (mean("miss_rate") - rate("miss_rate")).abs() < 1e-12,
+        "{row}"
+    );
+    assert!(
+        (mean("baseline_loop_cpus_miss_rate")
+            - row["baseline_loop_cpus"]["miss_rate"].as_f64().unwrap())
+        .abs()
+            < 1e-12,
+        "{row}"
+    );
 }
 
 #[test]
