@@ -73,6 +73,10 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
         if let Some(warning) = runtime::clock::check_rt().warning() {
             eprintln!("plant-server: warning: {warning}");
         }
+        let n_cpus = runtime::clock::online_cpus();
+        for warning in scenario.wait_warnings(n_cpus, runtime::clock::rt_throttle()) {
+            eprintln!("plant-server: warning: {warning}");
+        }
     }
     let options = ServerOptions {
         instance,

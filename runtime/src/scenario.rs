@@ -307,7 +307,8 @@ fn default_plant_wait() -> WaitStrategy {
 }
 
 /// `run.controller_wait = "auto"` (the default): [`AUTO_WAIT_SPINNING`] when the plant and
-/// every controller can each have a CPU of their own, else `block`. Measured on two cores
+/// every controller can each have a CPU of their own (under SCHED_FIFO with RT throttling,
+/// with the guard `run.spin_tail_us`: [`Scenario::controller_wait_on`]), else `block`. Measured on two cores
 /// (`hil bench scaling`): with one controller the predictive wait gives a 1.5 us round
 /// trip; with two or more, spinning controllers take the CPU from the processes they wait
 /// for and the round trip jumps to about 1 ms, while blocking waits stay near 30 us.
@@ -931,13 +932,84 @@ impl Scenario {
     }
 
     /// The wait strategy of controller `index` (its own `wait`, else `run.controller_wait`),
-    /// with `auto` resolved for this scenario's controllers on `n_cpus` CPUs.
+    /// with `auto` resolved for this scenario's controllers on `n_cpus` CPUs of this
+    /// machine (its RT throttling read from `/proc`: [`Scenario::controller_wait_on`]).
     pub fn controller_wait(&self, index: usize, n_cpus: usize) -> WaitStrategy {
-        self.controllers
+        self.controller_wait_on(index, n_cpus, crate::clock::rt_throttle())
+    }
+
+    /// One warning per controller whose wait spins through every period while it runs
+    /// SCHED_FIFO under RT throttling (`rt_throttle`: the share of each second SCHED_FIFO
+    /// tasks may run): it uses its CPU all the time, so the kernel stops it for the rest of
+    /// each second, a run of deadline misses every second (`auto` avoids it:
+    /// [`Scenario::controller_wait_on`]). Realtime runs only.
+    pub fn wait_warnings(&self, n_cpus: usize, rt_throttle: Option<f64>) -> Vec<String> {
+        let (Some(share), Some(_)) = (rt_throttle, self.run.rt.fifo_priority) else {
+            return Vec::new();
+        };
+        if self.run.mode != Mode::Realtime {
+            return Vec::new();
+        }
+        let period_ns = crate::clock::period_ns(self.run.rate_hz);
+        (0..self.controllers.len())
+            .filter_map(|index| {
+                let wait = self.controller_wait_on(index, n_cpus, rt_throttle);
+                let spins_ns = match wait {
+                    WaitStrategy::Spin => u64::MAX,
+                    WaitStrategy::Block => 0,
+                    WaitStrategy::SpinThenBlock { spin_us } => spin_us.saturating_mul(1000),
+                    WaitStrategy::Predictive { guard_us, .. } => guard_us.saturating_mul(1000),
+                };
+                (spins_ns >= period_ns).then(|| {
+                    format!(
+                        "controller[{index}] (id {}): wait {wait} spins through every {} us \
+                         period at {} Hz under SCHED_FIFO, and RT throttling stops SCHED_FIFO \
+                         tasks after {:.0} % of each second: a run of deadline misses every \
+                         second (`auto`, or a predictive guard under the period, sleeps part of \
+                         each period; or `sysctl kernel.sched_rt_runtime_us=-1` on a machine \
+                         whose loop CPUs are isolated)",
+                        self.controllers[index].id,
+                        period_ns / 1000,
+                        self.run.rate_hz,
+                        100.0 * share
+                    )
+                })
+            })
+            .collect()
+    }
+
+    /// [`Scenario::controller_wait`] on a machine whose kernel lets SCHED_FIFO tasks run
+    /// `rt_throttle` of each second (`None`: no throttling).
+    ///
+    /// Where `auto` spins ([`AUTO_WAIT_SPINNING`]) and the controllers run SCHED_FIFO
+    /// (`run.rt.fifo_priority`) under RT throttling, the guard is `run.spin_tail_us` (at most
+    /// the spinning guard): the controller wakes as early before the expected Sample as the
+    /// plant wakes before its tick, so it sleeps part of every period like the plant. With
+    /// the 150 us guard it never slept at 10 kHz and above, used its CPU all the time, and
+    /// the kernel stopped it for 50 ms of each second (measured: miss rate 3.2e-2 at 10 kHz
+    /// and 3.6e-2 at 20 kHz, a fault stop after 1000 misses in a row).
+    pub fn controller_wait_on(
+        &self,
+        index: usize,
+        n_cpus: usize,
+        rt_throttle: Option<f64>,
+    ) -> WaitStrategy {
+        let wait = self
+            .controllers
             .get(index)
             .and_then(|c| c.wait)
-            .unwrap_or(self.run.controller_wait)
-            .resolve(self.controllers.len(), n_cpus)
+            .unwrap_or(self.run.controller_wait);
+        let strategy = wait.resolve(self.controllers.len(), n_cpus);
+        let throttled = self.run.rt.fifo_priority.is_some() && rt_throttle.is_some();
+        match (wait, strategy) {
+            (ControllerWait::Auto, WaitStrategy::Predictive { guard_us, spin_us }) if throttled => {
+                WaitStrategy::Predictive {
+                    guard_us: guard_us.min(self.run.spin_tail_us),
+                    spin_us,
+                }
+            }
+            _ => strategy,
+        }
     }
 
     /// Number of cycles of the run.
@@ -1126,6 +1198,66 @@ mod tests {
         assert_eq!(s.controller_wait(0, 2), spinning);
         s.controllers[0].wait = Some(ControllerWait::Fixed(WaitStrategy::Block));
         assert_eq!(s.controller_wait(0, 64), WaitStrategy::Block);
+    }
+
+    #[test]
+    fn auto_under_rt_throttling_wakes_the_controller_as_early_as_the_plants_spin_tail() {
+        let mut s = Scenario::default_scenario();
+        let throttled = Some(0.95);
+        // The normal scheduler is not throttled: the spinning guard stays.
+        assert_eq!(s.controller_wait_on(0, 2, throttled), AUTO_WAIT_SPINNING);
+        s.run.rt.fifo_priority = Some(80);
+        s.run.spin_tail_us = 40;
+        assert_eq!(
+            s.controller_wait_on(0, 2, throttled),
+            WaitStrategy::Predictive {
+                guard_us: 40,
+                spin_us: 300
+            }
+        );
+        // No throttling (sched_rt_runtime_us = -1), or more processes than CPUs: as before.
+        assert_eq!(s.controller_wait_on(0, 2, None), AUTO_WAIT_SPINNING);
+        assert_eq!(s.controller_wait_on(0, 1, throttled), WaitStrategy::Block);
+        // A tail longer than the guard keeps the guard.
+        s.run.spin_tail_us = 500;
+        assert_eq!(s.controller_wait_on(0, 2, throttled), AUTO_WAIT_SPINNING);
+        // A strategy the scenario names is kept whatever the machine.
+        s.run.spin_tail_us = 40;
+        s.run.controller_wait = ControllerWait::Fixed(AUTO_WAIT_SPINNING);
+        assert_eq!(s.controller_wait_on(0, 2, throttled), AUTO_WAIT_SPINNING);
+    }
+
+    #[test]
+    fn a_controller_that_spins_through_every_period_under_rt_throttling_is_warned_about() {
+        let mut s = Scenario::default_scenario();
+        s.run.mode = Mode::Realtime;
+        s.run.rate_hz = 10_000.0;
+        s.run.rt.fifo_priority = Some(80);
+        let throttled = Some(0.95);
+        // `auto` sleeps part of each period under throttling: nothing to say.
+        assert!(s.wait_warnings(2, throttled).is_empty());
+        s.run.controller_wait = ControllerWait::Fixed(AUTO_WAIT_SPINNING);
+        let warnings = s.wait_warnings(2, throttled);
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(
+            warnings[0].starts_with(
+                "controller[0] (id 1): wait predictive:150:300 spins through every 100 us period"
+            ),
+            "{warnings:?}"
+        );
+        assert!(warnings[0].contains("95 %"), "{warnings:?}");
+        // A guard shorter than the period sleeps; at 5 kHz 150 us is.
+        s.run.rate_hz = 5_000.0;
+        assert!(s.wait_warnings(2, throttled).is_empty());
+        s.run.controller_wait = ControllerWait::Fixed(WaitStrategy::Spin);
+        assert_eq!(s.wait_warnings(2, throttled).len(), 1);
+        // No throttling, the normal scheduler, or lockstep: nothing is stopped.
+        assert!(s.wait_warnings(2, None).is_empty());
+        s.run.rt.fifo_priority = None;
+        assert!(s.wait_warnings(2, throttled).is_empty());
+        s.run.rt.fifo_priority = Some(80);
+        s.run.mode = Mode::Lockstep;
+        assert!(s.wait_warnings(2, throttled).is_empty());
     }
 
     #[test]
