@@ -380,6 +380,25 @@ struct CommandBoard<S: HilService> {
     board: blackboard::PortFactory<S, u64>,
 }
 
+impl<S: HilService> CommandBoard<S> {
+    /// Looks up the board's writer for the origin of its values (on its first value and
+    /// after a new writer: out of the hot path, which it would otherwise bloat).
+    #[cold]
+    #[inline(never)]
+    fn look_up_writer(&mut self) {
+        self.origin = board_writers::<S>(&self.board)
+            .first()
+            .map(|&(publisher_id, pid)| Origin {
+                publisher_id,
+                node_id: 0,
+                pid,
+                board: Some(self.id),
+            })
+            // The writer left after posting: keep the one seen last.
+            .or(self.origin);
+    }
+}
+
 /// The plant's reader of every command board, round robin, with the event that wakes it.
 pub struct CommandBoards<S: HilService> {
     boards: Vec<CommandBoard<S>>,
@@ -425,7 +444,7 @@ impl<S: HilService> Inbox for CommandBoards<S> {
 
     /// The next new Command of any board, taking the boards in turn so that none starves;
     /// its origin names the board and its writer.
-    #[inline]
+    #[inline(always)]
     fn try_take(&mut self) -> Result<Option<(Command, Origin)>, IpcError> {
         let n = self.boards.len();
         // Counted up and wrapped: no division per take.
@@ -440,16 +459,7 @@ impl<S: HilService> Inbox for CommandBoards<S> {
                 continue;
             };
             if board.origin.is_none() || posting.new_writer {
-                board.origin = board_writers::<S>(&board.board)
-                    .first()
-                    .map(|&(publisher_id, pid)| Origin {
-                        publisher_id,
-                        node_id: 0,
-                        pid,
-                        board: Some(board.id),
-                    })
-                    // The writer left after posting: keep the one seen last.
-                    .or(board.origin);
+                board.look_up_writer();
             }
             self.next = i;
             let origin = board.origin.unwrap_or(Origin::unknown(Some(board.id)));
