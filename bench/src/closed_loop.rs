@@ -4,7 +4,8 @@
 //! Per rate it paces the same number of ticks with the plant's pacing alone (the
 //! baseline, `baseline.rs`: no IPC, no plant, like cyclictest), the same on every CPU of the
 //! loop, and runs the loop, in rounds (`--rounds`) whose order turns, so that all three see
-//! the same machine as it changes; the tables pool the rounds and list each. It prints, in the style of cyclictest, how many cycles were
+//! the same machine as it changes; the tables pool the rounds and list each. It prints, in
+//! the style of cyclictest, how many cycles were
 //! answered (`samples N/N, lost L`), the deadline-miss rate, tick lateness and round-trip
 //! percentiles, the loop's miss rate and lateness next to the baseline's with their ratio,
 //! and finally the highest rate whose miss rate stayed below 1e-4. It starts with
@@ -219,7 +220,8 @@ struct LoopTable {
     plant_cpu: Option<usize>,
     /// `run.rt.fifo_priority` of the plant and the baseline.
     fifo_priority: Option<i32>,
-    /// The controller's wait strategy in the realtime runs, as resolved on this machine.
+    /// The controller's wait strategy in the realtime runs, as resolved on this machine
+    /// (with the rates of each when `auto` resolves differently between them).
     controller_wait: String,
     max_miss_ratio: f64,
     rows: Vec<LoopRow>,
@@ -471,7 +473,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
     }
     let mut rows = Vec::new();
     let mut plant_rt = None;
-    let mut controller_wait = None;
+    let mut controller_wait: Vec<(String, Vec<f64>)> = Vec::new();
     for &rate_hz in &args.rates_hz {
         let mut scenario = scenario_for(Mode::Realtime, Some(rate_hz), args.duration_s)
             .with_context(|| format!("scenario at {rate_hz} Hz"))?;
@@ -483,11 +485,14 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         }
         let run = &scenario.run;
         plant_rt.get_or_insert_with(|| run.rt.clone());
-        controller_wait.get_or_insert_with(|| {
-            scenario
-                .controller_wait(0, runtime::clock::online_cpus())
-                .to_string()
-        });
+        // `auto` may resolve differently per rate (under SCHED_FIFO with RT throttling).
+        let wait = scenario
+            .controller_wait(0, runtime::clock::online_cpus())
+            .to_string();
+        match controller_wait.iter_mut().find(|(w, _)| *w == wait) {
+            Some((_, rates)) => rates.push(rate_hz),
+            None => controller_wait.push((wait, vec![rate_hz])),
+        }
         let baseline_of = |roles: Vec<Role>| {
             run_baseline(&BaselineConfig {
                 rate_hz,
@@ -572,7 +577,7 @@ pub fn run_loop(args: &LoopArgs) -> anyhow::Result<i32> {
         load_average_end: load_average(),
         plant_cpu: runtime::clock::role_cpu(&plant_rt, runtime::clock::Role::Plant),
         fifo_priority: plant_rt.fifo_priority,
-        controller_wait: controller_wait.unwrap_or_default(),
+        controller_wait: wait_text(&controller_wait),
         max_miss_ratio: MAX_MISS_RATIO,
         rows,
         max_rate_hz,
@@ -799,6 +804,23 @@ fn render(table: &LoopTable) -> String {
     out
 }
 
+/// The controller's wait strategies and the rates each was resolved for, e.g.
+/// `predictive:150:300 at 1000, 5000 Hz; predictive:40:300 at 10000, 20000 Hz` (one alone:
+/// just its name).
+fn wait_text(waits: &[(String, Vec<f64>)]) -> String {
+    match waits {
+        [(wait, _)] => wait.clone(),
+        _ => waits
+            .iter()
+            .map(|(wait, rates)| {
+                let rates: Vec<String> = rates.iter().map(|r| format!("{r:.0}")).collect();
+                format!("{wait} at {} Hz", rates.join(", "))
+            })
+            .collect::<Vec<_>>()
+            .join("; "),
+    }
+}
+
 /// Runs of consecutive misses and the longest, e.g. `12 (40)`.
 fn runs_text(runs: u64, longest: u64) -> String {
     format!("{runs} ({longest})")
@@ -862,6 +884,20 @@ mod tests {
             let error = validate(&bad_rounds).unwrap_err().to_string();
             assert!(error.starts_with("--rounds"), "{error}");
         }
+    }
+
+    #[test]
+    fn the_wait_is_named_with_its_rates_only_when_it_differs_between_them() {
+        let one = vec![("predictive:150:300".to_string(), vec![1000.0, 5000.0])];
+        assert_eq!(wait_text(&one), "predictive:150:300");
+        let two = vec![
+            ("predictive:150:300".to_string(), vec![1000.0, 5000.0]),
+            ("predictive:40:300".to_string(), vec![10000.0]),
+        ];
+        assert_eq!(
+            wait_text(&two),
+            "predictive:150:300 at 1000, 5000 Hz; predictive:40:300 at 10000 Hz"
+        );
     }
 
     #[test]

@@ -938,13 +938,13 @@ impl Scenario {
         self.controller_wait_on(index, n_cpus, crate::clock::rt_throttle())
     }
 
-    /// One warning per controller whose wait spins through every period while it runs
-    /// SCHED_FIFO under RT throttling (`rt_throttle`: the share of each second SCHED_FIFO
+    /// One warning per controller whose wait keeps it awake for at least the share of each
+    /// period that RT throttling lets it run, while it runs SCHED_FIFO under RT throttling (`rt_throttle`: the share of each second SCHED_FIFO
     /// tasks may run): it uses its CPU all the time, so the kernel stops it for the rest of
     /// each second, a run of deadline misses every second (`auto` avoids it:
     /// [`Scenario::controller_wait_on`]). Realtime runs only.
     pub fn wait_warnings(&self, n_cpus: usize, rt_throttle: Option<f64>) -> Vec<String> {
-        let (Some(share), Some(_)) = (rt_throttle, self.run.rt.fifo_priority) else {
+        let Some(share) = rt_throttle else {
             return Vec::new();
         };
         if self.run.mode != Mode::Realtime {
@@ -954,20 +954,21 @@ impl Scenario {
         (0..self.controllers.len())
             .filter_map(|index| {
                 let wait = self.controller_wait_on(index, n_cpus, rt_throttle);
-                let spins_ns = match wait {
+                let awake_ns = match wait {
                     WaitStrategy::Spin => u64::MAX,
                     WaitStrategy::Block => 0,
                     WaitStrategy::SpinThenBlock { spin_us } => spin_us.saturating_mul(1000),
                     WaitStrategy::Predictive { guard_us, .. } => guard_us.saturating_mul(1000),
                 };
-                (spins_ns >= period_ns).then(|| {
+                self.spins_past_throttle(awake_ns, rt_throttle).then(|| {
                     format!(
-                        "controller[{index}] (id {}): wait {wait} spins through every {} us \
-                         period at {} Hz under SCHED_FIFO, and RT throttling stops SCHED_FIFO \
-                         tasks after {:.0} % of each second: a run of deadline misses every \
-                         second (`auto`, or a predictive guard under the period, sleeps part of \
-                         each period; or `sysctl kernel.sched_rt_runtime_us=-1` on a machine \
-                         whose loop CPUs are isolated)",
+                        "controller[{index}] (id {}): wait {wait} spins through (nearly) every \
+                         {} us period at {} Hz under SCHED_FIFO, and RT throttling stops \
+                         SCHED_FIFO tasks after {:.0} % of each second: a run of deadline \
+                         misses every second (`auto`, or a predictive guard well under the \
+                         period, sleeps part of each period; or `sysctl \
+                         kernel.sched_rt_runtime_us=-1` on a machine whose loop CPUs are \
+                         isolated)",
                         self.controllers[index].id,
                         period_ns / 1000,
                         self.run.rate_hz,
@@ -981,10 +982,12 @@ impl Scenario {
     /// [`Scenario::controller_wait`] on a machine whose kernel lets SCHED_FIFO tasks run
     /// `rt_throttle` of each second (`None`: no throttling).
     ///
-    /// Where `auto` spins ([`AUTO_WAIT_SPINNING`]) and the controllers run SCHED_FIFO
-    /// (`run.rt.fifo_priority`) under RT throttling, the guard is `run.spin_tail_us` (at most
-    /// the spinning guard): the controller wakes as early before the expected Sample as the
-    /// plant wakes before its tick, so it sleeps part of every period like the plant. With
+    /// Where `auto` spins ([`AUTO_WAIT_SPINNING`]), the controllers run SCHED_FIFO
+    /// (`run.rt.fifo_priority`) under RT throttling, and the spinning guard is at least the
+    /// share of the period that throttling lets them run (10 kHz and up at 95 %), the guard
+    /// is `run.spin_tail_us` (at most the spinning guard): the controller wakes as early
+    /// before the expected Sample as the plant wakes before its tick, so it sleeps part of
+    /// every period like the plant. With
     /// the 150 us guard it never slept at 10 kHz and above, used its CPU all the time, and
     /// the kernel stopped it for 50 ms of each second (measured: miss rate 3.2e-2 at 10 kHz
     /// and 3.6e-2 at 20 kHz, a fault stop after 1000 misses in a row).
@@ -1000,9 +1003,10 @@ impl Scenario {
             .and_then(|c| c.wait)
             .unwrap_or(self.run.controller_wait);
         let strategy = wait.resolve(self.controllers.len(), n_cpus);
-        let throttled = self.run.rt.fifo_priority.is_some() && rt_throttle.is_some();
         match (wait, strategy) {
-            (ControllerWait::Auto, WaitStrategy::Predictive { guard_us, spin_us }) if throttled => {
+            (ControllerWait::Auto, WaitStrategy::Predictive { guard_us, spin_us })
+                if self.spins_past_throttle(guard_us.saturating_mul(1000), rt_throttle) =>
+            {
                 WaitStrategy::Predictive {
                     guard_us: guard_us.min(self.run.spin_tail_us),
                     spin_us,
@@ -1010,6 +1014,18 @@ impl Scenario {
             }
             _ => strategy,
         }
+    }
+
+    /// Whether a controller awake `awake_ns` of every period runs longer than RT throttling
+    /// lets a SCHED_FIFO task (`rt_throttle` of each second): it runs SCHED_FIFO
+    /// (`run.rt.fifo_priority`), the kernel throttles, and `awake_ns` is at least that share
+    /// of the period.
+    fn spins_past_throttle(&self, awake_ns: u64, rt_throttle: Option<f64>) -> bool {
+        let Some(share) = rt_throttle else {
+            return false;
+        };
+        self.run.rt.fifo_priority.is_some()
+            && awake_ns as f64 >= share * crate::clock::period_ns(self.run.rate_hz) as f64
     }
 
     /// Number of cycles of the run.
@@ -1215,6 +1231,19 @@ mod tests {
                 spin_us: 300
             }
         );
+        // Where the guard leaves more than the throttled share of the period asleep (5 kHz:
+        // 150 of 200 us awake, under 95 %), it stays; just past it, it does not.
+        s.run.rate_hz = 5_000.0;
+        assert_eq!(s.controller_wait_on(0, 2, throttled), AUTO_WAIT_SPINNING);
+        s.run.rate_hz = 6_500.0;
+        assert_eq!(
+            s.controller_wait_on(0, 2, throttled),
+            WaitStrategy::Predictive {
+                guard_us: 40,
+                spin_us: 300
+            }
+        );
+        s.run.rate_hz = 10_000.0;
         // No throttling (sched_rt_runtime_us = -1), or more processes than CPUs: as before.
         assert_eq!(s.controller_wait_on(0, 2, None), AUTO_WAIT_SPINNING);
         assert_eq!(s.controller_wait_on(0, 1, throttled), WaitStrategy::Block);
@@ -1241,7 +1270,7 @@ mod tests {
         assert_eq!(warnings.len(), 1, "{warnings:?}");
         assert!(
             warnings[0].starts_with(
-                "controller[0] (id 1): wait predictive:150:300 spins through every 100 us period"
+                "controller[0] (id 1): wait predictive:150:300 spins through (nearly) every 100 us period"
             ),
             "{warnings:?}"
         );
