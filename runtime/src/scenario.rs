@@ -1224,25 +1224,17 @@ mod tests {
         assert_eq!(s.controller_wait_on(0, 2, throttled), AUTO_WAIT_SPINNING);
         s.run.rt.fifo_priority = Some(80);
         s.run.spin_tail_us = 40;
-        assert_eq!(
-            s.controller_wait_on(0, 2, throttled),
-            WaitStrategy::Predictive {
-                guard_us: 40,
-                spin_us: 300
-            }
-        );
+        let short = WaitStrategy::Predictive {
+            guard_us: 40,
+            spin_us: 300,
+        };
+        assert_eq!(s.controller_wait_on(0, 2, throttled), short);
         // Where the guard leaves more than the throttled share of the period asleep (5 kHz:
         // 150 of 200 us awake, under 95 %), it stays; just past it, it does not.
         s.run.rate_hz = 5_000.0;
         assert_eq!(s.controller_wait_on(0, 2, throttled), AUTO_WAIT_SPINNING);
         s.run.rate_hz = 6_500.0;
-        assert_eq!(
-            s.controller_wait_on(0, 2, throttled),
-            WaitStrategy::Predictive {
-                guard_us: 40,
-                spin_us: 300
-            }
-        );
+        assert_eq!(s.controller_wait_on(0, 2, throttled), short);
         s.run.rate_hz = 10_000.0;
         // No throttling (sched_rt_runtime_us = -1), or more processes than CPUs: as before.
         assert_eq!(s.controller_wait_on(0, 2, None), AUTO_WAIT_SPINNING);
