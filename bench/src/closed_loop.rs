@@ -302,15 +302,11 @@ fn miss_ratio(loop_rate: f64, baseline_rate: f64) -> (Option<f64>, bool) {
     (ratio, loop_rate <= MAX_MISS_RATIO * baseline_rate)
 }
 
-/// The median of `values` (`0` for none), for percentiles pooled over rounds.
+/// The median of `values` ([`median`]; `0` for none), for percentiles pooled over rounds.
 fn median_u64(values: impl IntoIterator<Item = u64>) -> u64 {
-    let mut values: Vec<u64> = values.into_iter().collect();
-    values.sort_unstable();
-    match values.len() {
-        0 => 0,
-        n if n % 2 == 1 => values[n / 2],
-        n => (values[n / 2 - 1] + values[n / 2]) / 2,
-    }
+    let mut values: Vec<f64> = values.into_iter().map(|v| v as f64).collect();
+    // Nanoseconds are exact in an f64; the median of none (NaN) casts to 0.
+    median(&mut values) as u64
 }
 
 /// The rounds of a baseline as one row: counts summed, the longest run the longest,

@@ -70,11 +70,12 @@ pub fn main_with(args: Args) -> anyhow::Result<i32> {
     }
     if scenario.run.mode == runtime::scenario::Mode::Realtime {
         // What a realtime loop needs from the machine, once, in one line.
-        if let Some(warning) = runtime::clock::check_rt().warning() {
+        let rt = runtime::clock::check_rt();
+        if let Some(warning) = rt.warning() {
             eprintln!("plant-server: warning: {warning}");
         }
         let n_cpus = runtime::clock::online_cpus();
-        for warning in scenario.wait_warnings(n_cpus, runtime::clock::rt_throttle()) {
+        for warning in scenario.wait_warnings(n_cpus, rt.rt_throttle) {
             eprintln!("plant-server: warning: {warning}");
         }
     }

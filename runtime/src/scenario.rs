@@ -308,8 +308,8 @@ fn default_plant_wait() -> WaitStrategy {
 
 /// `run.controller_wait = "auto"` (the default): [`AUTO_WAIT_SPINNING`] when the plant and
 /// every controller can each have a CPU of their own (under SCHED_FIFO with RT throttling,
-/// with the guard `run.spin_tail_us`: [`Scenario::controller_wait_on`]), else `block`. Measured on two cores
-/// (`hil bench scaling`): with one controller the predictive wait gives a 1.5 us round
+/// at high rates with the guard `run.spin_tail_us`: [`Scenario::controller_wait_on`]), else
+/// `block`. Measured on two cores (`hil bench scaling`): with one controller the predictive wait gives a 1.5 us round
 /// trip; with two or more, spinning controllers take the CPU from the processes they wait
 /// for and the round trip jumps to about 1 ms, while blocking waits stay near 30 us.
 pub const AUTO_WAIT: &str = "auto";
@@ -938,10 +938,10 @@ impl Scenario {
         self.controller_wait_on(index, n_cpus, crate::clock::rt_throttle())
     }
 
-    /// One warning per controller whose wait keeps it awake for at least the share of each
-    /// period that RT throttling lets it run, while it runs SCHED_FIFO under RT throttling (`rt_throttle`: the share of each second SCHED_FIFO
-    /// tasks may run): it uses its CPU all the time, so the kernel stops it for the rest of
-    /// each second, a run of deadline misses every second (`auto` avoids it:
+    /// One warning per controller that runs SCHED_FIFO under RT throttling (`rt_throttle`:
+    /// the share of each second SCHED_FIFO tasks may run) with a wait that keeps it awake for
+    /// at least that share of each period: the kernel stops it for the rest of each second,
+    /// a run of deadline misses every second (`auto` avoids it:
     /// [`Scenario::controller_wait_on`]). Realtime runs only.
     pub fn wait_warnings(&self, n_cpus: usize, rt_throttle: Option<f64>) -> Vec<String> {
         let Some(share) = rt_throttle else {
@@ -984,13 +984,13 @@ impl Scenario {
     ///
     /// Where `auto` spins ([`AUTO_WAIT_SPINNING`]), the controllers run SCHED_FIFO
     /// (`run.rt.fifo_priority`) under RT throttling, and the spinning guard is at least the
-    /// share of the period that throttling lets them run (10 kHz and up at 95 %), the guard
-    /// is `run.spin_tail_us` (at most the spinning guard): the controller wakes as early
-    /// before the expected Sample as the plant wakes before its tick, so it sleeps part of
-    /// every period like the plant. With
-    /// the 150 us guard it never slept at 10 kHz and above, used its CPU all the time, and
-    /// the kernel stopped it for 50 ms of each second (measured: miss rate 3.2e-2 at 10 kHz
-    /// and 3.6e-2 at 20 kHz, a fault stop after 1000 misses in a row).
+    /// share of the period that throttling lets them run (from about 6.3 kHz at 95 %), the
+    /// guard is `run.spin_tail_us` (at most the spinning guard): the controller wakes as
+    /// early before the expected Sample as the plant wakes before its tick, so it sleeps
+    /// part of every period like the plant. With the 150 us guard it never slept at 10 kHz
+    /// and above, used its CPU all the time, and the kernel stopped it for 50 ms of each
+    /// second (measured: miss rate 3.2e-2 at 10 kHz and 3.6e-2 at 20 kHz, a fault stop
+    /// after 1000 misses in a row).
     pub fn controller_wait_on(
         &self,
         index: usize,
