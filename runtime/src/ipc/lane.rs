@@ -38,6 +38,7 @@ use core::marker::PhantomData;
 use core::sync::atomic::{fence, AtomicU64, Ordering};
 
 use iceoryx2::prelude::{FileName, SemanticString};
+use iceoryx2_bb_posix::memory_mapping::MemoryMappingCreationError;
 use iceoryx2_bb_posix::permission::Permission;
 use iceoryx2_bb_posix::shared_memory::{
     AccessMode, CreationMode, SharedMemory, SharedMemoryBuilder, SharedMemoryCreationError,
@@ -177,6 +178,11 @@ impl Lane {
         let shm = match SharedMemoryBuilder::new(&name).open_existing(access) {
             Ok(shm) => shm,
             Err(SharedMemoryCreationError::DoesNotExist) => return Ok(None),
+            // Created, not yet sized (the creator opens the file, then sizes it): a mapping
+            // of nothing fails.
+            Err(SharedMemoryCreationError::MemoryMappingCreationError(
+                MemoryMappingCreationError::MappingSizeIsZero,
+            )) => return Ok(None),
             Err(e) => return Err(lane_error(service, e)),
         };
         if shm.size() < LANE_VALUE_OFFSET {
@@ -472,6 +478,18 @@ mod tests {
         assert!(std::path::Path::new(&path).exists(), "{path}");
         assert_eq!(crate::ipc::cleanup_instance(&instance).unwrap(), 0);
         assert!(!std::path::Path::new(&path).exists(), "{path} left");
+    }
+
+    #[test]
+    fn a_lane_created_but_not_yet_sized_is_not_ready_rather_than_an_error() {
+        let instance = format!("lane-unsized-{}", std::process::id());
+        let name = format!("hil/{instance}/sample_board");
+        // What a participant sees between the creator's open and its sizing of the file.
+        let path = format!("/dev/shm/{}", lane_file_name(&instance, "sample_board"));
+        std::fs::File::create(&path).unwrap();
+        let opened = Lane::open::<PostedSample>(&name, false);
+        std::fs::remove_file(&path).unwrap();
+        assert!(matches!(opened, Ok(None)), "{opened:?}");
     }
 
     #[test]
